@@ -1,0 +1,37 @@
+# Set-up and entry points. Every target (re)creates .venv at the repository root itself.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: setup demo test test-slow bench clean
+
+$(STAMP): pyproject.toml
+	@# open3d needs libusb-1.0 at import time; install it where we may (root + apt).
+	@if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0; then \
+	  if command -v apt-get >/dev/null 2>&1 && [ "$$(id -u)" = 0 ]; then \
+	    (apt-get update -qq && apt-get install -y -qq libusb-1.0-0) >/dev/null 2>&1 || \
+	      echo "warning: could not install libusb-1.0-0; open3d features may fail to import"; \
+	  else echo "warning: libusb-1.0 not found; install it (e.g. apt-get install libusb-1.0-0) for open3d"; fi; \
+	fi
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e ".[dev]"
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/python experiments/bench_preprocess.py
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow"
+
+test-slow: $(STAMP)
+	$(BIN)/python -m pytest -q -m slow
+
+bench: $(STAMP)
+	$(BIN)/python experiments/bench_preprocess.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info

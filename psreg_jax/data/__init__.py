@@ -1,0 +1,1 @@
+"""Datasets, file IO and the input pipeline."""

@@ -1,0 +1,288 @@
+"""The per-stage arrays of a registration pair, and their padding to static bucket sizes.
+
+Layout of a padded pair (what the jitted model consumes); the leading cloud axis is
+[ref, src] and a batch adds a leading B axis in front of it. S stages, N_s the stage-s bucket:
+
+  points[s]       [2, N_s, 3] float32   padded rows are zeros
+  masks[s]        [2, N_s] bool         True for real points
+  neighbors[s]    [2, N_s, k_s] int32   within-cloud indices; shadow index N_s
+  subsampling[s]  [2, N_{s+1}, k_s]     stage s+1 queries into stage s; shadow N_s   (s < S-1)
+  upsampling[s]   [2, N_s, u_s]         stage s queries into stage s+1; shadow N_{s+1} (s < S-1)
+  lengths         [2, S] int32          real points per cloud and stage
+  point_to_node   [2, N_f] int32        fine point -> node; padded rows hold the shadow N_c
+  node_masks      [2, N_c] bool         non-empty nodes
+  node_knn_indices[2, N_c, K] int32     patch points (fine indices); shadow N_f
+  node_knn_masks  [2, N_c, K] bool
+
+Indices are local to each cloud (unlike the reference's stacked ref+src arrays). Padding is
+inert: a padded point is nobody's neighbour, and every shadow entry is remapped to the padded
+size, so a gather through it hits the appended shadow row.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Sequence
+
+import numpy as np
+
+from psreg_jax.geometry.grid import grid_subsample
+from psreg_jax.geometry._grid_search import RadiusGrid
+from psreg_jax.geometry.neighbors import radius_neighbors
+from psreg_jax.geometry.partition import Partition, point_to_node_partition
+from psreg_jax.geometry.validation import check_cloud, check_positive
+
+PairBatch = dict[str, Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class PyramidConfig:
+    """How to build the pyramid (3DMatch defaults).
+
+    num_stages: number of stages S; stage 0 is the input cloud as given.
+    init_voxel_size: v; stage s >= 1 is a grid subsampling of stage s-1 at v * 2**s.
+    init_radius: r (default 2.5 v); stage-s neighbour radius r * 2**s, upsampling 2 r * 2**s.
+    neighbor_limits: columns of the stage-s neighbour and subsampling tables.
+    upsampling_width: columns of the upsampling tables; None = the reference's limit of stage s+1.
+      The model only reads column 0 (nearest-neighbour upsampling), so 1 is enough and cheaper.
+    fine_stage: stage whose points are the dense (fine) level of the patches (3DMatch 1, ModelNet 0).
+    patch_size: K points per superpoint patch (3DMatch 64, ModelNet 128).
+    min_coarse_points: the coarsest stage must keep at least this many points per cloud
+      (the geometric embedding needs angle_k + 1 = 4 superpoints).
+    """
+
+    num_stages: int = 4
+    init_voxel_size: float = 0.025
+    init_radius: float | None = None
+    neighbor_limits: tuple[int, ...] = (38, 36, 36, 38)
+    upsampling_width: int | None = 1
+    fine_stage: int = 1
+    patch_size: int = 64
+    min_coarse_points: int = 4
+
+    def __post_init__(self):
+        check_positive(self.init_voxel_size, "init_voxel_size")
+        if self.init_radius is not None:
+            check_positive(self.init_radius, "init_radius")
+        if self.num_stages < 1:
+            raise ValueError(f"num_stages must be >= 1, got {self.num_stages}")
+        if len(self.neighbor_limits) != self.num_stages:
+            raise ValueError(
+                f"neighbor_limits has {len(self.neighbor_limits)} entries for {self.num_stages} stages"
+            )
+        if any(int(k) < 1 for k in self.neighbor_limits):
+            raise ValueError(f"neighbor_limits must all be >= 1, got {self.neighbor_limits}")
+        if self.upsampling_width is not None and self.upsampling_width < 1:
+            raise ValueError(f"upsampling_width must be >= 1 or None, got {self.upsampling_width}")
+        if not 0 <= self.fine_stage < self.num_stages:
+            raise ValueError(f"fine_stage {self.fine_stage} is not a stage of {self.num_stages}")
+        if self.patch_size < 1:
+            raise ValueError(f"patch_size must be >= 1, got {self.patch_size}")
+
+    @property
+    def radius(self) -> float:
+        return self.init_radius if self.init_radius is not None else 2.5 * self.init_voxel_size
+
+    def voxel_size(self, stage: int) -> float | None:
+        """Grid size that produced `stage` (None for the input stage)."""
+        return None if stage == 0 else self.init_voxel_size * 2**stage
+
+    def neighbor_radius(self, stage: int) -> float:
+        return self.radius * 2**stage
+
+    def upsampling_limit(self, stage: int) -> int:
+        if self.upsampling_width is not None:
+            return int(self.upsampling_width)
+        return int(self.neighbor_limits[stage + 1])
+
+
+@dataclasses.dataclass
+class CloudPyramid:
+    """Unpadded per-stage arrays of one cloud (shadow index = that table's support count)."""
+
+    points: list[np.ndarray]
+    neighbors: list[np.ndarray]
+    subsampling: list[np.ndarray]
+    upsampling: list[np.ndarray]
+    partition: Partition
+
+    @property
+    def lengths(self) -> list[int]:
+        return [p.shape[0] for p in self.points]
+
+
+@dataclasses.dataclass
+class PairPyramid:
+    ref: CloudPyramid
+    src: CloudPyramid
+    config: PyramidConfig
+
+
+def _stage_points(points: np.ndarray, config: PyramidConfig, name: str) -> list[np.ndarray]:
+    stages = [points.astype(np.float32)]
+    for s in range(1, config.num_stages):
+        stages.append(grid_subsample(stages[-1], config.voxel_size(s)))
+    coarse = stages[-1].shape[0]
+    if coarse < config.min_coarse_points:
+        raise ValueError(
+            f"{name}: stage {config.num_stages - 1} (voxel {config.voxel_size(config.num_stages - 1):g} m)"
+            f" keeps {coarse} point(s), at least {config.min_coarse_points} are needed; "
+            f"{_suggest_voxel(points, config)}"
+        )
+    return stages
+
+
+def _suggest_voxel(points: np.ndarray, config: PyramidConfig) -> str:
+    """Name an init_voxel_size that would keep enough coarse points (searching by halving)."""
+    voxel = config.init_voxel_size
+    for _ in range(20):
+        voxel /= 2.0
+        coarse = voxel * 2 ** (config.num_stages - 1)
+        if grid_subsample(points, coarse).shape[0] >= config.min_coarse_points:
+            return f"an init_voxel_size of {voxel:g} m (or fewer stages) would work"
+    return "the cloud is too small or too concentrated to register at any voxel size"
+
+
+def build_cloud_pyramid(points, config: PyramidConfig = PyramidConfig(), name: str = "cloud") -> CloudPyramid:
+    """Grid pyramid, neighbour tables and patches of one cloud [N, 3]."""
+    points = check_cloud(points, name)
+    stages = _stage_points(points, config, name)
+    # One search grid per stage: the upsampling radius of stage s is the neighbour radius of s+1.
+    grids = [RadiusGrid(p, config.neighbor_radius(s)) for s, p in enumerate(stages)]
+    neighbors, subsampling, upsampling = [], [], []
+    for s in range(config.num_stages):
+        r, k = config.neighbor_radius(s), config.neighbor_limits[s]
+        neighbors.append(radius_neighbors(stages[s], None, r, k, grid=grids[s]))
+        if s + 1 < config.num_stages:
+            subsampling.append(radius_neighbors(stages[s + 1], None, r, k, grid=grids[s]))
+            upsampling.append(
+                radius_neighbors(
+                    stages[s], None, 2.0 * r, config.upsampling_limit(s), grid=grids[s + 1]
+                )
+            )
+    partition = point_to_node_partition(stages[config.fine_stage], stages[-1], config.patch_size)
+    return CloudPyramid(stages, neighbors, subsampling, upsampling, partition)
+
+
+def build_pair_pyramid(ref_points, src_points, config: PyramidConfig = PyramidConfig()) -> PairPyramid:
+    """The pyramid of a (ref, src) pair; each cloud is processed on its own."""
+    return PairPyramid(
+        ref=build_cloud_pyramid(ref_points, config, name="ref"),
+        src=build_cloud_pyramid(src_points, config, name="src"),
+        config=config,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class BucketRule:
+    """Rounds a point count up to a bucket so a jitted consumer compiles once per bucket.
+
+    multiple: bucket granularity, one value for all stages or one per stage.
+    growth: None -> the next multiple of `multiple`; a ratio > 1 -> a geometric ladder
+      multiple * ceil(growth**k) (k = 0, 1, ...), so few distinct shapes cover a wide range.
+    """
+
+    multiple: int | tuple[int, ...] = 128
+    growth: float | None = None
+
+    def stage_multiple(self, stage: int) -> int:
+        m = self.multiple[stage] if isinstance(self.multiple, tuple) else self.multiple
+        if m < 1:
+            raise ValueError(f"bucket multiple must be >= 1, got {m}")
+        return int(m)
+
+    def size(self, count: int, stage: int = 0) -> int:
+        m = self.stage_multiple(stage)
+        count = max(int(count), 1)
+        if self.growth is None:
+            return m * math.ceil(count / m)
+        if self.growth <= 1.0:
+            raise ValueError(f"bucket growth must be > 1, got {self.growth}")
+        k = 0
+        while m * math.ceil(self.growth**k) < count:
+            k += 1
+        return m * math.ceil(self.growth**k)
+
+
+def pair_bucket_sizes(pairs: Sequence[PairPyramid], rule: BucketRule = BucketRule()) -> list[int]:
+    """Per-stage padded sizes covering every cloud of `pairs`."""
+    num_stages = pairs[0].config.num_stages
+    return [
+        rule.size(max(max(p.ref.lengths[s], p.src.lengths[s]) for p in pairs), s)
+        for s in range(num_stages)
+    ]
+
+
+def _pad_rows(a: np.ndarray, rows: int, fill) -> np.ndarray:
+    out = np.full((rows,) + a.shape[1:], fill, dtype=a.dtype)
+    out[: a.shape[0]] = a
+    return out
+
+
+def _remap_shadow(table: np.ndarray, shadow: int, new_shadow: int, rows: int) -> np.ndarray:
+    table = np.where(table >= shadow, new_shadow, table).astype(np.int32)
+    return _pad_rows(table, rows, new_shadow)
+
+
+def _pad_cloud(cloud: CloudPyramid, sizes: Sequence[int], config: PyramidConfig) -> dict[str, Any]:
+    num_stages = config.num_stages
+    n = cloud.lengths
+    for s in range(num_stages):
+        if n[s] > sizes[s]:
+            raise ValueError(f"stage {s} has {n[s]} points, more than its padded size {sizes[s]}")
+    out: dict[str, Any] = {
+        "points": [_pad_rows(cloud.points[s], sizes[s], 0.0) for s in range(num_stages)],
+        "masks": [np.arange(sizes[s]) < n[s] for s in range(num_stages)],
+        "neighbors": [
+            _remap_shadow(cloud.neighbors[s], n[s], sizes[s], sizes[s]) for s in range(num_stages)
+        ],
+        "subsampling": [
+            _remap_shadow(cloud.subsampling[s], n[s], sizes[s], sizes[s + 1])
+            for s in range(num_stages - 1)
+        ],
+        "upsampling": [
+            _remap_shadow(cloud.upsampling[s], n[s + 1], sizes[s + 1], sizes[s])
+            for s in range(num_stages - 1)
+        ],
+        "lengths": np.asarray(n, dtype=np.int32),
+    }
+    f, c = config.fine_stage, num_stages - 1
+    part = cloud.partition
+    out["point_to_node"] = _pad_rows(part.point_to_node, sizes[f], sizes[c])
+    out["node_masks"] = _pad_rows(part.node_masks, sizes[c], False)
+    out["node_knn_indices"] = _remap_shadow(part.node_knn_indices, n[f], sizes[f], sizes[c])
+    out["node_knn_masks"] = _pad_rows(part.node_knn_masks, sizes[c], False)
+    return out
+
+
+def _stack(trees: Sequence[Any]) -> Any:
+    first = trees[0]
+    if isinstance(first, dict):
+        return {k: _stack([t[k] for t in trees]) for k in first}
+    if isinstance(first, list):
+        return [_stack([t[i] for t in trees]) for i in range(len(first))]
+    return np.stack(trees, axis=0)
+
+
+def pad_pair(
+    pair: PairPyramid, rule: BucketRule = BucketRule(), sizes: Sequence[int] | None = None
+) -> PairBatch:
+    """Pad one pair to bucket sizes (or explicit per-stage `sizes`); arrays get a [2] cloud axis."""
+    sizes = list(sizes) if sizes is not None else pair_bucket_sizes([pair], rule)
+    if len(sizes) != pair.config.num_stages:
+        raise ValueError(f"got {len(sizes)} padded sizes for {pair.config.num_stages} stages")
+    return _stack([_pad_cloud(pair.ref, sizes, pair.config), _pad_cloud(pair.src, sizes, pair.config)])
+
+
+def collate_pairs(
+    pairs: Sequence[PairPyramid], rule: BucketRule = BucketRule(), sizes: Sequence[int] | None = None
+) -> PairBatch:
+    """Pad B pairs to one common bucket and stack them: every array gets a leading [B] axis."""
+    if not pairs:
+        raise ValueError("collate_pairs needs at least one pair")
+    configs = {p.config for p in pairs}
+    if len(configs) != 1:
+        raise ValueError("all pairs of a batch must share one PyramidConfig")
+    sizes = list(sizes) if sizes is not None else pair_bucket_sizes(pairs, rule)
+    return _stack([pad_pair(p, sizes=sizes) for p in pairs])

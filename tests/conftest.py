@@ -1,0 +1,38 @@
+"""Shared test helpers: locating ../shared fixtures, small generated clouds."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+import numpy as np
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+SHARED = pathlib.Path(os.environ.get("PSREG_SHARED", REPO.parent / "shared"))
+PARITY_DIR = SHARED / "fixtures" / "geotransformer_parity"
+
+
+@pytest.fixture(scope="session")
+def parity_fixture_dir() -> pathlib.Path:
+    path = PARITY_DIR / "3dmatch_small"
+    if not path.is_dir():
+        pytest.skip(f"parity fixture not found at {path} (set PSREG_SHARED to the shared/ folder)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def parity_inputs(parity_fixture_dir):
+    return dict(np.load(parity_fixture_dir / "inputs.npz"))
+
+
+@pytest.fixture(scope="session")
+def parity_outputs(parity_fixture_dir):
+    return dict(np.load(parity_fixture_dir / "outputs.npz"))
+
+
+@pytest.fixture(scope="session")
+def small_pair():
+    from psreg_jax.data.synthetic import fragment_pair
+
+    return fragment_pair(1500, seed=3)
