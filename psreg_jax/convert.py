@@ -1,0 +1,195 @@
+"""Official GeoTransformer checkpoints and collates -> psreg-jax parameters and batches.
+
+* `convert_state_dict`: a PyTorch `state_dict` (names as the official model prints them, NumPy
+  values) -> Flax variables {"params", "constants"}, checked entry by entry against the model's
+  own variable tree: any unmapped, missing or mis-shaped entry raises `CheckpointMismatchError`.
+* `load_torch_checkpoint`: thin optional reader for `.pth` / `.pth.tar` files (needs torch).
+* `batch_from_stacked`: the reference's stack-mode collate (ref rows then src rows, global
+  indices, shadow = total count) -> our padded per-cloud layout.
+"""
+
+from __future__ import annotations
+
+import pathlib
+from typing import Any, Mapping
+
+import numpy as np
+
+from psreg_jax.geometry.partition import point_to_node_partition
+
+_PARAM_BUFFERS = {"div_term"}  # torch buffers we recompute (checked, not stored)
+
+
+class CheckpointMismatchError(ValueError):
+    """A checkpoint does not fit the model it is loaded into."""
+
+
+def torch_name_to_path(name: str) -> tuple[tuple[str, ...], str, bool]:
+    """Map a state_dict name to (flax path, collection, transpose).
+
+    backbone.encoder1_2.unary1.norm.norm.weight -> (backbone, encoder1_2, unary1, norm, scale)
+    transformer.transformer.layers.3.attention.linear.weight -> (..., layers_3, attention, linear, kernel)
+    """
+    parts = name.split(".")
+    out: list[str] = []
+    i = 0
+    while i < len(parts) - 1:
+        p = parts[i]
+        if p == "layers" and i + 1 < len(parts) - 1 and parts[i + 1].isdigit():
+            out.append(f"layers_{parts[i + 1]}")
+            i += 2
+            continue
+        if p.startswith("norm") and parts[i + 1] == "norm" and i + 2 == len(parts) - 1:
+            # GroupNorm wrapper (norm / norm_conv) around nn.GroupNorm: one level in Flax
+            out.append(p)
+            i += 2
+            continue
+        out.append(p)
+        i += 1
+    leaf = parts[-1]
+    if leaf == "kernel_points":
+        return tuple(out) + ("kernel_points",), "constants", False
+    if leaf == "weight":
+        is_norm = bool(out) and out[-1].startswith("norm")
+        return tuple(out) + (("scale",) if is_norm else ("kernel",)), "params", not is_norm
+    return tuple(out) + (leaf,), "params", False
+
+
+def _flatten(tree: Mapping[str, Any], prefix=()) -> dict[tuple[str, ...], Any]:
+    flat = {}
+    for k, v in tree.items():
+        if isinstance(v, Mapping):
+            flat.update(_flatten(v, prefix + (k,)))
+        else:
+            flat[prefix + (k,)] = v
+    return flat
+
+
+def _unflatten(flat: Mapping[tuple[str, ...], Any]) -> dict:
+    tree: dict = {}
+    for path, v in flat.items():
+        node = tree
+        for k in path[:-1]:
+            node = node.setdefault(k, {})
+        node[path[-1]] = v
+    return tree
+
+
+def convert_state_dict(state_dict: Mapping[str, np.ndarray], target: Mapping[str, Any]) -> dict:
+    """Convert an official state_dict into variables shaped like `target`.
+
+    Args:
+      state_dict: name -> array (torch tensors must be converted with .numpy() first).
+      target: the model's variables, or their `jax.eval_shape` (anything with .shape).
+
+    Raises:
+      CheckpointMismatchError naming every unmapped, missing or mis-shaped entry.
+    """
+    targets = {
+        (col,) + path: leaf
+        for col in ("params", "constants")
+        for path, leaf in _flatten(target.get(col, {})).items()
+    }
+    out: dict[tuple[str, ...], np.ndarray] = {}
+    problems: list[str] = []
+    for name, value in state_dict.items():
+        value = np.asarray(value)
+        if name.split(".")[-1] in _PARAM_BUFFERS:
+            continue
+        path, col, transpose = torch_name_to_path(name)
+        key = (col,) + path
+        if key not in targets:
+            problems.append(f"unmapped entry {name!r} (no model variable {'/'.join(key)})")
+            continue
+        if transpose:
+            value = value.T
+        want = tuple(targets[key].shape)
+        if value.shape != want:
+            problems.append(f"{name!r}: shape {value.shape} does not fit {'/'.join(key)} {want}")
+            continue
+        out[key] = value.astype(np.float32)
+    missing = sorted("/".join(k) for k in targets if k not in out)
+    problems += [f"model variable {m} has no checkpoint entry" for m in missing]
+    if problems:
+        shown = "\n  ".join(problems[:20])
+        more = f"\n  ... and {len(problems) - 20} more" if len(problems) > 20 else ""
+        raise CheckpointMismatchError(f"checkpoint does not fit the model:\n  {shown}{more}")
+    tree = _unflatten(out)
+    return {"params": tree.get("params", {}), "constants": tree.get("constants", {})}
+
+
+def load_torch_checkpoint(path: str | pathlib.Path) -> dict[str, np.ndarray]:
+    """Read an official `.pth`/`.pth.tar` checkpoint (its `model` entry) as NumPy arrays."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        import torch
+    except ImportError as exc:  # torch is an optional extra
+        raise ImportError(
+            "reading .pth checkpoints needs torch: pip install 'psreg-jax[torch]'"
+        ) from exc
+    obj = torch.load(path, map_location="cpu", weights_only=False)
+    state = obj.get("model", obj) if isinstance(obj, dict) else obj
+    return {k: v.detach().cpu().numpy() for k, v in state.items()}
+
+
+def batch_from_stacked(
+    inputs: Mapping[str, np.ndarray],
+    num_stages: int,
+    fine_stage: int,
+    patch_size: int,
+    sizes: list[int] | None = None,
+) -> dict[str, Any]:
+    """Re-lay a reference stack-mode collate as one padded pair (cloud axis [2]).
+
+    Point order is kept, so row r of cloud c here is row r of that cloud in the reference.
+    """
+    lengths = [np.asarray(inputs[f"lengths_{s}"]).astype(np.int64) for s in range(num_stages)]
+    sizes = sizes or [int(max(l)) for l in lengths]
+    totals = [int(l.sum()) for l in lengths]
+
+    def split_points(s):
+        p = np.asarray(inputs[f"points_{s}"], dtype=np.float32)
+        n0 = lengths[s][0]
+        return [p[:n0], p[n0:]]
+
+    def split_table(name, q_stage, s_stage):
+        t = np.asarray(inputs[name]).astype(np.int64)
+        n0 = lengths[q_stage][0]
+        out = []
+        for c, rows in enumerate((slice(0, n0), slice(n0, None))):
+            local = t[rows] - (0 if c == 0 else lengths[s_stage][0])
+            shadow = (t[rows] >= totals[s_stage]) | (local < 0) | (local >= lengths[s_stage][c])
+            local = np.where(shadow, sizes[s_stage], local)
+            pad = np.full((sizes[q_stage], t.shape[1]), sizes[s_stage], dtype=np.int32)
+            pad[: local.shape[0]] = local
+            out.append(pad)
+        return np.stack(out)
+
+    def pad_rows(a, rows, fill=0):
+        o = np.full((rows,) + a.shape[1:], fill, dtype=a.dtype)
+        o[: a.shape[0]] = a
+        return o
+
+    batch: dict[str, Any] = {
+        "points": [np.stack([pad_rows(p, sizes[s]) for p in split_points(s)]) for s in range(num_stages)],
+        "masks": [np.stack([np.arange(sizes[s]) < lengths[s][c] for c in range(2)]) for s in range(num_stages)],
+        "neighbors": [split_table(f"neighbors_{s}", s, s) for s in range(num_stages)],
+        "subsampling": [split_table(f"subsampling_{s}", s + 1, s) for s in range(num_stages - 1)],
+        "upsampling": [split_table(f"upsampling_{s}", s, s + 1) for s in range(num_stages - 1)],
+        "lengths": np.stack([[int(lengths[s][c]) for s in range(num_stages)] for c in range(2)]).astype(np.int32),
+    }
+    f, k = fine_stage, num_stages - 1
+    p2n, nmask, knn, kmask = [], [], [], []
+    fine, coarse = split_points(f), split_points(k)
+    for c in range(2):
+        part = point_to_node_partition(fine[c], coarse[c], patch_size)
+        p2n.append(pad_rows(part.point_to_node, sizes[f], sizes[k]))
+        nmask.append(pad_rows(part.node_masks, sizes[k], False))
+        idx = np.where(part.node_knn_masks, part.node_knn_indices, sizes[f]).astype(np.int32)
+        knn.append(pad_rows(idx, sizes[k], sizes[f]))
+        kmask.append(pad_rows(part.node_knn_masks, sizes[k], False))
+    batch.update(point_to_node=np.stack(p2n), node_masks=np.stack(nmask),
+                 node_knn_indices=np.stack(knn), node_knn_masks=np.stack(kmask))
+    return batch

@@ -1,0 +1,146 @@
+"""Attention layers of the geometric transformer: RPE self-attention and cross-attention.
+
+Shapes: cloud axis [2] first, N queries, M keys, H heads of c channels (D = H c). Post-LayerNorm
+blocks as in GeoTransformer; key padding masks everywhere. Softmax in float32.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from psreg_jax.model.layers import Linear, LinearWeights, layer_norm
+
+NEG = -1e9
+
+
+def _heads(x, num_heads: int):
+    return x.reshape(*x.shape[:-1], num_heads, x.shape[-1] // num_heads)
+
+
+def _softmax_attend(scores, key_mask, v):
+    """scores [2, H, R, M] (already scaled), key_mask [2, M], v [2, M, H, c] -> [2, R, H*c]."""
+    scores = jnp.where(key_mask[:, None, None, :], scores.astype(jnp.float32), NEG)
+    attn = jax.nn.softmax(scores, axis=-1).astype(v.dtype)
+    out = jnp.einsum("bhrm,bmhc->brhc", attn, v)
+    return out.reshape(*out.shape[:2], -1)
+
+
+def blocked_rows(fn: Callable, num_rows: int, block: int):
+    """Apply fn(rows [R]) -> [2, R, ...] over row blocks and concatenate ([2, num_rows, ...])."""
+    if block >= num_rows:
+        return fn(jnp.arange(num_rows))
+    num_blocks = -(-num_rows // block)
+    starts = jnp.arange(num_blocks) * block
+    # the last block is clamped inside the range; its duplicated rows are dropped below
+    out = jax.lax.map(lambda s: fn(jnp.minimum(s + jnp.arange(block), num_rows - 1)), starts)
+    out = jnp.moveaxis(out, 0, 1)  # [2, blocks, R, ...]
+    return out.reshape(out.shape[0], num_blocks * block, *out.shape[3:])[:, :num_rows]
+
+
+class RPEMultiHeadAttention(nn.Module):
+    """score_ij = (q_i . k_j + q_i . W_p r_ij) / sqrt(c), over row blocks.
+
+    The positional term is contracted as (W_p^T q_i) . r_ij + q_i . b_p, so W_p r_ij (an
+    N x N x D tensor per layer) is never formed.
+    """
+
+    d_model: int
+    num_heads: int
+    block_rows: int = 128
+
+    @nn.compact
+    def __call__(self, x, key_mask, rows_embedding: Callable):
+        h, d = self.num_heads, self.d_model
+        c = d // h
+        q = _heads(Linear(d, name="proj_q")(x), h)
+        k = _heads(Linear(d, name="proj_k")(x), h)
+        v = _heads(Linear(d, name="proj_v")(x), h)
+        wp, bp = LinearWeights(d, d, name="proj_p")()
+        wp, bp = wp.reshape(d, h, c), bp.reshape(h, c)
+        q_tilde = jnp.einsum("bnhc,dhc->bnhd", q, wp)  # [2, N, H, D]
+        q_bias = jnp.einsum("bnhc,hc->bhn", q, bp)  # [2, H, N]
+        scale = 1.0 / math.sqrt(c)
+
+        def rows_fn(rows):
+            r = rows_embedding(rows)  # [2, R, N, D]
+            s_e = jnp.einsum("brhc,bmhc->bhrm", q[:, rows], k)
+            s_p = jnp.einsum("brhd,brmd->bhrm", q_tilde[:, rows], r) + q_bias[:, :, rows, None]
+            return _softmax_attend((s_e + s_p) * scale, key_mask, v)
+
+        return blocked_rows(rows_fn, x.shape[1], self.block_rows)
+
+
+class MultiHeadAttention(nn.Module):
+    d_model: int
+    num_heads: int
+
+    @nn.compact
+    def __call__(self, x_q, x_kv, key_mask):
+        h, d = self.num_heads, self.d_model
+        q = _heads(Linear(d, name="proj_q")(x_q), h)
+        k = _heads(Linear(d, name="proj_k")(x_kv), h)
+        v = _heads(Linear(d, name="proj_v")(x_kv), h)
+        scores = jnp.einsum("bnhc,bmhc->bhnm", q, k) / math.sqrt(d // h)
+        return _softmax_attend(scores, key_mask, v)
+
+
+class AttentionOutput(nn.Module):
+    """FFN: Linear(D -> 2D) -> ReLU -> Linear(2D -> D) -> residual -> LayerNorm."""
+
+    d_model: int
+
+    @nn.compact
+    def __call__(self, x):
+        h = jax.nn.relu(Linear(2 * self.d_model, name="expand")(x))
+        return layer_norm("norm")(x + Linear(self.d_model, name="squeeze")(h))
+
+
+class _AttentionBlock(nn.Module):
+    """attention -> Linear -> residual -> LayerNorm (torch: RPEAttentionLayer / AttentionLayer)."""
+
+    d_model: int
+    num_heads: int
+    rpe: bool
+    block_rows: int = 128
+
+    @nn.compact
+    def __call__(self, x, memory, key_mask, rows_embedding=None):
+        if self.rpe:
+            hidden = RPEMultiHeadAttention(self.d_model, self.num_heads, self.block_rows, name="attention")(
+                x, key_mask, rows_embedding
+            )
+        else:
+            hidden = MultiHeadAttention(self.d_model, self.num_heads, name="attention")(x, memory, key_mask)
+        return layer_norm("norm")(x + Linear(self.d_model, name="linear")(hidden))
+
+
+class SelfLayer(nn.Module):
+    """RPE self-attention block + FFN, on both clouds at once (shared weights)."""
+
+    d_model: int
+    num_heads: int
+    block_rows: int = 128
+
+    @nn.compact
+    def __call__(self, x, mask, rows_embedding):
+        x = _AttentionBlock(self.d_model, self.num_heads, True, self.block_rows, name="attention")(
+            x, x, mask, rows_embedding
+        )
+        return AttentionOutput(self.d_model, name="output")(x)
+
+
+class CrossLayer(nn.Module):
+    """Cross-attention block + FFN for one direction (queries x attend to memory)."""
+
+    d_model: int
+    num_heads: int
+
+    @nn.compact
+    def __call__(self, x, memory, memory_mask):
+        x = _AttentionBlock(self.d_model, self.num_heads, False, name="attention")(x, memory, memory_mask)
+        return AttentionOutput(self.d_model, name="output")(x)

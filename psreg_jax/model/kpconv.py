@@ -1,0 +1,152 @@
+"""Rigid KPConv on padded neighbour tables, and the KPConv-FPN blocks.
+
+Shapes: a leading cloud axis [2] (ref, src) on everything; M query points, N support points,
+H neighbour columns, K kernel points, C/O channels. Neighbour index N (one past the last support)
+is the shadow: it gathers a zero feature row and a far-away point, so it has no influence.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from psreg_jax.model.kernel_points import init_kernel_points
+from psreg_jax.model.layers import GroupNorm, Linear, leaky_relu, torch_uniform
+
+SHADOW_COORDINATE = 1e6
+
+
+def pad_shadow(x, value: float = 0.0):
+    """Append the shadow row: [..., N, C] -> [..., N + 1, C]."""
+    pad = [(0, 0)] * (x.ndim - 2) + [(0, 1), (0, 0)]
+    return jnp.pad(x, pad, constant_values=value)
+
+
+def gather_rows(x, index):
+    """x [2, N, C], index [2, M, ...] -> [2, M, ..., C] (per cloud)."""
+    return jax.vmap(lambda a, i: a[i])(x, index)
+
+
+def kpconv(q_points, s_points, s_feats, neighbors, kernel_points, weights, sigma: float):
+    """Rigid KPConv with linear influence and the reference's neighbour-count normalisation.
+
+    Args:
+      q_points: [2, M, 3]; s_points: [2, N, 3]; s_feats: [2, N, C]; neighbors: [2, M, H].
+      kernel_points: [K, 3]; weights: [K, C, O].
+
+    Returns:
+      [2, M, O], divided by the number of neighbours whose feature sum is > 0 (at least 1).
+    """
+    s_points = pad_shadow(s_points, SHADOW_COORDINATE)
+    s_feats = pad_shadow(s_feats)
+    rel = gather_rows(s_points, neighbors) - q_points[:, :, None, :]  # [2, M, H, 3]
+    diff = rel[:, :, :, None, :] - kernel_points  # [2, M, H, K, 3]
+    dist = jnp.sqrt(jnp.sum(diff * diff, axis=-1))
+    influence = jnp.maximum(1.0 - dist / sigma, 0.0)  # [2, M, H, K]
+    nfeats = gather_rows(s_feats, neighbors)  # [2, M, H, C]
+    weighted = jnp.einsum("bmhk,bmhc->bmkc", influence, nfeats)
+    out = jnp.einsum("bmkc,kco->bmo", weighted, weights)
+    count = jnp.sum(jnp.sum(nfeats, axis=-1) > 0.0, axis=-1)
+    return out / jnp.maximum(count, 1)[..., None].astype(out.dtype)
+
+
+def max_pool(feats, neighbors):
+    """[2, N, C] pooled over [2, M, H] tables (shadow row = 0, as the reference) -> [2, M, C]."""
+    return jnp.max(gather_rows(pad_shadow(feats), neighbors), axis=2)
+
+
+def nearest_upsample(feats, upsampling):
+    """[2, N_coarse, C] -> [2, M_fine, C] through column 0 of the upsampling table."""
+    return gather_rows(pad_shadow(feats), upsampling[:, :, 0])
+
+
+class KPConv(nn.Module):
+    out_channels: int
+    radius: float
+    sigma: float
+    kernel_size: int = 15
+
+    @nn.compact
+    def __call__(self, q_points, s_points, s_feats, neighbors):
+        c_in = s_feats.shape[-1]
+        kernel_points = self.variable(
+            "constants",
+            "kernel_points",
+            lambda: init_kernel_points(self.make_rng("params"), self.kernel_size, self.radius),
+        ).value
+        # torch's kaiming_uniform(a=sqrt 5) on a (K, C, O) tensor uses fan_in = C * O
+        weights = self.param(
+            "weights", torch_uniform(c_in * self.out_channels), (self.kernel_size, c_in, self.out_channels)
+        )
+        bias = self.param("bias", nn.initializers.zeros, (self.out_channels,))
+        out = kpconv(q_points, s_points, s_feats, neighbors, kernel_points, weights, self.sigma)
+        return out + bias
+
+
+class UnaryBlock(nn.Module):
+    """Linear -> GroupNorm -> (LeakyReLU)."""
+
+    out_channels: int
+    group_norm: int
+    activation: bool = True
+
+    @nn.compact
+    def __call__(self, x, mask):
+        x = Linear(self.out_channels, name="mlp")(x)
+        x = GroupNorm(self.group_norm, name="norm")(x, mask)
+        return leaky_relu(x) if self.activation else x
+
+
+class LastUnaryBlock(nn.Module):
+    out_channels: int
+
+    @nn.compact
+    def __call__(self, x, mask):
+        return Linear(self.out_channels, name="mlp")(x) * mask[..., None]
+
+
+class ConvBlock(nn.Module):
+    """KPConv -> GroupNorm -> LeakyReLU."""
+
+    out_channels: int
+    radius: float
+    sigma: float
+    group_norm: int
+
+    @nn.compact
+    def __call__(self, q_points, s_points, s_feats, neighbors, q_mask):
+        x = KPConv(self.out_channels, self.radius, self.sigma, name="KPConv")(
+            q_points, s_points, s_feats, neighbors
+        )
+        return leaky_relu(GroupNorm(self.group_norm, name="norm")(x, q_mask))
+
+
+class ResidualBlock(nn.Module):
+    """Bottleneck residual block; `strided` max-pools the shortcut over the subsampling table."""
+
+    out_channels: int
+    radius: float
+    sigma: float
+    group_norm: int
+    strided: bool = False
+
+    @nn.compact
+    def __call__(self, q_points, s_points, s_feats, neighbors, q_mask, s_mask):
+        """q/s masks: [2, M] / [2, N] validity of query and support points."""
+        c_in = s_feats.shape[-1]
+        mid = self.out_channels // 4
+        if c_in != mid:
+            x = UnaryBlock(mid, self.group_norm, name="unary1")(s_feats, s_mask)
+        else:
+            x = s_feats
+        x = KPConv(mid, self.radius, self.sigma, name="KPConv")(q_points, s_points, x, neighbors)
+        x = leaky_relu(GroupNorm(self.group_norm, name="norm_conv")(x, q_mask))
+        x = UnaryBlock(self.out_channels, self.group_norm, activation=False, name="unary2")(x, q_mask)
+        shortcut = max_pool(s_feats, neighbors) if self.strided else s_feats
+        if c_in != self.out_channels:
+            shortcut = UnaryBlock(
+                self.out_channels, self.group_norm, activation=False, name="unary_shortcut"
+            )(shortcut, q_mask)
+        return leaky_relu(x + shortcut)
+
