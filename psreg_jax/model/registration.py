@@ -1,0 +1,72 @@
+"""Weighted Procrustes and local-to-global registration (LGR), fully inside `jit`.
+
+C correspondence slots (ref point r, src point s, score w, validity), grouped by patch as
+[P, Q] slots (Q = K * topk). Transforms are [4, 4] and map src onto ref.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+PROCRUSTES_EPS = 1e-5
+
+
+def weighted_procrustes(src, ref, weights, eps: float = PROCRUSTES_EPS):
+    """Batched rigid fit ref ~= R src + t. src/ref [..., C, 3], weights [..., C] -> [..., 4, 4]."""
+    w = jnp.maximum(weights, 0.0)
+    w = w / (jnp.sum(w, axis=-1, keepdims=True) + eps)
+    src_c = jnp.sum(src * w[..., None], axis=-2, keepdims=True)
+    ref_c = jnp.sum(ref * w[..., None], axis=-2, keepdims=True)
+    h = jnp.einsum("...ci,...cj->...ij", src - src_c, (ref - ref_c) * w[..., None])
+    u, _, vh = jnp.linalg.svd(h)
+    v = jnp.swapaxes(vh, -1, -2)
+    ut = jnp.swapaxes(u, -1, -2)
+    det = jnp.linalg.det(v @ ut)
+    sign = jnp.where(det < 0, -1.0, 1.0)
+    diag = jnp.ones(h.shape[:-2] + (3,), h.dtype).at[..., 2].set(sign)
+    rot = v @ (diag[..., :, None] * ut)
+    t = ref_c[..., 0, :] - jnp.einsum("...ij,...j->...i", rot, src_c[..., 0, :])
+    top = jnp.concatenate([rot, t[..., :, None]], axis=-1)
+    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0], h.dtype), h.shape[:-2] + (1, 4))
+    return jnp.concatenate([top, bottom], axis=-2)
+
+
+def apply_transform(transform, points):
+    """transform [..., 4, 4], points [..., C, 3] -> [..., C, 3]."""
+    return jnp.einsum("...ij,...cj->...ci", transform[..., :3, :3], points) + transform[..., None, :3, 3]
+
+
+def local_to_global_registration(ref_pts, src_pts, scores, valid, *, acceptance_radius: float,
+                                 correspondence_threshold: int = 3, num_refinement_steps: int = 5):
+    """GeoTransformer's LGR on patch-grouped correspondences.
+
+    ref_pts/src_pts [P, Q, 3], scores/valid [P, Q]. Every patch with >= threshold correspondences
+    gives a hypothesis; the one with the most inliers over all correspondences (first on ties)
+    seeds `num_refinement_steps` inlier-reweighted Procrustes fits. With no such patch, the seed
+    is a fit over all correspondences.
+
+    Returns (transform [4, 4], ok) with ok False (and the identity) when fewer than 3
+    correspondences exist.
+    """
+    w = jnp.where(valid, scores, 0.0)
+    flat_ref, flat_src = ref_pts.reshape(-1, 3), src_pts.reshape(-1, 3)
+    flat_w, flat_valid = w.reshape(-1), valid.reshape(-1)
+
+    def inliers(t):  # t [..., 4, 4] -> [..., C]
+        res = jnp.linalg.norm(flat_ref - apply_transform(t, flat_src), axis=-1)
+        return (res < acceptance_radius) & flat_valid
+
+    counts = jnp.sum(valid, axis=1)
+    has_hyp = counts >= correspondence_threshold
+    hypotheses = weighted_procrustes(src_pts, ref_pts, w)  # [P, 4, 4]
+    num_inliers = jnp.sum(jax.vmap(inliers)(hypotheses), axis=1)
+    best = jnp.argmax(jnp.where(has_hyp, num_inliers, -1))
+    seed = jnp.where(jnp.any(has_hyp), hypotheses[best], weighted_procrustes(flat_src, flat_ref, flat_w))
+
+    def refine(_, t):
+        return weighted_procrustes(flat_src, flat_ref, flat_w * inliers(t))
+
+    transform = jax.lax.fori_loop(0, num_refinement_steps, refine, seed)
+    ok = (jnp.sum(flat_valid) >= 3) & jnp.all(jnp.isfinite(transform))
+    return jnp.where(ok, transform, jnp.eye(4, dtype=transform.dtype)), ok
