@@ -118,6 +118,39 @@ def convert_state_dict(state_dict: Mapping[str, np.ndarray], target: Mapping[str
     return {"params": tree.get("params", {}), "constants": tree.get("constants", {})}
 
 
+def model_config_from_reference(config: Mapping[str, Any]):
+    """A `ModelConfig` from a reference config (the parity fixtures' config.json layout).
+
+    `fine_stage` is not part of the reference config (it is fixed per experiment: 3DMatch uses
+    stage 1, ModelNet stage 0); pass it in `config["fine_stage"]` or it defaults to 1.
+    """
+    from psreg_jax.model.geotransformer import ModelConfig
+
+    m = config["model"] if "backbone" not in config else config
+    bb, gt, cm, fm = m["backbone"], m["geotransformer"], m["coarse_matching"], m["fine_matching"]
+    mm = m.get("model", {})
+    if fm.get("use_dustbin") or fm.get("use_global_score"):
+        raise ValueError("fine_matching.use_dustbin / use_global_score = true are not supported")
+    if fm.get("correspondence_limit") is not None:
+        raise ValueError("fine_matching.correspondence_limit is not supported (the 3DMatch config uses none)")
+    if gt.get("input_dim") not in (None, bb["init_dim"] * 2 ** bb["num_stages"]):
+        raise ValueError(f"geotransformer.input_dim {gt['input_dim']} != backbone coarse width")
+    return ModelConfig(
+        num_stages=bb["num_stages"], init_dim=bb["init_dim"], backbone_output_dim=bb["output_dim"],
+        kernel_size=bb["kernel_size"], init_radius=bb["init_radius"], init_sigma=bb["init_sigma"],
+        group_norm=bb["group_norm"], fine_stage=int(config.get("fine_stage", 1)),
+        transformer_hidden_dim=gt["hidden_dim"], transformer_output_dim=gt["output_dim"],
+        num_heads=gt["num_heads"], blocks=tuple(gt["blocks"]), sigma_d=gt["sigma_d"],
+        sigma_a=gt["sigma_a"], angle_k=gt["angle_k"], reduction_a=gt["reduction_a"],
+        num_correspondences=cm["num_correspondences"], dual_normalization=cm["dual_normalization"],
+        num_points_in_patch=mm.get("num_points_in_patch", 64),
+        num_sinkhorn_iterations=mm.get("num_sinkhorn_iterations", 100),
+        fine_topk=fm["topk"], fine_mutual=fm["mutual"], confidence_threshold=fm["confidence_threshold"],
+        acceptance_radius=fm["acceptance_radius"], correspondence_threshold=fm["correspondence_threshold"],
+        num_refinement_steps=fm["num_refinement_steps"],
+    )
+
+
 def load_torch_checkpoint(path: str | pathlib.Path) -> dict[str, np.ndarray]:
     """Read an official `.pth`/`.pth.tar` checkpoint (its `model` entry) as NumPy arrays."""
     path = pathlib.Path(path)

@@ -119,6 +119,7 @@ class ConvBlock(nn.Module):
         x = KPConv(self.out_channels, self.radius, self.sigma, name="KPConv")(
             q_points, s_points, s_feats, neighbors
         )
+        self.sow("intermediates", "out:KPConv", x)
         return leaky_relu(GroupNorm(self.group_norm, name="norm")(x, q_mask))
 
 
