@@ -57,6 +57,9 @@ class ModelConfig:
     acceptance_radius: float = 0.1
     correspondence_threshold: int = 3
     num_refinement_steps: int = 5
+    # LGR counts inliers over at most this many (highest-scoring) correspondences; None = all
+    # P * K * topk slots. Exact unless a pair has more (outputs["corr_overflow"] says so).
+    max_correspondences: int | None = 8192
 
     @property
     def coarse_dim(self) -> int:
@@ -122,11 +125,12 @@ class GeoTransformer(nn.Module):
         corr_src = jnp.take_along_axis(src_kpts[:, None, :, :], cand[..., None], axis=2)
         corr_scores = jnp.take_along_axis(probs, cand, axis=-1) * keep
         group = lambda x: x.reshape(p, k * cfg.fine_topk, *x.shape[3:])
-        transform, ok = local_to_global_registration(
+        transform, ok, overflow = local_to_global_registration(
             group(corr_ref), group(corr_src), group(corr_scores), group(keep),
             acceptance_radius=cfg.acceptance_radius,
             correspondence_threshold=cfg.correspondence_threshold,
             num_refinement_steps=cfg.num_refinement_steps,
+            max_correspondences=cfg.max_correspondences,
         )
         return {
             "feats_c": norm_c, "feats_c_raw": out_c, "backbone_feats_c": feats_c, "feats_f": feats_f,
@@ -136,7 +140,7 @@ class GeoTransformer(nn.Module):
             "patch_scores": patch_scores, "matching_scores": log_assign,
             "ref_corr_points": corr_ref.reshape(-1, 3), "src_corr_points": corr_src.reshape(-1, 3),
             "corr_scores": corr_scores.reshape(-1), "corr_valid": keep.reshape(-1),
-            "transform": transform, "valid": ok,
+            "transform": transform, "valid": ok, "corr_overflow": overflow,
         }
 
 

@@ -41,12 +41,14 @@ def kpconv(q_points, s_points, s_feats, neighbors, kernel_points, weights, sigma
     s_points = pad_shadow(s_points, SHADOW_COORDINATE)
     s_feats = pad_shadow(s_feats)
     rel = gather_rows(s_points, neighbors) - q_points[:, :, None, :]  # [2, M, H, 3]
-    diff = rel[:, :, :, None, :] - kernel_points  # [2, M, H, K, 3]
-    dist = jnp.sqrt(jnp.sum(diff * diff, axis=-1))
-    influence = jnp.maximum(1.0 - dist / sigma, 0.0)  # [2, M, H, K]
+    # per-coordinate differences keep K innermost, which XLA vectorises far better than a
+    # trailing axis of size 3
+    sq = sum((rel[..., c, None] - kernel_points[:, c]) ** 2 for c in range(3))  # [2, M, H, K]
+    influence = jnp.maximum(1.0 - jnp.sqrt(sq) / sigma, 0.0)
     nfeats = gather_rows(s_feats, neighbors)  # [2, M, H, C]
     weighted = jnp.einsum("bmhk,bmhc->bmkc", influence, nfeats)
-    out = jnp.einsum("bmkc,kco->bmo", weighted, weights)
+    b, m, k, c = weighted.shape
+    out = jnp.dot(weighted.reshape(b, m, k * c), weights.reshape(k * c, -1))  # one GEMM
     count = jnp.sum(jnp.sum(nfeats, axis=-1) > 0.0, axis=-1)
     return out / jnp.maximum(count, 1)[..., None].astype(out.dtype)
 

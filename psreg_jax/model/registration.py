@@ -38,35 +38,43 @@ def apply_transform(transform, points):
 
 
 def local_to_global_registration(ref_pts, src_pts, scores, valid, *, acceptance_radius: float,
-                                 correspondence_threshold: int = 3, num_refinement_steps: int = 5):
+                                 correspondence_threshold: int = 3, num_refinement_steps: int = 5,
+                                 max_correspondences: int | None = None):
     """GeoTransformer's LGR on patch-grouped correspondences.
 
     ref_pts/src_pts [P, Q, 3], scores/valid [P, Q]. Every patch with >= threshold correspondences
     gives a hypothesis; the one with the most inliers over all correspondences (first on ties)
-    seeds `num_refinement_steps` inlier-reweighted Procrustes fits. With no such patch, the seed
-    is a fit over all correspondences.
+    seeds `num_refinement_steps` inlier-reweighted Procrustes fits. With no such patch the result
+    is flagged (ok False, identity), as are results with fewer than 3 correspondences.
 
-    Returns (transform [4, 4], ok) with ok False (and the identity) when fewer than 3
-    correspondences exist.
+    max_correspondences: inlier counting and refinement run over the (up to) this many
+    highest-scoring correspondences instead of all P * Q slots; exact whenever the pair has no
+    more valid correspondences than that (`overflow` tells).
+
+    Returns (transform [4, 4], ok, overflow).
     """
     w = jnp.where(valid, scores, 0.0)
     flat_ref, flat_src = ref_pts.reshape(-1, 3), src_pts.reshape(-1, 3)
     flat_w, flat_valid = w.reshape(-1), valid.reshape(-1)
+    num_valid = jnp.sum(flat_valid)
+    overflow = jnp.asarray(False)
+    if max_correspondences is not None and max_correspondences < flat_w.shape[0]:
+        _, keep = jax.lax.top_k(jnp.where(flat_valid, flat_w, -1.0), max_correspondences)
+        flat_ref, flat_src, flat_w, flat_valid = flat_ref[keep], flat_src[keep], flat_w[keep], flat_valid[keep]
+        overflow = num_valid > max_correspondences
 
-    def inliers(t):  # t [..., 4, 4] -> [..., C]
+    def inliers(t):  # t [4, 4] -> [C]
         res = jnp.linalg.norm(flat_ref - apply_transform(t, flat_src), axis=-1)
         return (res < acceptance_radius) & flat_valid
 
-    counts = jnp.sum(valid, axis=1)
-    has_hyp = counts >= correspondence_threshold
+    has_hyp = jnp.sum(valid, axis=1) >= correspondence_threshold
     hypotheses = weighted_procrustes(src_pts, ref_pts, w)  # [P, 4, 4]
     num_inliers = jnp.sum(jax.vmap(inliers)(hypotheses), axis=1)
     best = jnp.argmax(jnp.where(has_hyp, num_inliers, -1))
-    seed = jnp.where(jnp.any(has_hyp), hypotheses[best], weighted_procrustes(flat_src, flat_ref, flat_w))
 
     def refine(_, t):
         return weighted_procrustes(flat_src, flat_ref, flat_w * inliers(t))
 
-    transform = jax.lax.fori_loop(0, num_refinement_steps, refine, seed)
-    ok = (jnp.sum(flat_valid) >= 3) & jnp.all(jnp.isfinite(transform))
-    return jnp.where(ok, transform, jnp.eye(4, dtype=transform.dtype)), ok
+    transform = jax.lax.fori_loop(0, num_refinement_steps, refine, hypotheses[best])
+    ok = jnp.any(has_hyp) & (num_valid >= 3) & jnp.all(jnp.isfinite(transform))
+    return jnp.where(ok, transform, jnp.eye(4, dtype=transform.dtype)), ok, overflow
