@@ -26,6 +26,7 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow"
+	timeout 900 $(BIN)/python -m pytest -q -m slow
 
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow

@@ -55,7 +55,9 @@ def registration_fn(config: ModelConfig):
 def init_variables(config: ModelConfig, batch, seed: int = 0):
     """Random variables for `config`, shaped from one pair of `batch` (leading [B] axis)."""
     pair = jax.tree.map(lambda x: np.asarray(x)[0], batch)
-    return GeoTransformer(config).init(jax.random.key(seed), pair)
+    # only the variables are kept: jit lets XLA drop the forward pass that init traces
+    init = jax.jit(lambda key, p: GeoTransformer(config).init(key, p))
+    return init(jax.random.key(seed), pair)
 
 
 def validate_batch(batch: dict[str, Any], config: ModelConfig) -> None:
