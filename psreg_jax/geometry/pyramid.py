@@ -265,18 +265,31 @@ def _stack(trees: Sequence[Any]) -> Any:
     return np.stack(trees, axis=0)
 
 
+PRIOR_KEYS = ("prior_ref_idx", "prior_src_idx", "prior_overlaps", "prior_mask")
+
+
 def pad_pair(
-    pair: PairPyramid, rule: BucketRule = BucketRule(), sizes: Sequence[int] | None = None
+    pair: PairPyramid, rule: BucketRule = BucketRule(), sizes: Sequence[int] | None = None,
+    prior: dict | None = None,
 ) -> PairBatch:
-    """Pad one pair to bucket sizes (or explicit per-stage `sizes`); arrays get a [2] cloud axis."""
+    """Pad one pair to bucket sizes (or explicit per-stage `sizes`); arrays get a [2] cloud axis.
+
+    prior: optional `psreg_jax.priors.prior_arrays` output; adds prior_* [Cp] and
+    anchor_masks [2, N_c] (padded nodes are never anchors).
+    """
     sizes = list(sizes) if sizes is not None else pair_bucket_sizes([pair], rule)
     if len(sizes) != pair.config.num_stages:
         raise ValueError(f"got {len(sizes)} padded sizes for {pair.config.num_stages} stages")
-    return _stack([_pad_cloud(pair.ref, sizes, pair.config), _pad_cloud(pair.src, sizes, pair.config)])
+    out = _stack([_pad_cloud(pair.ref, sizes, pair.config), _pad_cloud(pair.src, sizes, pair.config)])
+    if prior is not None:
+        out.update({k: np.asarray(prior[k]) for k in PRIOR_KEYS})
+        out["anchor_masks"] = np.stack([_pad_rows(a, sizes[-1], False) for a in prior["anchors"]])
+    return out
 
 
 def collate_pairs(
-    pairs: Sequence[PairPyramid], rule: BucketRule = BucketRule(), sizes: Sequence[int] | None = None
+    pairs: Sequence[PairPyramid], rule: BucketRule = BucketRule(), sizes: Sequence[int] | None = None,
+    priors: Sequence[dict] | None = None,
 ) -> PairBatch:
     """Pad B pairs to one common bucket and stack them: every array gets a leading [B] axis."""
     if not pairs:
@@ -285,4 +298,7 @@ def collate_pairs(
     if len(configs) != 1:
         raise ValueError("all pairs of a batch must share one PyramidConfig")
     sizes = list(sizes) if sizes is not None else pair_bucket_sizes(pairs, rule)
-    return _stack([pad_pair(p, sizes=sizes) for p in pairs])
+    priors = list(priors) if priors is not None else [None] * len(pairs)
+    if len(priors) != len(pairs):
+        raise ValueError(f"got {len(priors)} priors for {len(pairs)} pairs")
+    return _stack([pad_pair(p, sizes=sizes, prior=q) for p, q in zip(pairs, priors)])

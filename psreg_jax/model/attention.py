@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from psreg_jax.model.layers import Linear, LinearWeights, layer_norm
+from psreg_jax.model.moe import SwitchMoE
 
 NEG = -1e9
 
@@ -119,19 +120,39 @@ class _AttentionBlock(nn.Module):
         return layer_norm("norm")(x + Linear(self.d_model, name="linear")(hidden))
 
 
+class MoEOutput(nn.Module):
+    """PSMoE in place of the FFN: x + SwitchMoE(x; prior) -> LayerNorm, over both clouds' tokens."""
+
+    d_model: int
+    moe: dict
+
+    @nn.compact
+    def __call__(self, x, mask, prior=None, train: bool = False):
+        b, n, d = x.shape
+        y, aux = SwitchMoE(**self.moe, name="moe")(
+            x.reshape(b * n, d), mask.reshape(b * n),
+            None if prior is None else prior.reshape(b * n, d), train,
+        )
+        self.sow("aux", "moe", aux)
+        return layer_norm("norm")(x + y.reshape(b, n, d))
+
+
 class SelfLayer(nn.Module):
-    """RPE self-attention block + FFN, on both clouds at once (shared weights)."""
+    """RPE self-attention block + FFN (or PSMoE), on both clouds at once (shared weights)."""
 
     d_model: int
     num_heads: int
     block_rows: int = 128
+    moe: dict | None = None  # SwitchMoE fields; None = the dense FFN
 
     @nn.compact
-    def __call__(self, x, mask, rows_embedding):
+    def __call__(self, x, mask, rows_embedding, prior=None, train: bool = False):
         x = _AttentionBlock(self.d_model, self.num_heads, True, self.block_rows, name="attention")(
             x, x, mask, rows_embedding
         )
-        return AttentionOutput(self.d_model, name="output")(x)
+        if self.moe is None:
+            return AttentionOutput(self.d_model, name="output")(x)
+        return MoEOutput(self.d_model, self.moe, name="output")(x, mask, prior, train)
 
 
 class CrossLayer(nn.Module):

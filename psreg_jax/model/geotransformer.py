@@ -46,6 +46,18 @@ class ModelConfig:
     embedding_mode: str = "table"
     embedding_table_size: int = 8192
     attention_block_rows: int = 128
+    # PSMoE (spec section 7); moe = "none" is GeoTransformer / PEAL
+    moe: str = "none"  # none | vanilla | prior
+    coding: str = "ordered"  # ordered | binary (prior correspondence encoding)
+    num_experts: int = 8
+    expert_dim: int | None = None  # None = 2 * transformer_hidden_dim (the FFN it replaces)
+    capacity_factor_train: float | None = 1.25
+    capacity_factor_eval: float | None = 2.0
+    min_capacity: int = 4
+    moe_layers: tuple[int, ...] | None = None  # indices into `blocks`; None = every self block
+    moe_dispatcher: str = "index"
+    # PEAL: non-anchor superpoints attend to anchors before each cross block
+    one_way_attention: bool = False
     # matching
     num_correspondences: int = 256
     dual_normalization: bool = True
@@ -65,6 +77,17 @@ class ModelConfig:
     def coarse_dim(self) -> int:
         return self.init_dim * 2**self.num_stages
 
+    @property
+    def moe_args(self) -> dict:
+        return {
+            "num_experts": self.num_experts,
+            "expert_dim": self.expert_dim or 2 * self.transformer_hidden_dim,
+            "capacity_factor_train": self.capacity_factor_train,
+            "capacity_factor_eval": self.capacity_factor_eval,
+            "min_capacity": self.min_capacity,
+            "dispatcher": self.moe_dispatcher,
+        }
+
     def replace(self, **kw) -> "ModelConfig":
         return dataclasses.replace(self, **kw)
 
@@ -73,8 +96,9 @@ class GeoTransformer(nn.Module):
     config: ModelConfig = ModelConfig()
 
     @nn.compact
-    def __call__(self, batch: dict[str, Any], node_corr: tuple | None = None) -> dict[str, Any]:
-        """batch: one padded pair (cloud axis [2]).
+    def __call__(self, batch: dict[str, Any], node_corr: tuple | None = None, train: bool = False) -> dict[str, Any]:
+        """batch: one padded pair (cloud axis [2]); with moe = "prior" also prior_ref_idx,
+        prior_src_idx, prior_overlaps, prior_mask [Cp]; with one_way_attention anchor_masks [2, N_c].
 
         node_corr: optional (ref_idx [P], src_idx [P], valid [P]) to use instead of superpoint
         matching (training feeds ground-truth pairs, as the reference does).
@@ -91,8 +115,10 @@ class GeoTransformer(nn.Module):
         out_c = GeometricTransformer(
             feats_c.shape[-1], cfg.transformer_hidden_dim, cfg.transformer_output_dim, cfg.num_heads,
             tuple(cfg.blocks), cfg.sigma_d, cfg.sigma_a, cfg.angle_k, cfg.reduction_a,
-            cfg.embedding_mode, cfg.embedding_table_size, cfg.attention_block_rows, name="transformer",
-        )(points_c, feats_c, mask_c)
+            cfg.embedding_mode, cfg.embedding_table_size, cfg.attention_block_rows,
+            cfg.moe, cfg.moe_args, cfg.moe_layers, cfg.coding, name="transformer",
+        )(points_c, feats_c, mask_c, prior=batch if cfg.moe == "prior" else None,
+          anchors=batch["anchor_masks"] if cfg.one_way_attention else None, train=train)
         norm_c = out_c / jnp.maximum(jnp.linalg.norm(out_c, axis=-1, keepdims=True), 1e-12)
         alpha = OptimalTransport(name="optimal_transport")()
 

@@ -1,0 +1,101 @@
+"""From a prior transform T_p to what the model consumes (NumPy, outside `jit`).
+
+* prior superpoint correspondences (PSReg): node pairs whose patch overlap under T_p exceeds
+  tau_o, computed exactly like the ground-truth node correspondences; numbered in row-major order
+  over (ref node, src node), padded to `max_correspondences` slots with a mask. Above the cap the
+  highest-overlap pairs are kept (still numbered row-major) and `prior_truncated` is set.
+* anchor superpoints (PEAL): nodes of the fine points that have a cross-cloud partner within
+  `anchor_radius` (0.0375 m) under T_p. With fewer than `min_anchor_points` such fine points on
+  either side, the `min_anchor_points` closest cross-cloud fine pairs under T_p are used instead
+  (PEAL falls back to ground truth in training and to the prior's own correspondences or random
+  points at test; a distance-ranked set is the deterministic equivalent when neither exists).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from psreg_jax.geometry.correspondences import (
+    apply_transform_np,
+    check_rigid_transform,
+    node_correspondences,
+    patch_points,
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class PriorConfig:
+    matching_radius: float = 0.05  # as the ground-truth node correspondences
+    tau_o: float = 0.0  # keep prior pairs with overlap > tau_o (paper: 0 is best)
+    max_correspondences: int = 2048
+    anchor_radius: float = 0.0375
+    min_anchor_points: int = 100
+
+
+def prior_arrays(pair, prior_transform, config: PriorConfig = PriorConfig()) -> dict:
+    """Prior arrays of an (unpadded) PairPyramid under `prior_transform` (maps src onto ref).
+
+    Returns prior_ref_idx / prior_src_idx [Cp] int32, prior_overlaps [Cp] float32, prior_mask [Cp],
+    prior_count (before the cap), prior_truncated, and anchors: [ref [Nc_ref], src [Nc_src]] bool.
+    """
+    t = check_rigid_transform(prior_transform, "prior transform")
+    cfg = pair.config
+    f = cfg.fine_stage
+    clouds = (pair.ref, pair.src)
+    nodes = [c.points[-1] for c in clouds]
+    fine = [c.points[f] for c in clouds]
+    parts = [c.partition for c in clouds]
+    patches = [patch_points(fine[i], parts[i].node_knn_indices, parts[i].node_knn_masks) for i in range(2)]
+    corr = node_correspondences(
+        nodes[0], nodes[1], patches[0], patches[1], parts[0].node_knn_masks, parts[1].node_knn_masks,
+        t, config.matching_radius, parts[0].node_masks, parts[1].node_masks,
+    )
+    keep = corr.overlaps > config.tau_o
+    ref_idx, src_idx, overlaps = corr.ref_idx[keep], corr.src_idx[keep], corr.overlaps[keep]
+    count = ref_idx.shape[0]
+    cap = config.max_correspondences
+    if count > cap:
+        best = np.sort(np.argsort(-overlaps, kind="stable")[:cap])  # row-major order kept
+        ref_idx, src_idx, overlaps = ref_idx[best], src_idx[best], overlaps[best]
+    n = ref_idx.shape[0]
+    out = {
+        "prior_ref_idx": np.zeros(cap, np.int32), "prior_src_idx": np.zeros(cap, np.int32),
+        "prior_overlaps": np.zeros(cap, np.float32), "prior_mask": np.arange(cap) < n,
+        "prior_count": count, "prior_truncated": count > cap,
+    }
+    out["prior_ref_idx"][:n], out["prior_src_idx"][:n], out["prior_overlaps"][:n] = ref_idx, src_idx, overlaps
+    out["anchors"] = anchor_superpoints(fine, parts, t, config)
+    return out
+
+
+def putative_overlap_points(fine, transform, radius: float):
+    """Indices of ref / src fine points with a partner within `radius` once src is moved by T_p."""
+    src_moved = apply_transform_np(fine[1].astype(np.float64), transform)
+    ref_tree, src_tree = cKDTree(fine[0]), cKDTree(src_moved)
+    d_ref, _ = src_tree.query(fine[0], k=1, distance_upper_bound=radius)
+    d_src, _ = ref_tree.query(src_moved, k=1, distance_upper_bound=radius)
+    return np.flatnonzero(np.isfinite(d_ref)), np.flatnonzero(np.isfinite(d_src)), d_ref, d_src, ref_tree, src_moved
+
+
+def anchor_superpoints(fine, parts, transform, config: PriorConfig) -> list[np.ndarray]:
+    ref_pts, src_pts, _, _, ref_tree, src_moved = putative_overlap_points(fine, transform, config.anchor_radius)
+    k = config.min_anchor_points
+    if min(ref_pts.size, src_pts.size) < k:
+        d, nn = ref_tree.query(src_moved, k=1)
+        closest = np.argsort(d, kind="stable")[:k]
+        src_pts, ref_pts = np.unique(closest), np.unique(nn[closest])
+    anchors = []
+    for part, pts in zip(parts, (ref_pts, src_pts)):
+        a = np.zeros(part.node_masks.shape[0], bool)
+        a[part.point_to_node[pts]] = True
+        anchors.append(a)
+    return anchors
+
+
+def count_prior_point_correspondences(fine, transform, radius: float = 0.0375) -> int:
+    """Fine ref points with a src partner within `radius` under T_p (PEAL's training safeguard
+    replaces T_p by the ground truth when this is below 50)."""
+    return int(putative_overlap_points(fine, check_rigid_transform(transform), radius)[0].size)
