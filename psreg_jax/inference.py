@@ -90,6 +90,13 @@ def validate_batch(batch: dict[str, Any], config: ModelConfig) -> None:
             raise ValueError(f"batch['neighbors'][{st}] must be integer [{b}, 2, {p.shape[2]}, k], got {nb.dtype} {nb.shape}")
         if nb.min() < 0 or nb.max() > p.shape[2]:
             raise ValueError(f"batch['neighbors'][{st}] indexes outside [0, {p.shape[2]}] (shadow = {p.shape[2]})")
+    if config.moe == "prior":
+        need = [k for k in ("prior_ref_idx", "prior_src_idx", "prior_overlaps", "prior_mask") if k not in batch]
+        if need:
+            raise ValueError(f"moe = 'prior' needs prior correspondences; batch lacks {need} "
+                             "(pass priors= to collate_pairs)")
+    if config.one_way_attention and "anchor_masks" not in batch:
+        raise ValueError("one_way_attention needs anchor_masks (pass priors= to collate_pairs)")
     k = np.asarray(batch["node_knn_indices"]).shape[-1]
     if k != config.num_points_in_patch:
         raise ValueError(f"patches have {k} points, the model expects {config.num_points_in_patch}")

@@ -133,7 +133,7 @@ class MoEOutput(nn.Module):
             x.reshape(b * n, d), mask.reshape(b * n),
             None if prior is None else prior.reshape(b * n, d), train,
         )
-        self.sow("aux", "moe", aux)
+        self.sow("aux", "stats", aux)
         return layer_norm("norm")(x + y.reshape(b, n, d))
 
 

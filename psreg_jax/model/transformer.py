@@ -110,6 +110,7 @@ class GeometricTransformer(nn.Module):
         prior: dict with prior_ref_idx / prior_src_idx / prior_overlaps / prior_mask [Cp] (needed
         for moe = "prior"); anchors: [2, N] bool anchor superpoints for PEAL's one-way attention.
         """
+        points, feats, mask = jnp.asarray(points), jnp.asarray(feats), jnp.asarray(mask)
         if self.moe not in ("none", "vanilla", "prior"):
             raise ValueError(f"moe must be 'none', 'vanilla' or 'prior', got {self.moe!r}")
         prior_emb = None

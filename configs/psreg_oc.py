@@ -1,0 +1,9 @@
+"""PSReg ablation (d): PSMoE with ordered coding (the full model)."""
+
+from psreg_jax.config import psreg_config
+
+
+def get_config():
+    c = psreg_config()
+    c.name = "psreg_oc"
+    return c

@@ -1,0 +1,23 @@
+"""Tiny PSReg used by the tests: narrow widths, small patches, CPU-fast."""
+
+from psreg_jax.config import psreg_config
+
+
+def get_config():
+    c = psreg_config()
+    c.name = "test"
+    c.pyramid.patch_size = 32
+    c.pyramid.bucket_multiple = 64
+    c.model.num_points_in_patch = 32
+    c.model.init_dim = 16
+    c.model.group_norm = 8
+    c.model.backbone_output_dim = 32
+    c.model.transformer_hidden_dim = 32
+    c.model.transformer_output_dim = 32
+    c.model.num_correspondences = 64
+    c.model.attention_block_rows = 32
+    c.model.num_experts = 4
+    c.prior.max_correspondences = 256
+    c.prior.eval_source = "gt"
+    c.prior.iterations = 2
+    return c

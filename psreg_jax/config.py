@@ -1,0 +1,110 @@
+"""Configuration: the base ml-collections config and its translation to the typed configs.
+
+Config files in `configs/` start from `base_config()` and change what their experiment changes;
+every value can be overridden on the command line (`--config.model.num_experts=16`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import pathlib
+
+import ml_collections
+from ml_collections import config_dict
+
+from psreg_jax.geometry.pyramid import BucketRule, PyramidConfig
+from psreg_jax.model.geotransformer import ModelConfig
+from psreg_jax.priors.encode import PriorConfig
+
+_OPTIONAL = {"init_radius": float, "upsampling_width": int, "expert_dim": int, "capacity_factor_train": float,
+             "capacity_factor_eval": float, "max_correspondences": int, "moe_layers": tuple,
+             "bucket_growth": float}
+
+
+def _section(dc) -> ml_collections.ConfigDict:
+    out = ml_collections.ConfigDict()
+    for f in dataclasses.fields(dc):
+        v = getattr(dc, f.name)
+        if v is None:
+            out[f.name] = config_dict.placeholder(_OPTIONAL.get(f.name, object))
+        else:
+            out[f.name] = tuple(v) if isinstance(v, list) else v
+    return out
+
+
+def base_config() -> ml_collections.ConfigDict:
+    """GeoTransformer's 3DMatch setting (no MoE, no prior); experiments change it."""
+    c = ml_collections.ConfigDict()
+    c.name = "geotransformer_3dmatch"
+    c.seed = 7351
+    c.pyramid = _section(PyramidConfig())
+    c.pyramid.bucket_multiple = 128
+    c.pyramid.bucket_growth = config_dict.placeholder(float)
+    c.model = _section(ModelConfig())
+    c.prior = _section(PriorConfig())
+    c.prior.train_source = "none"  # none | gt | file (a prior that training pairs carry)
+    c.prior.eval_source = "none"  # none | gt | file | model | fpfh
+    c.prior.file_root = ""  # folder of <scene>/<i>_<j>.npz with estimated_transform
+    c.prior.model_checkpoint = ""  # a psreg-jax export of the prior model (source = model)
+    c.prior.iterations = 1  # passes at evaluation; PEAL/PSReg: 7 (the prior + 6 updates)
+    c.prior.safeguard_min_points = 50  # training: fewer prior point matches -> use the ground truth
+    return c
+
+
+def psreg_config() -> ml_collections.ConfigDict:
+    """PSReg: PEAL's prior machinery + PSMoE with ordered coding in every self block."""
+    c = base_config()
+    c.name = "psreg_3dmatch"
+    c.model.moe = "prior"
+    c.model.coding = "ordered"
+    c.model.one_way_attention = True
+    c.prior.train_source = "gt"
+    c.prior.eval_source = "model"
+    c.prior.iterations = 7
+    return c
+
+
+def model_config(c: ml_collections.ConfigDict) -> ModelConfig:
+    m = dict(c.model)
+    m["blocks"] = tuple(m["blocks"])
+    if m.get("moe_layers") is not None:
+        m["moe_layers"] = tuple(m["moe_layers"])
+    return ModelConfig(**m)
+
+
+def pyramid_config(c: ml_collections.ConfigDict) -> PyramidConfig:
+    p = {k: v for k, v in c.pyramid.items() if k not in ("bucket_multiple", "bucket_growth")}
+    p["neighbor_limits"] = tuple(p["neighbor_limits"])
+    return PyramidConfig(**p)
+
+
+def bucket_rule(c: ml_collections.ConfigDict) -> BucketRule:
+    m = c.pyramid.bucket_multiple
+    return BucketRule(tuple(m) if isinstance(m, (tuple, list)) else m, c.pyramid.bucket_growth)
+
+
+def prior_config(c: ml_collections.ConfigDict) -> PriorConfig:
+    return PriorConfig(**{f.name: c.prior[f.name] for f in dataclasses.fields(PriorConfig)})
+
+
+def check_consistency(c: ml_collections.ConfigDict) -> None:
+    """Cross-section checks that a single section cannot make."""
+    if c.model.num_points_in_patch != c.pyramid.patch_size:
+        raise ValueError(f"model.num_points_in_patch ({c.model.num_points_in_patch}) != "
+                         f"pyramid.patch_size ({c.pyramid.patch_size})")
+    if c.model.num_stages != c.pyramid.num_stages or c.model.fine_stage != c.pyramid.fine_stage:
+        raise ValueError("model and pyramid disagree on num_stages / fine_stage")
+    if c.model.moe == "prior" and c.prior.train_source == "none" and c.prior.eval_source == "none":
+        raise ValueError("model.moe = 'prior' needs a prior source (prior.train_source / prior.eval_source)")
+
+
+def load_config_file(path: str | pathlib.Path) -> ml_collections.ConfigDict:
+    """Load `get_config()` from a config file (what `--config=FILE` does)."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"config file not found: {path}")
+    spec = importlib.util.spec_from_file_location(f"psreg_config_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.get_config()

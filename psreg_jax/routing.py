@@ -1,0 +1,71 @@
+"""Routing diagnostics (the paper's Fig. 3 claim made measurable) and expert-assignment pictures.
+
+For a pair, `routing_agreement` gives, per PSMoE layer, the fraction of prior-matched superpoint
+pairs whose two superpoints went to the same expert, and the same for ground-truth pairs.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+def moe_layer_aux(aux_tree: dict) -> dict[str, dict]:
+    """{layer name: aux dict} from the `aux` collection of one forward pass (one pair)."""
+    out = {}
+    layers = aux_tree.get("transformer", {}).get("transformer", {})
+    for name, layer in sorted(layers.items()):
+        moe = layer.get("output", {}).get("stats")
+        if moe is not None:
+            out[name] = {k: np.asarray(v) for k, v in moe[0].items()}
+    return out
+
+
+def same_expert_fraction(expert_index: np.ndarray, ref_idx, src_idx, num_nodes: int) -> float:
+    """expert_index [2 N] (ref tokens then src tokens); pairs (ref_idx, src_idx)."""
+    ref_idx, src_idx = np.asarray(ref_idx), np.asarray(src_idx)
+    if ref_idx.size == 0:
+        return float("nan")
+    return float(np.mean(expert_index[ref_idx] == expert_index[num_nodes + src_idx]))
+
+
+def routing_agreement(aux_tree: dict, num_nodes: int, prior_pairs=None, gt_pairs=None) -> dict[str, Any]:
+    """Per layer: same-expert fractions over prior pairs and ground-truth pairs ((ref, src) arrays)."""
+    report = {}
+    for name, aux in moe_layer_aux(aux_tree).items():
+        row = {"expert_load": aux["expert_load"].tolist(), "dropped_fraction": float(aux["dropped_fraction"])}
+        if prior_pairs is not None:
+            row["prior_pairs_same_expert"] = same_expert_fraction(aux["expert_index"], *prior_pairs, num_nodes)
+        if gt_pairs is not None:
+            row["gt_pairs_same_expert"] = same_expert_fraction(aux["expert_index"], *gt_pairs, num_nodes)
+        e = int(aux["expert_load"].shape[0])
+        row["chance_same_expert"] = float(np.sum(aux["expert_load"] ** 2)) if e else float("nan")
+        report[name] = row
+    return report
+
+
+def plot_expert_assignment(path, ref_nodes, src_nodes, expert_index, num_nodes: int, transform=None,
+                           title: str = "expert assignment of superpoints") -> None:
+    """PNG: superpoints of both clouds (src moved by `transform`, e.g. the ground truth) coloured
+    by their expert in one PSMoE layer; ref as dots, src as crosses, viewed from above."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ref_nodes, src_nodes = np.asarray(ref_nodes), np.asarray(src_nodes)
+    if transform is not None:
+        src_nodes = src_nodes @ transform[:3, :3].T + transform[:3, 3]
+    e_ref = expert_index[: ref_nodes.shape[0]]
+    e_src = expert_index[num_nodes: num_nodes + src_nodes.shape[0]]
+    fig, ax = plt.subplots(figsize=(6, 6), dpi=120)
+    cmap = plt.get_cmap("tab10")
+    ax.scatter(ref_nodes[:, 0], ref_nodes[:, 1], c=[cmap(i % 10) for i in e_ref], s=18, marker="o", label="ref")
+    ax.scatter(src_nodes[:, 0], src_nodes[:, 1], c=[cmap(i % 10) for i in e_src], s=28, marker="x", label="src")
+    ax.set_aspect("equal")
+    ax.set_title(title)
+    ax.legend(loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,0 +1,217 @@
+"""PSReg on top of the core: PCE, PSMoE in the transformer, priors, one-way attention, iterations."""
+
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from psreg_jax.config import bucket_rule, load_config_file, model_config, prior_config, pyramid_config
+from psreg_jax.data.synthetic import fragment_pair
+from psreg_jax.geometry import build_pair_pyramid, collate_pairs
+from psreg_jax.inference import init_variables, register_batch
+from psreg_jax.model.geotransformer import GeoTransformer
+from psreg_jax.model.pce import PriorCorrespondenceEncoding
+from psreg_jax.model.transformer import GeometricTransformer
+from psreg_jax.priors import prior_arrays
+from psreg_jax.priors.sources import GroundTruthPrior, NpzPriorFile, iterative_registration
+from psreg_jax.routing import plot_expert_assignment, routing_agreement
+
+from conftest import REPO
+
+CONFIGS = REPO / "configs"
+
+
+def small(name="test"):
+    c = load_config_file(CONFIGS / f"{name}.py")
+    return c
+
+
+@pytest.fixture(scope="module")
+def pair_and_gt():
+    ref, src, t = fragment_pair(1500, seed=5)
+    return ref, src, t
+
+
+@pytest.fixture(scope="module")
+def setup(pair_and_gt):
+    """The tiny PSReg config, one pair with its ground-truth prior, and random variables."""
+    ref, src, t = pair_and_gt
+    c = small()
+    mc = model_config(c)
+    pair = build_pair_pyramid(ref, src, pyramid_config(c))
+    prior = prior_arrays(pair, t, prior_config(c))
+    batch = collate_pairs([pair], bucket_rule(c), priors=[prior])
+    return c, mc, pair, prior, batch, init_variables(mc, batch)
+
+
+def test_pce_matched_pairs_share_an_embedding():
+    # prior entries (ref, src, overlap): 0-2, 1-0, 1-3 (ref 1 has two entries), 4-1
+    ref_idx = jnp.array([0, 1, 1, 4, 0, 0])
+    src_idx = jnp.array([2, 0, 3, 1, 0, 0])
+    ov = jnp.array([0.5, 0.2, 0.6, 0.9, 0.0, 0.0])
+    mask = jnp.array([True, True, True, True, False, False])
+    pce = PriorCorrespondenceEncoding(16, "ordered")
+    params = pce.init(jax.random.key(0), ref_idx, src_idx, ov, mask, 5)
+    emb = np.asarray(pce.apply(params, ref_idx, src_idx, ov, mask, 5))
+    ref_e, src_e = emb[0], emb[1]
+    np.testing.assert_allclose(ref_e[0], src_e[2], atol=1e-6)  # single entry: shared exactly
+    np.testing.assert_allclose(ref_e[4], src_e[1], atol=1e-6)
+    assert not np.allclose(ref_e[0], ref_e[4])  # different codes, different embeddings
+    # ref 1: softmax(0.2, 0.6)-weighted sum of the embeddings of codes 2 and 3 (= src 0 and src 3)
+    w = np.exp([0.2, 0.6]) / np.exp([0.2, 0.6]).sum()
+    np.testing.assert_allclose(ref_e[1], w[0] * src_e[0] + w[1] * src_e[3], atol=1e-5)
+    # unmatched superpoints (ref 2, 3; src 4) share the code-0 embedding
+    np.testing.assert_allclose(ref_e[2], ref_e[3], atol=1e-6)
+    np.testing.assert_allclose(ref_e[2], src_e[4], atol=1e-6)
+    # binary coding: every matched superpoint has the same embedding
+    bc = PriorCorrespondenceEncoding(16, "binary")
+    emb_b = np.asarray(bc.apply(params, ref_idx, src_idx, ov, mask, 5))
+    np.testing.assert_allclose(emb_b[0, 0], emb_b[0, 4], atol=1e-6)
+    assert not np.allclose(emb_b[0, 0], emb_b[0, 2])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["peal_3dmatch", "psreg_vanilla_smoe", "psreg_bc", "psreg_oc"])
+def test_ablation_configs_build_and_run(name, pair_and_gt):
+    ref, src, t = pair_and_gt
+    c = small(name)
+    tiny = small("test")
+    c.pyramid = tiny.pyramid
+    for k in ("init_dim", "group_norm", "backbone_output_dim", "transformer_hidden_dim",
+              "transformer_output_dim", "num_correspondences", "attention_block_rows",
+              "num_points_in_patch", "num_experts"):
+        c.model[k] = tiny.model[k]
+    mc = model_config(c)
+    pair = build_pair_pyramid(ref, src, pyramid_config(c))
+    prior = prior_arrays(pair, GroundTruthPrior()(ref, src, transform=t), prior_config(c))
+    batch = collate_pairs([pair], bucket_rule(c), priors=[prior])
+    variables = init_variables(mc, batch)
+    single = jax.tree.map(lambda x: np.asarray(x)[0], batch)
+    out, aux = jax.jit(lambda v, b: GeoTransformer(mc).apply(v, b, mutable=["aux"]))(variables, single)
+    assert np.isfinite(np.asarray(out["transform"])).all()
+    layers = aux.get("aux", {})
+    n_moe = len(jax.tree.leaves(layers)) if layers else 0
+    assert (n_moe > 0) == (mc.moe != "none")
+    assert ("pce" in variables["params"]["transformer"]) == (mc.moe == "prior")
+
+
+def test_gradients_reach_router_experts_and_pce(setup):
+    _, mc, _, prior, batch, _ = setup
+    pts, mask = batch["points"][-1][0], batch["masks"][-1][0]
+    feats = jax.random.normal(jax.random.key(1), pts.shape[:2] + (mc.coarse_dim,))
+    tr = GeometricTransformer(mc.coarse_dim, mc.transformer_hidden_dim, mc.transformer_output_dim,
+                              mc.num_heads, mc.blocks, moe="prior", moe_args=mc.moe_args, block_rows=32)
+    pri = {k: batch[k][0] for k in ("prior_ref_idx", "prior_src_idx", "prior_overlaps", "prior_mask")}
+    params = tr.init(jax.random.key(0), pts, feats, mask, pri, None, True)["params"]
+
+    def loss(p):
+        out, aux = tr.apply({"params": p}, pts, feats, mask, pri, None, True, mutable=["aux"])
+        lb = sum(a["load_balancing_loss"] for a in jax.tree.leaves(
+            aux["aux"], is_leaf=lambda x: isinstance(x, dict) and "load_balancing_loss" in x))
+        return jnp.sum(out**2 * jnp.arange(out.shape[-1])) + 0.01 * lb
+
+    g = jax.jit(jax.grad(loss))(params)
+    for layer in ("layers_0", "layers_2", "layers_4"):
+        moe = g["transformer"][layer]["output"]["moe"]
+        for k in ("router", "w1", "w2"):
+            assert float(jnp.abs(moe[k]).max()) > 0, (layer, k)
+    assert float(jnp.abs(g["pce"]["fc1"]["kernel"]).max()) > 0
+
+
+@pytest.mark.slow
+def test_one_way_attention_is_a_no_op_when_everything_is_an_anchor(pair_and_gt):
+    ref, src, t = pair_and_gt
+    c = small("peal_3dmatch")
+    tiny = small("test")
+    c.pyramid = tiny.pyramid
+    for k in ("init_dim", "group_norm", "backbone_output_dim", "transformer_hidden_dim",
+              "transformer_output_dim", "num_correspondences", "attention_block_rows", "num_points_in_patch"):
+        c.model[k] = tiny.model[k]
+    mc = model_config(c)
+    pair = build_pair_pyramid(ref, src, pyramid_config(c))
+    prior = prior_arrays(pair, t, prior_config(c))
+    batch = jax.tree.map(lambda x: np.asarray(x)[0], collate_pairs([pair], bucket_rule(c), priors=[prior]))
+    variables = init_variables(mc, jax.tree.map(lambda x: x[None], batch))
+    apply = jax.jit(lambda v, b, cfg=mc: GeoTransformer(cfg).apply(v, b)["feats_c"])
+    all_anchor = dict(batch, anchor_masks=np.ones_like(batch["anchor_masks"]))
+    off = jax.jit(lambda v, b: GeoTransformer(mc.replace(one_way_attention=False)).apply(v, b)["feats_c"])
+    np.testing.assert_allclose(np.asarray(apply(variables, all_anchor)), np.asarray(off(variables, batch)), atol=1e-6)
+    assert 0 < batch["anchor_masks"].sum() < batch["node_masks"].sum()
+    assert not np.allclose(np.asarray(apply(variables, batch)), np.asarray(off(variables, batch)), atol=1e-4)
+
+
+def test_iterative_inference_with_a_perfect_prior_is_a_fixed_point(setup, pair_and_gt):
+    """src = ref moved by a voxel-lattice translation, so both pyramids agree up to the motion.
+    From the perfect prior the model lands within millimetres of it, its prior correspondences
+    are the same, and every further pass returns the same estimate: a fixed point."""
+    c, mc, _, _, _, variables = setup
+    ref = pair_and_gt[0]
+    shift = np.array([0.4, 0.2, -0.6])
+    t = np.eye(4)
+    t[:3, 3] = shift
+    pair = build_pair_pyramid(ref, ref - shift, pyramid_config(c))
+    sizes = [p.shape[2] for p in setup[4]["points"]]
+    passes = iterative_registration(variables, mc, pair, t, prior_config(c), bucket_rule(c), iterations=4,
+                                    sizes=sizes)
+    assert all(p["valid"] for p in passes)
+    np.testing.assert_allclose(passes[0]["transform"], t, atol=5e-3)
+    first = prior_arrays(pair, t, prior_config(c))
+    again = prior_arrays(pair, passes[0]["transform"], prior_config(c))
+    np.testing.assert_array_equal(first["prior_ref_idx"], again["prior_ref_idx"])
+    np.testing.assert_array_equal(first["prior_src_idx"], again["prior_src_idx"])
+    for p in passes[1:]:
+        np.testing.assert_allclose(p["transform"], passes[0]["transform"], atol=1e-6)
+
+
+def test_a_prior_without_correspondences_is_valid_and_finite(setup):
+    c, mc, pair, _, batch0, variables = setup
+    far = np.eye(4)
+    far[:3, 3] = [100.0, 0, 0]
+    prior = prior_arrays(pair, far, prior_config(c))
+    assert prior["prior_count"] == 0 and not prior["prior_mask"].any()
+    batch = collate_pairs([pair], bucket_rule(c), priors=[prior])
+    out = register_batch(variables, batch, mc)
+    assert all(np.isfinite(v).all() for v in out.values() if np.issubdtype(v.dtype, np.floating))
+
+
+def test_prior_errors(tmp_path, pair_and_gt):
+    ref, src, _ = pair_and_gt
+    c = small()
+    pair = build_pair_pyramid(ref, src, pyramid_config(c))
+    with pytest.raises(ValueError, match="not rigid"):
+        prior_arrays(pair, np.diag([1.0, 1.0, 2.0, 1.0]), prior_config(c))
+    with pytest.raises(ValueError, match="non-finite"):
+        prior_arrays(pair, np.full((4, 4), np.nan), prior_config(c))
+    mc = model_config(c)
+    batch = collate_pairs([pair], bucket_rule(c))
+    with pytest.raises(ValueError, match="needs prior correspondences"):
+        register_batch(None, batch, mc)
+    (tmp_path / "kitchen").mkdir()
+    np.savez(tmp_path / "kitchen" / "0_3.npz", estimated_transform=np.eye(4), ref_corr_points=np.zeros((2, 3)))
+    source = NpzPriorFile(tmp_path)
+    np.testing.assert_array_equal(source(ref, src, scene="kitchen", ref_frame=0, src_frame=3), np.eye(4))
+    with pytest.raises(FileNotFoundError, match="0_4.npz is missing"):
+        source(ref, src, scene="kitchen", ref_frame=0, src_frame=4)
+    np.savez(tmp_path / "kitchen" / "1_2.npz", something=np.eye(4))
+    with pytest.raises(ValueError, match="no 'estimated_transform'"):
+        source(ref, src, scene="kitchen", ref_frame=1, src_frame=2)
+
+
+def test_routing_diagnostic_and_picture(tmp_path, setup, pair_and_gt):
+    t = pair_and_gt[2]
+    c, mc, pair, prior, batch, variables = setup
+    single = jax.tree.map(lambda x: np.asarray(x)[0], batch)
+    _, aux = jax.jit(lambda v, b: GeoTransformer(mc).apply(v, b, mutable=["aux"]))(variables, single)
+    n = single["points"][-1].shape[1]
+    m = prior["prior_mask"]
+    report = routing_agreement(aux["aux"], n, prior_pairs=(prior["prior_ref_idx"][m], prior["prior_src_idx"][m]))
+    assert set(report) == {"layers_0", "layers_2", "layers_4"}
+    for row in report.values():
+        assert 0.0 <= row["prior_pairs_same_expert"] <= 1.0
+        assert abs(sum(row["expert_load"]) - 1.0) < 1e-5
+    idx = np.asarray(aux["aux"]["transformer"]["transformer"]["layers_0"]["output"]["stats"][0]["expert_index"])
+    path = tmp_path / "experts.png"
+    plot_expert_assignment(path, pair.ref.points[-1], pair.src.points[-1], idx, n, transform=t)
+    assert path.stat().st_size > 5000 and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
