@@ -49,6 +49,13 @@ def base_config() -> ml_collections.ConfigDict:
     c.prior.model_checkpoint = ""  # a psreg-jax export of the prior model (source = model)
     c.prior.iterations = 1  # passes at evaluation; PEAL/PSReg: 7 (the prior + 6 updates)
     c.prior.safeguard_min_points = 50  # training: fewer prior point matches -> use the ground truth
+    c.loss = ml_collections.ConfigDict()
+    c.loss.coarse_weight = 1.0
+    c.loss.fine_weight = 1.0
+    # Switch load-balancing: the paper writes L = L_c + L_f + L_g with coefficient 1; Switch's L_g
+    # carries its own alpha = 0.01, which is this weight (summed over PSMoE layers)
+    c.loss.balance_weight = 0.01
+    c.loss.router_z_weight = 0.0
     return c
 
 

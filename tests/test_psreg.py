@@ -215,3 +215,47 @@ def test_routing_diagnostic_and_picture(tmp_path, setup, pair_and_gt):
     path = tmp_path / "experts.png"
     plot_expert_assignment(path, pair.ref.points[-1], pair.src.points[-1], idx, n, transform=t)
     assert path.stat().st_size > 5000 and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_training_safeguard_replaces_a_useless_prior(setup, pair_and_gt):
+    _, _, pair, _, _, _ = setup
+    t = pair_and_gt[2]
+    from psreg_jax.priors import training_prior
+
+    far = np.eye(4)
+    far[:3, 3] = [50.0, 0, 0]
+    chosen, replaced = training_prior(pair, far, t)
+    assert replaced and np.allclose(chosen, t)
+    chosen, replaced = training_prior(pair, t, np.eye(4))
+    assert not replaced and np.allclose(chosen, t)
+
+
+def test_fpfh_ransac_prior_recovers_a_clean_motion(pair_and_gt):
+    from psreg_jax.priors.sources import FPFHRansacPrior
+
+    ref = pair_and_gt[0]
+    angle = 0.4
+    rot = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
+    t = np.eye(4)
+    t[:3, :3], t[:3, 3] = rot, [0.3, -0.2, 0.1]
+    src = (ref - t[:3, 3]) @ rot  # ref = R src + t
+    est = FPFHRansacPrior(voxel_size=0.05, max_iterations=20000)(ref, src)
+    assert est.shape == (4, 4)
+    rel = np.linalg.inv(t) @ est
+    assert np.degrees(np.arccos(np.clip((np.trace(rel[:3, :3]) - 1) / 2, -1, 1))) < 5.0
+    assert np.linalg.norm(rel[:3, 3]) < 0.1
+
+
+@pytest.mark.slow
+def test_model_prior_runs_the_baseline_model(setup, pair_and_gt):
+    from psreg_jax.priors.sources import ModelPrior
+
+    c, mc, _, _, _, _ = setup
+    base = mc.replace(moe="none", one_way_attention=False)
+    with pytest.raises(ValueError, match="must not itself need a prior"):
+        ModelPrior(None, mc, pyramid_config(c), bucket_rule(c))
+    ref, src, _ = pair_and_gt
+    pair = build_pair_pyramid(ref, src, pyramid_config(c))
+    variables = init_variables(base, collate_pairs([pair], bucket_rule(c)))
+    est = ModelPrior(variables, base, pyramid_config(c), bucket_rule(c))(ref, src)
+    assert est.shape == (4, 4) and np.isfinite(est).all()

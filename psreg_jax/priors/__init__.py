@@ -1,5 +1,5 @@
 """Prior transforms -> prior superpoint correspondences and anchors (NumPy, in the pipeline)."""
 
-from psreg_jax.priors.encode import PriorConfig, prior_arrays
+from psreg_jax.priors.encode import PriorConfig, prior_arrays, training_prior
 
-__all__ = ["PriorConfig", "prior_arrays"]
+__all__ = ["PriorConfig", "prior_arrays", "training_prior"]

@@ -99,3 +99,13 @@ def count_prior_point_correspondences(fine, transform, radius: float = 0.0375) -
     """Fine ref points with a src partner within `radius` under T_p (PEAL's training safeguard
     replaces T_p by the ground truth when this is below 50)."""
     return int(putative_overlap_points(fine, check_rigid_transform(transform), radius)[0].size)
+
+
+def training_prior(pair, prior_transform, gt_transform, min_points: int = 50, radius: float = 0.0375):
+    """PEAL's training safeguard: a prior with fewer than `min_points` fine point correspondences
+    within `radius` is replaced by the ground truth. Returns (transform, replaced)."""
+    f = pair.config.fine_stage
+    fine = [pair.ref.points[f], pair.src.points[f]]
+    if count_prior_point_correspondences(fine, prior_transform, radius) < min_points:
+        return check_rigid_transform(gt_transform, "ground-truth transform"), True
+    return check_rigid_transform(prior_transform, "prior transform"), False
