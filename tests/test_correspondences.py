@@ -31,3 +31,16 @@ def test_ground_truth_node_correspondences_match_reference(parity_inputs, parity
 def test_non_rigid_transforms_are_rejected(t, match):
     with pytest.raises(ValueError, match=match):
         check_rigid_transform(t, "prior")
+
+
+def test_sample_node_targets():
+    from psreg_jax.geometry.correspondences import NodeCorrespondences, sample_node_targets
+
+    corr = NodeCorrespondences(np.arange(300, dtype=np.int32), np.arange(300, dtype=np.int32) + 1,
+                               np.linspace(0.0, 1.0, 300, dtype=np.float32))
+    r, s, v = sample_node_targets(corr, np.random.default_rng(0), 128, 0.1)
+    assert v.all() and len(set(r.tolist())) == 128 and np.all(s == r + 1)
+    assert np.all(corr.overlaps[r] > 0.1)
+    few = NodeCorrespondences(corr.ref_idx[:5], corr.src_idx[:5], np.full(5, 0.5, np.float32))
+    r, s, v = sample_node_targets(few, np.random.default_rng(0), 128)
+    assert v.sum() == 5 and np.all(r[:5] == np.arange(5))

@@ -93,3 +93,17 @@ def patch_points(points: np.ndarray, knn_indices: np.ndarray, knn_masks: np.ndar
     """[Nc, K, 3] patch coordinates (padded slots at the origin, as the reference)."""
     padded = np.concatenate([points, np.zeros((1, 3), points.dtype)], axis=0)
     return padded[np.where(knn_masks, knn_indices, points.shape[0])]
+
+
+def sample_node_targets(corr: NodeCorrespondences, rng: np.random.Generator, num_targets: int = 128,
+                        overlap_threshold: float = 0.1):
+    """Training targets for the fine stage (GeoTransformer's SuperPointTargetGenerator): the
+    ground-truth pairs with overlap > threshold, `num_targets` of them sampled without replacement
+    when there are more. Returns ref_idx, src_idx [num_targets] int32 and valid [num_targets]."""
+    keep = np.flatnonzero(corr.overlaps > overlap_threshold)
+    if keep.size > num_targets:
+        keep = np.sort(rng.choice(keep, num_targets, replace=False))
+    ref_idx = np.zeros(num_targets, np.int32)
+    src_idx = np.zeros(num_targets, np.int32)
+    ref_idx[: keep.size], src_idx[: keep.size] = corr.ref_idx[keep], corr.src_idx[keep]
+    return ref_idx, src_idx, np.arange(num_targets) < keep.size

@@ -1,0 +1,79 @@
+"""Training losses (spec section 5), masked for padding; one pair at a time (vmap for a batch).
+
+* overlap_circle_loss: GeoTransformer's overlap-aware circle loss on superpoint features.
+* point_matching_nll: negative log-likelihood of the Sinkhorn log-assignment, dustbin labels.
+* moe_auxiliary_losses: Switch load-balancing (+ router z) summed over PSMoE layers.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from psreg_jax.model.registration import apply_transform
+
+
+def _masked_lse(x, mask, axis):
+    x = jnp.where(mask, x, -jnp.inf)
+    m = jnp.max(x, axis=axis, keepdims=True)
+    m = jnp.where(jnp.isfinite(m), m, 0.0)
+    return jnp.log(jnp.sum(jnp.where(mask, jnp.exp(x - m), 0.0), axis=axis)) + jnp.squeeze(m, axis)
+
+
+def _masked_mean(x, mask):
+    return jnp.sum(jnp.where(mask, x, 0.0)) / jnp.maximum(jnp.sum(mask), 1)
+
+
+def overlap_circle_loss(ref_feats, src_feats, ref_mask, src_mask, gt_ref_idx, gt_src_idx, gt_overlaps,
+                        gt_mask, positive_margin=0.1, negative_margin=1.4, positive_optimal=0.1,
+                        negative_optimal=1.4, log_scale=24.0, positive_overlap=0.1):
+    """ref_feats [N, D], src_feats [M, D] (L2-normalised), masks [N] / [M] (real superpoints, empty
+    nodes included as in the reference); ground-truth node correspondences gt_* [G].
+
+    Positives: overlap > positive_overlap; negatives: overlap == 0; detached weights
+    max(0, d - O_p) sqrt(o) and max(0, O_n - d); log-sum-exp over *all* real entries of a row
+    (zero-weight entries contribute exp(0)); mean over anchors with both kinds, rows and columns.
+    """
+    valid = ref_mask[:, None] & src_mask[None, :]
+    d = jnp.sqrt(jnp.maximum(2.0 - 2.0 * ref_feats @ src_feats.T, 1e-12))
+    overlaps = jnp.zeros(valid.shape, jnp.float32).at[gt_ref_idx, gt_src_idx].add(
+        jnp.where(gt_mask, gt_overlaps, 0.0))
+    pos = (overlaps > positive_overlap) & valid
+    neg = (overlaps == 0.0) & valid
+    pos_w = jax.lax.stop_gradient(jnp.maximum(d - positive_optimal, 0.0) * jnp.sqrt(jnp.where(pos, overlaps, 0.0)))
+    neg_w = jax.lax.stop_gradient(jnp.where(neg, jnp.maximum(negative_optimal - d, 0.0), 0.0))
+    pos_t = log_scale * (d - positive_margin) * pos_w
+    neg_t = log_scale * (negative_margin - d) * neg_w
+    row = jax.nn.softplus(_masked_lse(pos_t, valid, 1) + _masked_lse(neg_t, valid, 1)) / log_scale
+    col = jax.nn.softplus(_masked_lse(pos_t, valid, 0) + _masked_lse(neg_t, valid, 0)) / log_scale
+    row_ok = jnp.any(pos, axis=1) & jnp.any(neg, axis=1)
+    col_ok = jnp.any(pos, axis=0) & jnp.any(neg, axis=0)
+    return (_masked_mean(row, row_ok) + _masked_mean(col, col_ok)) / 2.0
+
+
+def point_matching_nll(log_assignment, ref_knn_points, src_knn_points, ref_knn_masks, src_knn_masks,
+                       transform, positive_radius=0.05):
+    """log_assignment [P, K+1, K+1] (dustbins last), patch points [P, K, 3], masks [P, K], the
+    ground truth [4, 4] (src -> ref). Valid ref slots without a partner within the radius are
+    labelled at the dustbin column, src slots likewise at the dustbin row."""
+    src = apply_transform(transform, src_knn_points)
+    diff = ref_knn_points[:, :, None, :] - src[:, None, :, :]
+    gt = (jnp.sum(diff * diff, axis=-1) < positive_radius**2) & ref_knn_masks[:, :, None] & src_knn_masks[:, None, :]
+    slack_row = ~jnp.any(gt, axis=2) & ref_knn_masks
+    slack_col = ~jnp.any(gt, axis=1) & src_knn_masks
+    p, k = ref_knn_masks.shape
+    labels = jnp.zeros((p, k + 1, k + 1), bool)
+    labels = labels.at[:, :-1, :-1].set(gt).at[:, :-1, -1].set(slack_row).at[:, -1, :-1].set(slack_col)
+    return -_masked_mean(log_assignment, labels)
+
+
+def moe_auxiliary_losses(aux_tree) -> dict:
+    """Sum of load_balancing_loss / router_z_loss over the PSMoE layers of an `aux` collection."""
+    stats = [a for a in jax.tree.leaves(aux_tree, is_leaf=lambda x: isinstance(x, dict) and "load_balancing_loss" in x)
+             if isinstance(a, dict)]
+    zero = jnp.zeros((), jnp.float32)
+    return {
+        "load_balancing_loss": sum((s["load_balancing_loss"] for s in stats), zero),
+        "router_z_loss": sum((s["router_z_loss"] for s in stats), zero),
+        "num_moe_layers": len(stats),
+    }
