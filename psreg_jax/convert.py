@@ -3,7 +3,7 @@
 * `convert_state_dict`: a PyTorch `state_dict` (names as the official model prints them, NumPy
   values) -> Flax variables {"params", "constants"}, checked entry by entry against the model's
   own variable tree: any unmapped, missing or mis-shaped entry raises `CheckpointMismatchError`.
-* `load_torch_checkpoint`: thin optional reader for `.pth` / `.pth.tar` files (needs torch).
+* `load_torch_checkpoint`: reader for `.pth` / `.pth.tar` files (torch-free; torch only as fallback).
 * `batch_from_stacked`: the reference's stack-mode collate (ref rows then src rows, global
   indices, shadow = total count) -> our padded per-cloud layout.
 """
@@ -152,19 +152,29 @@ def model_config_from_reference(config: Mapping[str, Any]):
 
 
 def load_torch_checkpoint(path: str | pathlib.Path) -> dict[str, np.ndarray]:
-    """Read an official `.pth`/`.pth.tar` checkpoint (its `model` entry) as NumPy arrays."""
+    """Read an official `.pth`/`.pth.tar` checkpoint (its `model` entry) as NumPy arrays.
+
+    Uses psreg-jax's torch-free reader; only if that refuses the file and torch is installed
+    does it fall back to `torch.load`.
+    """
+    from psreg_jax.data.pth import PthError, read_pth
+
     path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
-        import torch
-    except ImportError as exc:  # torch is an optional extra
-        raise ImportError(
-            "reading .pth checkpoints needs torch: pip install 'psreg-jax[torch]'"
-        ) from exc
-    obj = torch.load(path, map_location="cpu", weights_only=False)
+        obj = read_pth(path)
+    except PthError as exc:
+        try:
+            import torch
+        except ImportError:
+            raise exc from None
+        obj = torch.load(path, map_location="cpu", weights_only=False)
+        obj = {k: v.detach().cpu().numpy() if hasattr(v, "detach") else v
+               for k, v in (obj.get("model", obj) if isinstance(obj, dict) else obj).items()}
+        return obj
     state = obj.get("model", obj) if isinstance(obj, dict) else obj
-    return {k: v.detach().cpu().numpy() for k, v in state.items()}
+    if not isinstance(state, dict):
+        raise CheckpointMismatchError(f"{path}: expected a state_dict (or a dict with 'model'), got {type(state).__name__}")
+    return {k: np.asarray(v) for k, v in state.items()}
 
 
 def batch_from_stacked(
