@@ -1,0 +1,145 @@
+"""3DMatch / 3DLoMatch (Predator's processed fragments, used by GeoTransformer, PEAL and PSReg).
+
+Layout under `root`:
+  data/train|test/<scene>/cloud_bin_<i>.pth     fragments: torch.save of float64 (N, 3) arrays
+  metadata/{train,val,3DMatch,3DLoMatch}.pkl    pairs, GeoTransformer layout (list of dicts:
+                                                pcd0 = ref, pcd1 = src, rotation, translation,
+                                                overlap, scene_name, frag_id0/1) or Predator
+                                                layout (dict of lists: tgt = ref, src, rot, trans)
+  metadata/benchmarks/{3DMatch,3DLoMatch}/<scene>/gt.log, gt.info, gt_overlap.log
+The transform of a pair maps src onto ref (ref ~= R src + t).
+"""
+
+from __future__ import annotations
+
+import pathlib
+import pickle
+import re
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from psreg_jax.data.pth import read_pth_points
+
+SPLITS = ("train", "val", "3DMatch", "3DLoMatch")
+
+
+class PairInfo(NamedTuple):
+    scene: str
+    ref_path: str
+    src_path: str
+    ref_frame: int
+    src_frame: int
+    transform: np.ndarray  # [4, 4] src -> ref
+    overlap: float
+
+
+def _frame(path: str) -> int:
+    m = re.search(r"cloud_bin_(\d+)", path)
+    return int(m.group(1)) if m else -1
+
+
+def _transform(rot, trans) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, :3] = np.asarray(rot, np.float64).reshape(3, 3)
+    t[:3, 3] = np.asarray(trans, np.float64).reshape(3)
+    return t
+
+
+class _Restricted(pickle.Unpickler):
+    def find_class(self, module, name):
+        if module.startswith("numpy"):
+            module = module.replace("numpy.core", "numpy._core", 1) if module.startswith("numpy.core") else module
+            return super().find_class(module, name)
+        if module == "_codecs" and name == "encode":
+            return super().find_class(module, name)
+        raise pickle.UnpicklingError(f"refusing to unpickle {module}.{name} in metadata")
+
+
+def load_metadata(path: str | pathlib.Path) -> list[PairInfo]:
+    """Pairs of a metadata .pkl in either layout (format detected from its keys)."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"3DMatch metadata not found: {path}")
+    with open(path, "rb") as f:
+        try:
+            meta = _Restricted(f).load()
+        except Exception as exc:  # noqa: BLE001
+            raise ValueError(f"{path}: unreadable metadata pickle ({exc})") from exc
+    pairs = []
+    if isinstance(meta, list):  # GeoTransformer
+        for k, m in enumerate(meta):
+            missing = {"pcd0", "pcd1", "rotation", "translation"} - set(m)
+            if missing:
+                raise ValueError(f"{path}: entry {k} lacks {sorted(missing)}")
+            scene = m.get("scene_name") or pathlib.PurePosixPath(m["pcd0"]).parent.name
+            pairs.append(PairInfo(scene, m["pcd0"], m["pcd1"], int(m.get("frag_id0", _frame(m["pcd0"]))),
+                                  int(m.get("frag_id1", _frame(m["pcd1"]))),
+                                  _transform(m["rotation"], m["translation"]), float(m.get("overlap", np.nan))))
+    elif isinstance(meta, dict) and {"src", "tgt", "rot", "trans"} <= set(meta):  # Predator
+        for k in range(len(meta["src"])):
+            ref, src = str(meta["tgt"][k]), str(meta["src"][k])
+            pairs.append(PairInfo(pathlib.PurePosixPath(ref).parent.name, ref, src, _frame(ref), _frame(src),
+                                  _transform(meta["rot"][k], meta["trans"][k]),
+                                  float(meta["overlap"][k]) if "overlap" in meta else float("nan")))
+    else:
+        raise ValueError(f"{path}: neither GeoTransformer (list of dicts) nor Predator (src/tgt/rot/trans) metadata")
+    return pairs
+
+
+class ThreeDMatchPairs:
+    """Random-access 3DMatch pairs: `ds[i]` -> dict(ref_points, src_points, transform, scene, ...).
+
+    point_limit: in training (`train=True`) a cloud with more points is randomly subsampled to it
+    (GeoTransformer: 30000); at test all points are kept.
+    """
+
+    def __init__(self, root: str | pathlib.Path, split: str, point_limit: int | None = 30000,
+                 train: bool | None = None, metadata: str | pathlib.Path | None = None):
+        self.root = pathlib.Path(root)
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"3DMatch root not found: {self.root} (expected data/ and metadata/ inside)")
+        if split not in SPLITS and metadata is None:
+            raise ValueError(f"unknown split {split!r}; expected one of {SPLITS} or an explicit metadata file")
+        self.split = split
+        self.train = (split == "train") if train is None else train
+        self.point_limit = point_limit
+        self.pairs = load_metadata(metadata or self.root / "metadata" / f"{split}.pkl")
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def resolve(self, rel: str) -> pathlib.Path:
+        """A metadata path -> the fragment file (GeoTransformer paths are relative to data/)."""
+        sub = "train" if self.split in ("train", "val") else "test"
+        for cand in (self.root / "data" / rel, self.root / "data" / sub / rel, self.root / rel):
+            if cand.is_file():
+                return cand
+        raise FileNotFoundError(f"fragment {rel!r} not found under {self.root / 'data'}")
+
+    def missing_fragments(self) -> list[str]:
+        """Metadata paths whose fragment file does not exist (checked up front, not mid-epoch)."""
+        missing = []
+        for p in sorted({q for pair in self.pairs for q in (pair.ref_path, pair.src_path)}):
+            try:
+                self.resolve(p)
+            except FileNotFoundError:
+                missing.append(p)
+        return missing
+
+    def load_points(self, rel: str, rng: np.random.Generator | None) -> np.ndarray:
+        points = read_pth_points(self.resolve(rel))
+        if self.train and self.point_limit is not None and points.shape[0] > self.point_limit:
+            rng = rng or np.random.default_rng()
+            points = points[rng.permutation(points.shape[0])[: self.point_limit]]
+        return points
+
+    def __getitem__(self, index: int, rng: np.random.Generator | None = None) -> dict[str, Any]:
+        if not 0 <= index < len(self.pairs):
+            raise IndexError(f"pair {index} out of range for {len(self.pairs)} pairs")
+        p = self.pairs[index]
+        return {
+            "ref_points": self.load_points(p.ref_path, rng), "src_points": self.load_points(p.src_path, rng),
+            "transform": p.transform.copy(), "scene": p.scene, "ref_frame": p.ref_frame,
+            "src_frame": p.src_frame, "overlap": p.overlap, "index": index,
+        }

@@ -1,0 +1,99 @@
+"""3DMatch loaders on a miniature tree in the real format (fragments written by torch.save)."""
+
+import json
+import pathlib
+import pickle
+import shutil
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from psreg_jax.data.benchmark_files import read_info, read_log, read_overlap, write_log
+from psreg_jax.data.threedmatch import ThreeDMatchPairs, load_metadata
+
+MINI = pathlib.Path(__file__).parent / "data" / "threedmatch_mini"
+POSES = {k: np.array(v) for k, v in json.loads((MINI / "poses.json").read_text()).items()}
+PAIRS = [("7-scenes-mini", 0, 1), ("7-scenes-mini", 0, 2), ("sun3d-mini", 1, 2)]
+
+
+def gt(scene, i, j):
+    return np.linalg.inv(POSES[f"{scene}/{i}"]) @ POSES[f"{scene}/{j}"]  # fragment j -> fragment i
+
+
+@pytest.fixture()
+def root(tmp_path):
+    shutil.copytree(MINI / "data", tmp_path / "data")
+    (tmp_path / "metadata").mkdir()
+    geo = [{"scene_name": s, "frag_id0": i, "frag_id1": j, "pcd0": f"test/{s}/cloud_bin_{i}.pth",
+            "pcd1": f"test/{s}/cloud_bin_{j}.pth", "rotation": gt(s, i, j)[:3, :3],
+            "translation": gt(s, i, j)[:3, 3], "overlap": 0.5} for s, i, j in PAIRS]
+    with open(tmp_path / "metadata" / "3DMatch.pkl", "wb") as f:
+        pickle.dump(geo, f)
+    pred = {"src": [f"{s}/cloud_bin_{j}.pth" for s, i, j in PAIRS], "tgt": [f"{s}/cloud_bin_{i}.pth" for s, i, j in PAIRS],
+            "rot": np.stack([gt(s, i, j)[:3, :3] for s, i, j in PAIRS]),
+            "trans": np.stack([gt(s, i, j)[:3, 3:] for s, i, j in PAIRS]), "overlap": np.full(3, 0.5)}
+    with open(tmp_path / "metadata" / "3DLoMatch.pkl", "wb") as f:
+        pickle.dump(pred, f)
+    return tmp_path
+
+
+@pytest.mark.parametrize("split", ["3DMatch", "3DLoMatch"])  # GeoTransformer and Predator layouts
+def test_pairs_load_and_transforms_align(root, split):
+    ds = ThreeDMatchPairs(root, split)
+    assert len(ds) == 3 and ds.missing_fragments() == []
+    for k, (scene, i, j) in enumerate(PAIRS):
+        item = ds[k]
+        assert (item["scene"], item["ref_frame"], item["src_frame"]) == (scene, i, j)
+        assert item["ref_points"].dtype == np.float64 and item["ref_points"].shape[1] == 3
+        moved = item["src_points"] @ item["transform"][:3, :3].T + item["transform"][:3, 3]
+        d, _ = cKDTree(item["ref_points"]).query(moved)
+        assert np.mean(d < 0.01) > 0.15  # the overlapping part coincides
+
+
+def test_point_limit_subsamples_in_training_only(root):
+    test = ThreeDMatchPairs(root, "3DMatch", point_limit=500)
+    train = ThreeDMatchPairs(root, "3DMatch", point_limit=500, train=True)
+    full = test[0]["ref_points"]
+    assert full.shape[0] > 500
+    a = train.__getitem__(0, rng=np.random.default_rng(1))["ref_points"]
+    b = train.__getitem__(0, rng=np.random.default_rng(1))["ref_points"]
+    assert a.shape == (500, 3) and np.array_equal(a, b)
+    assert {tuple(p) for p in a} <= {tuple(p) for p in full}
+
+
+def test_missing_things_are_named(root, tmp_path):
+    with pytest.raises(FileNotFoundError, match="3DMatch root not found"):
+        ThreeDMatchPairs(tmp_path / "nowhere", "3DMatch")
+    with pytest.raises(FileNotFoundError, match="metadata not found.*val.pkl"):
+        ThreeDMatchPairs(root, "val")
+    with pytest.raises(ValueError, match="unknown split"):
+        ThreeDMatchPairs(root, "kitti")
+    (root / "data" / "test" / "sun3d-mini" / "cloud_bin_2.pth").unlink()
+    ds = ThreeDMatchPairs(root, "3DMatch")
+    assert ds.missing_fragments() == ["test/sun3d-mini/cloud_bin_2.pth"]
+    with pytest.raises(FileNotFoundError, match="cloud_bin_2.pth"):
+        ds[2]
+    (root / "data" / "test" / "sun3d-mini" / "cloud_bin_1.pth").write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="cloud_bin_1.pth"):
+        ds[2]
+    with open(root / "metadata" / "bad.pkl", "wb") as f:
+        pickle.dump({"something": 1}, f)
+    with pytest.raises(ValueError, match="neither GeoTransformer"):
+        load_metadata(root / "metadata" / "bad.pkl")
+
+
+def test_benchmark_files_round_trip(tmp_path):
+    entries = [(0, 2, 3, gt("7-scenes-mini", 0, 2)), (1, 2, 3, np.eye(4))]
+    write_log(tmp_path / "gt.log", entries)
+    back = read_log(tmp_path / "gt.log")
+    assert [(e.i, e.j, e.n) for e in back] == [(0, 2, 3), (1, 2, 3)]
+    np.testing.assert_allclose(back[0].matrix, entries[0][3], atol=1e-12)
+    info = "0\t2\t3\n" + "\n".join(" ".join(str(float(i == j) * (k + 1)) for j in range(6)) for k, i in enumerate(range(6))) + "\n"
+    (tmp_path / "gt.info").write_text(info)
+    assert read_info(tmp_path / "gt.info")[0].matrix.shape == (6, 6)
+    (tmp_path / "gt_overlap.log").write_text("0,2,0.41\n1,2,0.77\n")
+    assert read_overlap(tmp_path / "gt_overlap.log") == {(0, 2): 0.41, (1, 2): 0.77}
+    (tmp_path / "broken.log").write_text("0 1 3\n1 0 0 0\n")
+    with pytest.raises(ValueError, match="not a multiple of 5"):
+        read_log(tmp_path / "broken.log")
