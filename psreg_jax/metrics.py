@@ -1,0 +1,37 @@
+"""Registration metrics with the published definitions (spec section 9). NumPy, outside jit."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def rotation_error_deg(r_est, r_gt) -> float:
+    """RRE = arccos((tr(R_est^T R_gt) - 1) / 2) in degrees (clamped)."""
+    c = (np.trace(np.asarray(r_est).T @ np.asarray(r_gt)) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def translation_error(t_est, t_gt) -> float:
+    return float(np.linalg.norm(np.asarray(t_gt) - np.asarray(t_est)))
+
+
+def mat2quat(r: np.ndarray) -> np.ndarray:
+    """Unit quaternion [w, x, y, z] of a rotation (Bar-Itzhack, as nibabel's mat2quat), w >= 0."""
+    (qxx, qyx, qzx), (qxy, qyy, qzy), (qxz, qyz, qzz) = np.asarray(r, np.float64)
+    k = np.array([
+        [qxx - qyy - qzz, 0, 0, 0],
+        [qyx + qxy, qyy - qxx - qzz, 0, 0],
+        [qzx + qxz, qzy + qyz, qzz - qxx - qyy, 0],
+        [qyz - qzy, qzx - qxz, qxy - qyx, qxx + qyy + qzz],
+    ]) / 3.0
+    vals, vecs = np.linalg.eigh(k)
+    q = vecs[[3, 0, 1, 2], np.argmax(vals)]
+    return -q if q[0] < 0 else q
+
+
+def threedmatch_transform_error(t_gt: np.ndarray, t_est: np.ndarray, info: np.ndarray) -> float:
+    """The 3DMatch error E = xi^T Sigma xi / Sigma_00, xi = [t; q_xyz] of T_gt^-1 T_est.
+    A pair is registered when E < 0.2^2."""
+    delta = np.linalg.inv(t_gt) @ t_est
+    xi = np.concatenate([delta[:3, 3], mat2quat(delta[:3, :3])[1:]])
+    return float(xi @ info @ xi / info[0, 0])
