@@ -163,6 +163,7 @@ class GeoTransformer(nn.Module):
             "ref_node_corr_indices": ref_idx, "src_node_corr_indices": src_idx,
             "node_corr_scores": node_scores, "node_corr_valid": corr_valid,
             "ref_node_corr_knn_masks": ref_kmask, "src_node_corr_knn_masks": src_kmask,
+            "ref_node_corr_knn_points": ref_kpts, "src_node_corr_knn_points": src_kpts,
             "patch_scores": patch_scores, "matching_scores": log_assign,
             "ref_corr_points": corr_ref.reshape(-1, 3), "src_corr_points": corr_src.reshape(-1, 3),
             "corr_scores": corr_scores.reshape(-1), "corr_valid": keep.reshape(-1),
