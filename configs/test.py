@@ -7,7 +7,7 @@ def get_config():
     c = psreg_config()
     c.name = "test"
     c.pyramid.patch_size = 32
-    c.pyramid.bucket_multiple = 64
+    c.pyramid.bucket_multiple = (1024, 256, 128, 64)  # one shape for all generated training pairs
     c.model.num_points_in_patch = 32
     c.model.init_dim = 16
     c.model.group_norm = 8
@@ -20,4 +20,13 @@ def get_config():
     c.prior.max_correspondences = 256
     c.prior.eval_source = "gt"
     c.prior.iterations = 2
+    c.data.dataset = "synthetic"
+    c.data.synthetic_pairs = 8
+    c.data.synthetic_points = 800
+    c.data.num_targets = 16
+    c.data.max_gt_correspondences = 512
+    c.train.num_steps = 6
+    c.train.log_every = 1
+    c.train.ckpt_every = 2
+    c.optim.learning_rate = 1e-3
     return c

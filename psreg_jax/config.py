@@ -39,7 +39,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.name = "geotransformer_3dmatch"
     c.seed = 7351
     c.pyramid = _section(PyramidConfig())
-    c.pyramid.bucket_multiple = 128
+    c.pyramid.bucket_multiple = (128,)  # one value for all stages, or one per stage
     c.pyramid.bucket_growth = config_dict.placeholder(float)
     c.model = _section(ModelConfig())
     c.prior = _section(PriorConfig())
@@ -49,6 +49,32 @@ def base_config() -> ml_collections.ConfigDict:
     c.prior.model_checkpoint = ""  # a psreg-jax export of the prior model (source = model)
     c.prior.iterations = 1  # passes at evaluation; PEAL/PSReg: 7 (the prior + 6 updates)
     c.prior.safeguard_min_points = 50  # training: fewer prior point matches -> use the ground truth
+    c.data = ml_collections.ConfigDict()
+    c.data.dataset = "3dmatch"  # 3dmatch | synthetic
+    c.data.root = ""  # dataset root (3DMatch: the folder holding data/ and metadata/)
+    c.data.train_split = "train"
+    c.data.point_limit = 30000
+    c.data.synthetic_pairs = 64  # dataset = synthetic: number of generated pairs and their size
+    c.data.synthetic_points = 1500
+    c.data.batch_size = 1
+    c.data.workers = 0
+    c.data.augment = True
+    c.data.rotation = 1.0
+    c.data.noise = 0.005
+    c.data.max_gt_correspondences = 4096
+    c.data.num_targets = 128
+    c.optim = ml_collections.ConfigDict()
+    c.optim.name = "adam"  # adam (coupled L2, as the reference) | adamw
+    c.optim.learning_rate = 1e-4
+    c.optim.weight_decay = 1e-6
+    c.optim.decay_rate = 0.95  # per epoch
+    c.optim.steps_per_epoch = config_dict.placeholder(int)  # None = pairs / batch size
+    c.optim.grad_clip = config_dict.placeholder(float)
+    c.train = ml_collections.ConfigDict()
+    c.train.num_steps = 40 * 20642
+    c.train.log_every = 50
+    c.train.ckpt_every = 1000
+    c.train.max_to_keep = 3
     c.loss = ml_collections.ConfigDict()
     c.loss.coarse_weight = 1.0
     c.loss.fine_weight = 1.0
@@ -88,7 +114,8 @@ def pyramid_config(c: ml_collections.ConfigDict) -> PyramidConfig:
 
 def bucket_rule(c: ml_collections.ConfigDict) -> BucketRule:
     m = c.pyramid.bucket_multiple
-    return BucketRule(tuple(m) if isinstance(m, (tuple, list)) else m, c.pyramid.bucket_growth)
+    m = tuple(m) if isinstance(m, (tuple, list)) else (m,)
+    return BucketRule(m[0] if len(m) == 1 else m, c.pyramid.bucket_growth)
 
 
 def prior_config(c: ml_collections.ConfigDict) -> PriorConfig:
