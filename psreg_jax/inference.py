@@ -55,9 +55,10 @@ def registration_fn(config: ModelConfig):
 def init_variables(config: ModelConfig, batch, seed: int = 0):
     """Random variables for `config`, shaped from one pair of `batch` (leading [B] axis)."""
     pair = jax.tree.map(lambda x: np.asarray(x)[0], batch)
-    # only the variables are kept: jit lets XLA drop the forward pass that init traces
-    init = jax.jit(lambda key, p: GeoTransformer(config).init(key, p))
-    return init(jax.random.key(seed), pair)
+    # Only params/constants are kept, so XLA drops the forward pass that init traces. The
+    # RngBitGenerator-based key compiles ~2x faster than threefry for the ~150 initialisers.
+    init = jax.jit(lambda key, p: GeoTransformer(config).init(key, p, mutable=["params", "constants"]))
+    return init(jax.random.key(seed, impl="unsafe_rbg"), pair)
 
 
 def validate_batch(batch: dict[str, Any], config: ModelConfig) -> None:

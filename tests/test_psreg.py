@@ -72,9 +72,7 @@ def test_pce_matched_pairs_share_an_embedding():
     assert not np.allclose(emb_b[0, 0], emb_b[0, 2])
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("name", ["peal_3dmatch", "psreg_vanilla_smoe", "psreg_bc", "psreg_oc"])
-def test_ablation_configs_build_and_run(name, pair_and_gt):
+def _ablation(name, pair_and_gt):
     ref, src, t = pair_and_gt
     c = small(name)
     tiny = small("test")
@@ -87,14 +85,29 @@ def test_ablation_configs_build_and_run(name, pair_and_gt):
     pair = build_pair_pyramid(ref, src, pyramid_config(c))
     prior = prior_arrays(pair, GroundTruthPrior()(ref, src, transform=t), prior_config(c))
     batch = collate_pairs([pair], bucket_rule(c), priors=[prior])
+    return mc, batch
+
+
+@pytest.mark.parametrize("name", ["peal_3dmatch", "psreg_vanilla_smoe", "psreg_bc", "psreg_oc"])
+def test_ablation_configs_build(name, pair_and_gt):
+    mc, batch = _ablation(name, pair_and_gt)
+    single = jax.tree.map(lambda x: np.asarray(x)[0], batch)
+    shapes = jax.eval_shape(lambda: GeoTransformer(mc).init(jax.random.key(0), single))
+    assert ("pce" in shapes["params"]["transformer"]) == (mc.moe == "prior")
+    moe = [k for k, v in shapes["params"]["transformer"]["transformer"].items() if "moe" in v.get("output", {})]
+    assert moe == ([] if mc.moe == "none" else ["layers_0", "layers_2", "layers_4"])
+
+
+# psreg_oc is the test config run by every test here, peal_3dmatch runs in the one-way test
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["psreg_vanilla_smoe", "psreg_bc"])
+def test_ablation_configs_run(name, pair_and_gt):
+    mc, batch = _ablation(name, pair_and_gt)
     variables = init_variables(mc, batch)
     single = jax.tree.map(lambda x: np.asarray(x)[0], batch)
     out, aux = jax.jit(lambda v, b: GeoTransformer(mc).apply(v, b, mutable=["aux"]))(variables, single)
     assert np.isfinite(np.asarray(out["transform"])).all()
-    layers = aux.get("aux", {})
-    n_moe = len(jax.tree.leaves(layers)) if layers else 0
-    assert (n_moe > 0) == (mc.moe != "none")
-    assert ("pce" in variables["params"]["transformer"]) == (mc.moe == "prior")
+    assert len(jax.tree.leaves(aux["aux"])) > 0
 
 
 def test_gradients_reach_router_experts_and_pce(setup):

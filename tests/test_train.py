@@ -52,3 +52,15 @@ def test_incompatible_workdir_is_refused(tmp_path):
     (tmp_path / "model_signature.json").write_text('{"model": "another"}')
     with pytest.raises(IncompatibleCheckpointError, match="another model/pyramid configuration"):
         train_and_evaluate(c, tmp_path, progress=False)
+
+
+@pytest.mark.slow
+def test_four_host_devices_give_the_single_device_loss(tmp_path):
+    losses = []
+    for devices in (1, 4):
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+        work = tmp_path / f"d{devices}"
+        subprocess.run(CMD + [f"--workdir={work}", "--config.data.batch_size=4", "--config.train.num_steps=1"],
+                       check=True, capture_output=True, timeout=900, env=env)
+        losses.append(_losses(work)[1])
+    assert losses[0] == pytest.approx(losses[1], rel=1e-5)
