@@ -1,0 +1,62 @@
+"""Benchmark: input-pipeline throughput (pairs/s) with 0, 1, 2 grain workers.
+
+    python experiments/bench_pipeline.py [--workers 0 1 2] [--batches 12] [--json]
+
+Settings: "3dmatch" = ~20k-point synthetic fragment pairs with the 3DMatch pyramid (the real
+3DMatch training pairs are capped at 30k points); "modelnet" = 717-point pairs with the ModelNet
+pyramid (3 stages, 0.05 m, patches of 128). Augmentation, pyramid, ground-truth node
+correspondences, fine targets and ground-truth priors included; batch size 1. Rows: `points` =
+points per cloud, `median_ms` = milliseconds per pair.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from psreg_jax.data.pipeline import PipelineConfig, SyntheticPairs, make_dataset
+from psreg_jax.geometry import BucketRule, PyramidConfig
+
+SETTINGS = {
+    "3dmatch": (20000, PyramidConfig(), BucketRule(128)),
+    "modelnet": (717, PyramidConfig(num_stages=3, init_voxel_size=0.05, neighbor_limits=(24, 24, 24),
+                                    fine_stage=0, patch_size=128, min_coarse_points=4), BucketRule(64)),
+}
+
+
+def measure(setting: str, workers: int, batches: int) -> dict:
+    points, pyramid, rule = SETTINGS[setting]
+    # ModelNet-size pairs: the generator's scale is arbitrary, so shrink the voxel instead
+    source = SyntheticPairs(64, points=points, seed=1)
+    cfg = PipelineConfig(batch_size=1, seed=0, workers=workers, prior="gt")
+    it = iter(make_dataset(source, pyramid, rule, cfg))
+    next(it)  # start-up (workers, numba kernels)
+    t0 = time.perf_counter()
+    for _ in range(batches):
+        next(it)
+    dt = time.perf_counter() - t0
+    if hasattr(it, "close"):
+        it.close()
+    return {"setting": setting, "workers": workers, "points": points,
+            "pairs_per_s": round(batches / dt, 2), "median_ms": round(dt / batches * 1e3, 1)}
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--batches", type=int, default=12)
+    parser.add_argument("--settings", nargs="+", default=list(SETTINGS))
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    rows = [measure(s, w, args.batches) for s in args.settings for w in args.workers]
+    if args.json:
+        print(json.dumps(rows))
+        return
+    print(f"{'setting':>9} {'workers':>8} {'points':>7} {'pairs/s':>8} {'ms/pair':>8}")
+    for r in rows:
+        print(f"{r['setting']:>9} {r['workers']:>8} {r['points']:>7} {r['pairs_per_s']:>8.2f} {r['median_ms']:>8.1f}")
+
+
+if __name__ == "__main__":
+    main()
