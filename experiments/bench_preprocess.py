@@ -15,7 +15,6 @@ import json
 import statistics
 import time
 
-import numpy as np
 
 from psreg_jax.data.synthetic import fragment_pair
 from psreg_jax.geometry import BucketRule, PyramidConfig, build_pair_pyramid, pad_pair

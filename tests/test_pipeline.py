@@ -1,5 +1,4 @@
 import numpy as np
-import pytest
 
 from psreg_jax.data.pipeline import PipelineConfig, SyntheticPairs, augment, make_dataset
 from psreg_jax.geometry import BucketRule, PyramidConfig

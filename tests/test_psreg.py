@@ -1,6 +1,5 @@
 """PSReg on top of the core: PCE, PSMoE in the transformer, priors, one-way attention, iterations."""
 
-import pathlib
 
 import jax
 import jax.numpy as jnp

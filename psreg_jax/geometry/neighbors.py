@@ -8,7 +8,6 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from psreg_jax.geometry._grid_search import RadiusGrid
-
 from psreg_jax.geometry.grid import grid_subsample
 from psreg_jax.geometry.validation import check_cloud, check_positive
 
