@@ -54,13 +54,37 @@ def test_incompatible_workdir_is_refused(tmp_path):
         train_and_evaluate(c, tmp_path, progress=False)
 
 
+DEVICE_SCRIPT = """
+import json, sys
+import jax, numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from psreg_jax.config import load_config_file, model_config, pyramid_config, bucket_rule, prior_config
+from psreg_jax.data.pipeline import make_dataset
+from psreg_jax.inference import init_variables
+from psreg_jax.trainer import TrainState, device_batch, make_optimizer, make_source, make_train_step, pipeline_config
+c = load_config_file(sys.argv[1]); c.data.batch_size = 4
+mc = model_config(c)
+batch = next(iter(make_dataset(make_source(c), pyramid_config(c), bucket_rule(c), pipeline_config(c), prior_config(c))))
+v = jax.tree.map(np.array, init_variables(mc, batch))  # host copies: each run donates its own state
+tx = make_optimizer(c, 10)
+losses = []
+for devices in (jax.devices()[:1], jax.devices()):
+    mesh = Mesh(np.array(devices), ("data",))
+    state = jax.device_put(TrainState(np.zeros((), np.int32), v["params"], v["constants"], tx.init(v["params"])),
+                           NamedSharding(mesh, PartitionSpec()))
+    _, metrics = make_train_step(mc, c, tx, mesh)(state, device_batch(batch))
+    losses.append(float(metrics["loss"]))
+print(json.dumps({"devices": len(jax.devices()), "losses": losses}))
+"""
+
+
 @pytest.mark.slow
-def test_four_host_devices_give_the_single_device_loss(tmp_path):
-    losses = []
-    for devices in (1, 4):
-        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
-        work = tmp_path / f"d{devices}"
-        subprocess.run(CMD + [f"--workdir={work}", "--config.data.batch_size=4", "--config.train.num_steps=1"],
-                       check=True, capture_output=True, timeout=900, env=env)
-        losses.append(_losses(work)[1])
-    assert losses[0] == pytest.approx(losses[1], rel=1e-5)
+def test_four_host_devices_give_the_single_device_loss():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    proc = subprocess.run([sys.executable, "-c", DEVICE_SCRIPT, str(REPO / "configs" / "test.py")],
+                          capture_output=True, text=True, timeout=900, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["devices"] == 4
+    one, four = out["losses"]
+    assert one == pytest.approx(four, rel=1e-5)
