@@ -43,16 +43,31 @@ def base_config() -> ml_collections.ConfigDict:
     c.pyramid.bucket_growth = config_dict.placeholder(float)
     c.model = _section(ModelConfig())
     c.prior = _section(PriorConfig())
-    c.prior.train_source = "none"  # none | gt | file (a prior that training pairs carry)
+    c.prior.train_source = "none"  # none | gt | noisy_gt (a prior that training pairs carry)
+    # noisy_gt: the ground truth moved by a rotation U[0, noise_deg] and translation U[0, noise_trans]
+    # about random axes, replaced by a random motion with probability noise_outlier (priors that are
+    # imperfect or wrong, like a first model's or FPFH's)
+    c.prior.noise_deg = 15.0
+    c.prior.noise_trans = 0.1
+    c.prior.noise_outlier = 0.3
     c.prior.eval_source = "none"  # none | gt | file | model | fpfh
     c.prior.file_root = ""  # folder of <scene>/<i>_<j>.npz with estimated_transform
     c.prior.model_checkpoint = ""  # a psreg-jax export of the prior model (source = model)
     c.prior.iterations = 1  # passes at evaluation; PEAL/PSReg: 7 (the prior + 6 updates)
     c.prior.safeguard_min_points = 50  # training: fewer prior point matches -> use the ground truth
     c.data = ml_collections.ConfigDict()
-    c.data.dataset = "3dmatch"  # 3dmatch | synthetic
-    c.data.root = ""  # dataset root (3DMatch: the folder holding data/ and metadata/)
+    c.data.dataset = "3dmatch"  # 3dmatch | modelnet | packaged_objects | packaged_scans | synthetic
+    # dataset root: 3DMatch the folder holding data/ and metadata/; ModelNet the
+    # modelnet40_ply_hdf5_2048 folder; packaged_*: "" = the fetch cache (python -m psreg_jax.data.fetch)
+    c.data.root = ""
     c.data.train_split = "train"
+    c.data.eval_splits = ("3DMatch", "3DLoMatch")
+    c.data.skip_corrupt = False  # skip unreadable fragments with a counted warning instead of failing
+    # ModelNet-style datasets (modelnet, packaged_objects): the registration protocol
+    c.data.protocol = "rpmnet"  # rpmnet (RPM-Net/Predator) | geotransformer
+    c.data.p_keep = (0.7, 0.7)  # ModelLoNet: (0.5, 0.5)
+    c.data.num_points = 717
+    c.data.rotation_deg = 45.0
     c.data.point_limit = 30000
     c.data.synthetic_pairs = 64  # dataset = synthetic: number of generated pairs and their size
     c.data.synthetic_points = 1500
@@ -67,7 +82,11 @@ def base_config() -> ml_collections.ConfigDict:
     c.optim.name = "adam"  # adam (coupled L2, as the reference) | adamw
     c.optim.learning_rate = 1e-4
     c.optim.weight_decay = 1e-6
+    c.optim.schedule = "exponential"  # exponential (x decay_rate per epoch) | warmup_cosine (ModelNet)
     c.optim.decay_rate = 0.95  # per epoch
+    c.optim.warmup_steps = 10000  # warmup_cosine: linear from warmup_init * lr ...
+    c.optim.warmup_init = 0.1
+    c.optim.min_lr_ratio = 0.1  # ... then cosine down to min_lr_ratio * lr at train.num_steps
     c.optim.steps_per_epoch = config_dict.placeholder(int)  # None = pairs / batch size
     c.optim.grad_clip = config_dict.placeholder(float)
     c.train = ml_collections.ConfigDict()
@@ -75,6 +94,17 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.log_every = 50
     c.train.ckpt_every = 1000
     c.train.max_to_keep = 3
+    c.train.max_seconds = config_dict.placeholder(float)  # stop (and checkpoint) after this wall time
+    c.train.tensorboard = True
+    c.eval = ml_collections.ConfigDict()
+    c.eval.max_pairs = config_dict.placeholder(int)  # per split; None = all
+    c.eval.methods = ("model", "fpfh_ransac", "icp")  # model = this config's network
+    c.eval.ransac_samples = (5000, 2500, 1000, 500, 250)  # 3DMatch-like: RANSAC on the top-N matches
+    c.eval.ransac_distance = 0.05
+    c.eval.fpfh_voxel = 0.05  # the FPFH + RANSAC baseline (and the fpfh prior)
+    c.eval.icp_distance = 0.1  # point-to-plane ICP from identity: max correspondence distance
+    c.eval.success_rre = 5.0  # objects: success at RRE < 5 deg and RTE < 0.1 x object radius
+    c.eval.success_rte = 0.1
     c.loss = ml_collections.ConfigDict()
     c.loss.coarse_weight = 1.0
     c.loss.fine_weight = 1.0
@@ -95,6 +125,33 @@ def psreg_config() -> ml_collections.ConfigDict:
     c.prior.train_source = "gt"
     c.prior.eval_source = "model"
     c.prior.iterations = 7
+    return c
+
+
+def modelnet_config() -> ml_collections.ConfigDict:
+    """PSReg with GeoTransformer's ModelNet model (spec 2.5) on the RPM-Net/Predator protocol."""
+    c = psreg_config()
+    c.name = "psreg_modelnet"
+    c.data.dataset = "modelnet"
+    c.data.eval_splits = ("test",)
+    c.data.augment = False  # the protocol itself draws crops, motions and noise per sample
+    c.pyramid.num_stages = 3
+    c.pyramid.init_voxel_size = 0.05
+    c.pyramid.init_radius = 0.125
+    c.pyramid.neighbor_limits = (20, 28, 39)  # calibrate_neighbor_limits on protocol samples
+    c.pyramid.fine_stage = 0
+    c.pyramid.patch_size = 128
+    c.pyramid.bucket_multiple = (768, 256, 128)
+    c.model.num_stages = 3
+    c.model.fine_stage = 0
+    c.model.init_radius = 0.125
+    c.model.init_sigma = 0.1
+    c.model.num_points_in_patch = 128
+    c.model.num_correspondences = 128
+    c.optim.schedule = "warmup_cosine"
+    c.optim.warmup_steps = 10000
+    c.train.num_steps = 400000
+    c.train.ckpt_every = 10000
     return c
 
 

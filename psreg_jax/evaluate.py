@@ -1,5 +1,12 @@
 """Evaluation.
 
+    python -m psreg_jax.evaluate --config=configs/demo.py --workdir=runs/demo [--checkpoint=FILE]
+        [--splits test,test_cgal] [--methods model,fpfh_ransac,icp] [--max-pairs N] [--out DIR]
+
+evaluates a trained model (latest checkpoint of --workdir, or an export file) and the classical
+baselines on the config's evaluation splits: results.json, results.md and PNG plots in --out
+(default WORKDIR/eval). Metrics: see psreg_jax/eval_runner.py.
+
     python -m psreg_jax.evaluate --score-logs EST_DIR --benchmark-dir GT_DIR [--out result.json]
 
 scores any method's 3DMatch/3DLoMatch results: GT_DIR/<scene>/gt.log + gt.info (the official
@@ -65,22 +72,82 @@ def score_logs(est_dir, benchmark_dir) -> dict:
             "pair_recall": sum(v["registered"] for v in per_scene.values()) / max(sum(v["pairs"] for v in per_scene.values()), 1)}
 
 
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m psreg_jax.evaluate", description=__doc__.splitlines()[0])
-    parser.add_argument("--score-logs", required=True, metavar="EST_DIR", help="folder of <scene>/est.log")
-    parser.add_argument("--benchmark-dir", required=True, metavar="GT_DIR", help="folder of <scene>/gt.log, gt.info")
-    parser.add_argument("--out", help="also write the JSON here")
-    args = parser.parse_args(argv)
+def evaluate_model(args) -> int:
+    from psreg_jax.api import Registrar
+    from psreg_jax.checkpoints import CheckpointError
+    from psreg_jax.config import load_config_file
+    from psreg_jax.eval_runner import markdown_table, run_evaluation
+
+    c = load_config_file(args.config)
+    for item in args.override or []:
+        key, _, value = item.partition("=")
+        _override(c, key, value)
+    methods = tuple(args.methods.split(",")) if args.methods else None
+    registrar = None
+    if methods is None or "model" in methods:
+        source = args.checkpoint or args.workdir
+        if source is None:
+            raise CheckpointError("give --workdir (a training run) or --checkpoint (an export), "
+                                  "or --methods without 'model'")
+        registrar = Registrar.load(source)
+        model_c = registrar.config
+        if model_c.model.to_dict() != c.model.to_dict():
+            raise CheckpointError(f"{source} holds a model of another configuration than {args.config}")
+    out = pathlib.Path(args.out or (pathlib.Path(args.workdir) / "eval" if args.workdir else "eval"))
+    splits = tuple(args.splits.split(",")) if args.splits else None
+    results = run_evaluation(c, registrar, out, splits, methods, args.max_pairs)
+    print(markdown_table(results))
+    print(f"wrote {out / 'results.json'}, {out / 'results.md'} and {len(results['plots'])} plot(s)")
+    return 0
+
+
+def _override(c, key: str, value: str) -> None:
+    import ast
+
+    node = c
+    parts = key.split(".")
+    for p in parts[:-1]:
+        node = node[p]
     try:
-        report = score_logs(args.score_logs, args.benchmark_dir)
-    except (FileNotFoundError, ValueError) as exc:
+        v = ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+        v = value
+    node[parts[-1]] = v
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m psreg_jax.evaluate", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--config", help="experiment config file (configs/*.py)")
+    parser.add_argument("--workdir", help="training run whose latest checkpoint is evaluated")
+    parser.add_argument("--checkpoint", help="a checkpoint export file (or workdir) instead of --workdir")
+    parser.add_argument("--splits", help="comma-separated evaluation splits (default: data.eval_splits)")
+    parser.add_argument("--methods", help="comma-separated: model, fpfh_ransac, icp (default: eval.methods)")
+    parser.add_argument("--max-pairs", type=int, help="evaluate at most this many pairs per split")
+    parser.add_argument("--set", dest="override", action="append", metavar="KEY=VALUE",
+                        help="override a config value, e.g. --set data.root=/data/3dmatch (repeatable)")
+    parser.add_argument("--score-logs", metavar="EST_DIR", help="folder of <scene>/est.log")
+    parser.add_argument("--benchmark-dir", metavar="GT_DIR", help="folder of <scene>/gt.log, gt.info")
+    parser.add_argument("--out", help="output folder (model evaluation) or JSON file (--score-logs)")
+    args = parser.parse_args(argv)
+    from psreg_jax.checkpoints import CheckpointError
+
+    try:
+        if args.score_logs or args.benchmark_dir:
+            if not (args.score_logs and args.benchmark_dir):
+                parser.error("--score-logs and --benchmark-dir go together")
+            report = score_logs(args.score_logs, args.benchmark_dir)
+            text = json.dumps(report, indent=1)
+            print(text)
+            if args.out:
+                pathlib.Path(args.out).write_text(text)
+            return 0
+        if not args.config:
+            parser.error("give --config (model evaluation) or --score-logs with --benchmark-dir")
+        return evaluate_model(args)
+    except (FileNotFoundError, ValueError, KeyError, CheckpointError) as exc:
         print(f"evaluate: {exc}", file=sys.stderr)
         return 2
-    text = json.dumps(report, indent=1)
-    print(text)
-    if args.out:
-        pathlib.Path(args.out).write_text(text)
-    return 0
 
 
 if __name__ == "__main__":

@@ -76,4 +76,5 @@ def moe_auxiliary_losses(aux_tree) -> dict:
         "load_balancing_loss": sum((s["load_balancing_loss"] for s in stats), zero),
         "router_z_loss": sum((s["router_z_loss"] for s in stats), zero),
         "num_moe_layers": len(stats),
+        "layers": stats,
     }

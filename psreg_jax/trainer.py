@@ -22,7 +22,8 @@ import orbax.checkpoint as ocp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from psreg_jax.config import bucket_rule, check_consistency, model_config, prior_config, pyramid_config
-from psreg_jax.data.pipeline import PipelineConfig, SyntheticPairs, make_dataset
+from psreg_jax.data.pipeline import PipelineConfig, make_dataset
+from psreg_jax.data.registry import make_source
 from psreg_jax.inference import init_variables
 from psreg_jax.losses import moe_auxiliary_losses, overlap_circle_loss, point_matching_nll
 from psreg_jax.model.geotransformer import GeoTransformer, ModelConfig
@@ -40,10 +41,24 @@ class TrainState:
     opt_state: Any
 
 
+def lr_schedule(c: ml_collections.ConfigDict, steps_per_epoch: int) -> optax.Schedule:
+    """exponential: lr x decay_rate every epoch (the 3DMatch reference); warmup_cosine: linear
+    warm-up from warmup_init x lr, then cosine to min_lr_ratio x lr (GeoTransformer's ModelNet)."""
+    o = c.optim
+    if o.schedule == "exponential":
+        return optax.exponential_decay(o.learning_rate, transition_steps=max(steps_per_epoch, 1),
+                                       decay_rate=o.decay_rate, staircase=True)
+    if o.schedule == "warmup_cosine":
+        warm = min(o.warmup_steps, max(c.train.num_steps - 1, 1))
+        return optax.warmup_cosine_decay_schedule(
+            o.warmup_init * o.learning_rate, o.learning_rate, warm, max(c.train.num_steps, warm + 1),
+            end_value=o.min_lr_ratio * o.learning_rate)
+    raise ValueError(f"optim.schedule must be 'exponential' or 'warmup_cosine', got {o.schedule!r}")
+
+
 def make_optimizer(c: ml_collections.ConfigDict, steps_per_epoch: int) -> optax.GradientTransformation:
     o = c.optim
-    schedule = optax.exponential_decay(o.learning_rate, transition_steps=max(steps_per_epoch, 1),
-                                       decay_rate=o.decay_rate, staircase=True)
+    schedule = lr_schedule(c, steps_per_epoch)
     if o.name == "adam":  # torch.optim.Adam: weight decay added to the gradient (coupled L2)
         tx = optax.chain(optax.add_decayed_weights(o.weight_decay), optax.scale_by_adam(),
                          optax.scale_by_learning_rate(schedule))
@@ -70,8 +85,13 @@ def pair_losses(params, constants, pair, mc: ModelConfig, lc: ml_collections.Con
     moe = moe_auxiliary_losses(aux.get("aux", {}))
     total = (lc.coarse_weight * coarse + lc.fine_weight * fine + lc.balance_weight * moe["load_balancing_loss"]
              + lc.router_z_weight * moe["router_z_loss"])
-    return total, {"loss": total, "coarse_loss": coarse, "fine_loss": fine,
-                   "balance_loss": moe["load_balancing_loss"], "router_z_loss": moe["router_z_loss"]}
+    metrics = {"loss": total, "coarse_loss": coarse, "fine_loss": fine,
+               "balance_loss": moe["load_balancing_loss"], "router_z_loss": moe["router_z_loss"]}
+    for k, layer in enumerate(moe["layers"]):  # per PSMoE layer: token share of each expert, drops
+        metrics[f"moe{k}/dropped_fraction"] = layer["dropped_fraction"]
+        for e in range(layer["expert_load"].shape[-1]):
+            metrics[f"moe{k}/load_e{e}"] = layer["expert_load"][e]
+    return total, metrics
 
 
 MODEL_KEYS = ("points", "masks", "neighbors", "subsampling", "upsampling", "lengths", "point_to_node",
@@ -104,26 +124,12 @@ def make_train_step(mc: ModelConfig, c: ml_collections.ConfigDict, tx, mesh: Mes
     return jax.jit(step, in_shardings=(replicated, data), out_shardings=(replicated, replicated), donate_argnums=0)
 
 
-def make_source(c: ml_collections.ConfigDict):
-    if c.data.dataset == "synthetic":
-        return SyntheticPairs(c.data.synthetic_pairs, c.data.synthetic_points, seed=c.seed)
-    if c.data.dataset == "3dmatch":
-        from psreg_jax.data.threedmatch import ThreeDMatchPairs
-
-        ds = ThreeDMatchPairs(c.data.root, c.data.train_split, point_limit=c.data.point_limit, train=True)
-        missing = ds.missing_fragments()
-        if missing:
-            raise FileNotFoundError(f"{len(missing)} fragment(s) referenced by the metadata are missing, "
-                                    f"e.g. {missing[:3]}")
-        return ds
-    raise ValueError(f"data.dataset must be '3dmatch' or 'synthetic', got {c.data.dataset!r}")
-
-
 def pipeline_config(c: ml_collections.ConfigDict) -> PipelineConfig:
     d = c.data
     return PipelineConfig(batch_size=d.batch_size, seed=c.seed, workers=d.workers, augment=d.augment,
                           rotation=d.rotation, noise=d.noise, max_gt_correspondences=d.max_gt_correspondences,
-                          num_targets=d.num_targets, prior="gt" if c.prior.train_source == "gt" else "none")
+                          num_targets=d.num_targets, prior=c.prior.train_source,
+                          prior_noise=(c.prior.noise_deg, c.prior.noise_trans, c.prior.noise_outlier))
 
 
 def _model_signature(c) -> str:
@@ -173,7 +179,13 @@ def train_and_evaluate(c: ml_collections.ConfigDict, workdir: str | pathlib.Path
     # commit the state to the mesh up front, so step 2 sees the same input signature as step 1
     state = jax.device_put(state, NamedSharding(mesh, PartitionSpec()))
     train_step = make_train_step(mc, c, tx, mesh)
+    schedule = lr_schedule(c, steps_per_epoch)
     log_path = workdir / "metrics.jsonl"
+    writer = None
+    if c.train.tensorboard:
+        from tensorboardX import SummaryWriter
+
+        writer = SummaryWriter(str(workdir / "tensorboard"))
     num_steps = c.train.num_steps
     start = int(state.step)
     bar = None
@@ -183,6 +195,14 @@ def train_and_evaluate(c: ml_collections.ConfigDict, workdir: str | pathlib.Path
         bar = tqdm(total=num_steps, initial=start, desc="train", unit="step", dynamic_ncols=True)
     history = []
     t0 = time.perf_counter()
+    stopped_early = False
+
+    def save(step_):
+        manager.save(step_, args=ocp.args.Composite(
+            state=ocp.args.StandardSave(jax.tree.map(np.asarray, state)), data=ocp.args.JsonSave(it.get_state())),
+            force=True)
+        manager.wait_until_finished()
+
     try:
         for step in range(start, num_steps):
             batch = first if first is not None else next(it)
@@ -194,27 +214,32 @@ def train_and_evaluate(c: ml_collections.ConfigDict, workdir: str | pathlib.Path
                 (workdir / "nan_batch.json").write_text(json.dumps(bad))
                 raise FloatingPointError(f"non-finite loss at step {step + 1} (batch {bad['batch_index']}); "
                                          f"the last good checkpoint is kept in {workdir / 'checkpoints'}")
-            row = {"step": step + 1, **metrics, "lr": float(_lr(c, steps_per_epoch, step)),
+            row = {"step": step + 1, **metrics, "lr": float(schedule(step)),
                    "steps_per_s": (step + 1 - start) / (time.perf_counter() - t0)}
             history.append(row)
             if (step + 1) % c.train.log_every == 0 or step + 1 == num_steps:
                 with open(log_path, "a") as f:
                     f.write(json.dumps(row) + "\n")
-            if (step + 1) % c.train.ckpt_every == 0 or step + 1 == num_steps:
-                manager.save(step + 1, args=ocp.args.Composite(
-                    state=ocp.args.StandardSave(jax.tree.map(np.asarray, state)),
-                    data=ocp.args.JsonSave(it.get_state())))
-                manager.wait_until_finished()
+                if writer is not None:
+                    for k, v in row.items():
+                        if k != "step":
+                            writer.add_scalar(f"train/{k}", v, step + 1)
+                    writer.flush()
+            elapsed = time.perf_counter() - t0
+            out_of_time = c.train.max_seconds is not None and elapsed > c.train.max_seconds
+            if (step + 1) % c.train.ckpt_every == 0 or step + 1 == num_steps or out_of_time:
+                save(step + 1)
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{metrics['loss']:.4f}")
+            if out_of_time:
+                stopped_early = True
+                break
     finally:
         if bar is not None:
             bar.close()
+        if writer is not None:
+            writer.close()
         manager.wait_until_finished()
         manager.close()
-    return {"state": state, "history": history}
-
-
-def _lr(c, steps_per_epoch, step):
-    return c.optim.learning_rate * c.optim.decay_rate ** (step // max(steps_per_epoch, 1))
+    return {"state": state, "history": history, "stopped_early": stopped_early}

@@ -97,3 +97,24 @@ def test_benchmark_files_round_trip(tmp_path):
     (tmp_path / "broken.log").write_text("0 1 3\n1 0 0 0\n")
     with pytest.raises(ValueError, match="not a multiple of 5"):
         read_log(tmp_path / "broken.log")
+
+
+def test_corrupt_fragment_raises_naming_the_file_or_is_skipped(root):
+    bad = root / "data" / "test" / "7-scenes-mini" / "cloud_bin_1.pth"
+    bad.write_bytes(b"garbage, not a torch file")
+    ds = ThreeDMatchPairs(root, "3DMatch")
+    with pytest.raises(ValueError, match="cloud_bin_1.pth"):
+        ds[0]
+    ds = ThreeDMatchPairs(root, "3DMatch", skip_corrupt=True)
+    with pytest.warns(UserWarning, match="skipping corrupt pair 0"):
+        s = ds[0]
+    assert (s["ref_frame"], s["src_frame"]) == (0, 2) and ds.skipped == 1
+
+
+def test_point_limit_is_deterministic_per_generator(root):
+    ds = ThreeDMatchPairs(root, "3DMatch", point_limit=50, train=True)
+    a = ds.sample(0, np.random.default_rng(0))["ref_points"]
+    b = ds.sample(0, np.random.default_rng(0))["ref_points"]
+    c = ds.sample(0, np.random.default_rng(1))["ref_points"]
+    assert a.shape == (50, 3) and np.array_equal(a, b) and not np.array_equal(a, c)
+    np.testing.assert_array_equal(ds[0]["ref_points"], ds[0]["ref_points"])

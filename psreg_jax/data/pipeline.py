@@ -37,7 +37,8 @@ class PipelineConfig:
     max_gt_correspondences: int = 4096
     num_targets: int = 128  # fine-stage training pairs (overlap > target_overlap)
     target_overlap: float = 0.1
-    prior: str = "none"  # none | gt: prior correspondences and anchors from this source
+    prior: str = "none"  # none | gt | noisy_gt: prior correspondences and anchors from this source
+    prior_noise: tuple[float, float, float] = (15.0, 0.1, 0.3)  # noisy_gt: degrees, translation, outlier p
 
 
 class SyntheticPairs:
@@ -54,6 +55,14 @@ class SyntheticPairs:
         return {"ref_points": ref, "src_points": src, "transform": t, "index": int(i)}
 
 
+def load_sample(source, index: int, rng: np.random.Generator | None) -> dict:
+    """`source.sample(i, rng)` where the source draws per-epoch randomness (crops, point limits),
+    else `source[i]`; rng None = the source's deterministic evaluation sample."""
+    if rng is not None and hasattr(source, "sample"):
+        return source.sample(index, rng)
+    return source[index]
+
+
 def augment(sample: dict, rng: np.random.Generator, rotation: float, noise: float) -> dict:
     """GeoTransformer's augmentation: rotate ref or src (coin flip) by Euler zyx angles
     U[0, 2 pi * rotation), update the transform, then add U[-noise/2, noise/2] noise to both."""
@@ -68,6 +77,25 @@ def augment(sample: dict, rng: np.random.Generator, rotation: float, noise: floa
     ref += (rng.random(ref.shape) - 0.5) * noise
     src += (rng.random(src.shape) - 0.5) * noise
     return {**sample, "ref_points": ref, "src_points": src, "transform": t}
+
+
+def noisy_prior(t: np.ndarray, rng: np.random.Generator, max_deg: float, max_trans: float,
+                outlier: float) -> np.ndarray:
+    """An imperfect prior: T_gt followed by a rotation of angle U[0, max_deg] about a random axis
+    and a translation of length U[0, max_trans]; with probability `outlier` a random rigid motion
+    instead (a failed prior)."""
+    if rng.random() < outlier:
+        out = np.eye(4)
+        out[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+        out[:3, 3] = t[:3, 3] + rng.uniform(-1, 1, 3) * max(max_trans, 1e-6) * 5
+        return out
+    axis = rng.standard_normal(3)
+    axis /= np.linalg.norm(axis)
+    delta = np.eye(4)
+    delta[:3, :3] = Rotation.from_rotvec(axis * np.deg2rad(rng.uniform(0, max_deg))).as_matrix()
+    d = rng.standard_normal(3)
+    delta[:3, 3] = d / np.linalg.norm(d) * rng.uniform(0, max_trans)
+    return delta @ t
 
 
 def preprocess(sample: dict, rng: np.random.Generator, pyramid: PyramidConfig, cfg: PipelineConfig,
@@ -91,8 +119,10 @@ def preprocess(sample: dict, rng: np.random.Generator, pyramid: PyramidConfig, c
     if cfg.prior == "gt":
         prior_t, _ = training_prior(pair, t, t)
         prior = prior_arrays(pair, prior_t, prior_cfg)
+    elif cfg.prior == "noisy_gt":
+        prior = prior_arrays(pair, noisy_prior(t, rng, *cfg.prior_noise), prior_cfg)
     elif cfg.prior != "none":
-        raise ValueError(f"pipeline prior must be 'none' or 'gt', got {cfg.prior!r}")
+        raise ValueError(f"pipeline prior must be 'none', 'gt' or 'noisy_gt', got {cfg.prior!r}")
     return {"pair": pair, "prior": prior, "transform": t.astype(np.float32), "index": int(sample.get("index", -1)),
             "target_ref_idx": ref_t, "target_src_idx": src_t, "target_mask": valid_t, **gt}
 
@@ -110,10 +140,11 @@ def collate(elements: Sequence[dict], rule: BucketRule) -> dict[str, Any]:
 def make_dataset(source, pyramid: PyramidConfig, rule: BucketRule, cfg: PipelineConfig,
                  prior_cfg: PriorConfig = PriorConfig(), train: bool = True) -> grain.IterDataset:
     """The full pipeline as a grain IterDataset of padded batches."""
-    ds = grain.MapDataset.source(source).seed(cfg.seed)
+    ds = grain.MapDataset.range(len(source)).seed(cfg.seed)
     if train and cfg.shuffle:
         ds = ds.shuffle()
     ds = ds.repeat(cfg.num_epochs) if train else ds
+    ds = ds.random_map(lambda i, rng: load_sample(source, int(i), rng if train else None))
     if train and cfg.augment:
         ds = ds.random_map(lambda s, rng: augment(s, rng, cfg.rotation, cfg.noise))
     ds = ds.random_map(lambda s, rng: preprocess(s, rng, pyramid, cfg, prior_cfg))

@@ -15,6 +15,8 @@ from __future__ import annotations
 import pathlib
 import pickle
 import re
+import warnings
+import zlib
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -87,15 +89,29 @@ def load_metadata(path: str | pathlib.Path) -> list[PairInfo]:
     return pairs
 
 
+def read_npy_points(path: pathlib.Path) -> np.ndarray:
+    """A fragment stored as an [N, 3] .npy array (the packaged real-scan fragments)."""
+    try:
+        points = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: corrupt .npy fragment ({e})") from None
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) == 0:
+        raise ValueError(f"{path}: expected a non-empty [N, 3] array, got shape {points.shape}")
+    return points.astype(np.float64)
+
+
 class ThreeDMatchPairs:
     """Random-access 3DMatch pairs: `ds[i]` -> dict(ref_points, src_points, transform, scene, ...).
 
+    skip_corrupt: a corrupt or empty fragment is skipped (the next pair is returned) with a counted
+    warning instead of raising.
     point_limit: in training (`train=True`) a cloud with more points is randomly subsampled to it
     (GeoTransformer: 30000); at test all points are kept.
     """
 
     def __init__(self, root: str | pathlib.Path, split: str, point_limit: int | None = 30000,
-                 train: bool | None = None, metadata: str | pathlib.Path | None = None):
+                 train: bool | None = None, metadata: str | pathlib.Path | None = None,
+                 skip_corrupt: bool = False):
         self.root = pathlib.Path(root)
         if not self.root.is_dir():
             raise FileNotFoundError(f"3DMatch root not found: {self.root} (expected data/ and metadata/ inside)")
@@ -104,6 +120,7 @@ class ThreeDMatchPairs:
         self.split = split
         self.train = (split == "train") if train is None else train
         self.point_limit = point_limit
+        self.skip_corrupt, self.skipped = skip_corrupt, 0
         self.pairs = load_metadata(metadata or self.root / "metadata" / f"{split}.pkl")
 
     def __len__(self) -> int:
@@ -128,15 +145,31 @@ class ThreeDMatchPairs:
         return missing
 
     def load_points(self, rel: str, rng: np.random.Generator | None) -> np.ndarray:
-        points = read_pth_points(self.resolve(rel))
+        path = self.resolve(rel)
+        points = read_npy_points(path) if path.suffix == ".npy" else read_pth_points(path)
         if self.train and self.point_limit is not None and points.shape[0] > self.point_limit:
-            rng = rng or np.random.default_rng()
+            rng = rng or np.random.default_rng(zlib.crc32(rel.encode()))  # deterministic without a generator
             points = points[rng.permutation(points.shape[0])[: self.point_limit]]
         return points
+
+    def sample(self, index: int, rng: np.random.Generator | None = None) -> dict[str, Any]:
+        return self.__getitem__(index, rng)
 
     def __getitem__(self, index: int, rng: np.random.Generator | None = None) -> dict[str, Any]:
         if not 0 <= index < len(self.pairs):
             raise IndexError(f"pair {index} out of range for {len(self.pairs)} pairs")
+        if not self.skip_corrupt:
+            return self._load(index, rng)
+        for k in range(len(self.pairs)):  # the next readable pair, deterministically
+            try:
+                return self._load((index + k) % len(self.pairs), rng)
+            except ValueError as e:
+                self.skipped += 1
+                warnings.warn(f"skipping corrupt pair {(index + k) % len(self.pairs)} ({e}); "
+                              f"{self.skipped} skipped so far", stacklevel=2)
+        raise ValueError(f"every pair of {self.root} is unreadable")
+
+    def _load(self, index: int, rng: np.random.Generator | None) -> dict[str, Any]:
         p = self.pairs[index]
         return {
             "ref_points": self.load_points(p.ref_path, rng), "src_points": self.load_points(p.src_path, rng),

@@ -1,0 +1,184 @@
+"""Register your own clouds: `psreg_jax.register(source, target)` and the reusable `Registrar`.
+
+    result = psreg_jax.register("scan_a.ply", "scan_b.ply")        # the shipped demo model
+    result.transform                                               # [4, 4], maps source onto target
+
+Inputs are NumPy [N, 3] arrays or file paths (.ply .pcd .xyz .npy .pth). The work outside `jit`
+(pyramid, neighbours, priors) runs in NumPy; the model runs through the cached jitted
+`registration_fn`, one compile per padded bucket, so a second call of the same size is fast.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import time
+from typing import Any
+
+import ml_collections
+import numpy as np
+
+from psreg_jax.checkpoints import CheckpointError, check_compatible, load_model
+from psreg_jax.config import bucket_rule, model_config, prior_config, pyramid_config
+
+DEFAULT_CHECKPOINT = pathlib.Path(__file__).parent / "model" / "data" / "demo_packaged_objects.psreg"
+
+
+@dataclasses.dataclass
+class Registration:
+    """What a registration returns. transform maps the source onto the target (4x4)."""
+
+    transform: np.ndarray
+    valid: bool  # the model found enough correspondences for LGR
+    inlier_ratio: float  # correspondences within acceptance_radius under `transform`
+    target_points: np.ndarray  # [C, 3] correspondences, target side
+    source_points: np.ndarray  # [C, 3]
+    scores: np.ndarray  # [C]
+    prior_transform: np.ndarray | None
+    iterations: int
+    timings: dict[str, float]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"transform": self.transform.tolist(), "valid": bool(self.valid),
+                "inlier_ratio": float(self.inlier_ratio), "num_correspondences": int(len(self.scores)),
+                "prior_transform": None if self.prior_transform is None else self.prior_transform.tolist(),
+                "iterations": self.iterations, "timings_s": self.timings}
+
+
+def uses_prior(c: ml_collections.ConfigDict) -> bool:
+    return c.model.moe == "prior" or bool(c.model.one_way_attention)
+
+
+def expected_variables(c: ml_collections.ConfigDict):
+    """The variable tree (shapes only, `jax.eval_shape`) of the model a config describes."""
+    import jax
+
+    from psreg_jax.data.synthetic import fragment_pair
+    from psreg_jax.geometry import build_pair_pyramid, collate_pairs
+    from psreg_jax.inference import init_variables
+    from psreg_jax.priors.encode import prior_arrays
+
+    pyr = pyramid_config(c)
+    ref, src, _ = fragment_pair(1200, seed=0)
+    scale = pyr.init_voxel_size / 0.025  # a room corner at the model's resolution
+    pair = build_pair_pyramid(ref * scale, src * scale, pyr)
+    priors = [prior_arrays(pair, np.eye(4), prior_config(c))] if uses_prior(c) else None
+    batch = collate_pairs([pair], bucket_rule(c), priors=priors)
+    return jax.eval_shape(lambda: init_variables(model_config(c), batch))
+
+
+class Registrar:
+    """A model with its config, ready to register pairs (compiled functions cached per bucket)."""
+
+    def __init__(self, variables, config: ml_collections.ConfigDict, info: dict | None = None):
+        self.variables, self.config, self.info = variables, config, info or {}
+        self.model_config = model_config(config)
+        self.pyramid_config = pyramid_config(config)
+        self.rule = bucket_rule(config)
+        self.prior_config = prior_config(config)
+
+    @classmethod
+    def load(cls, checkpoint: str | pathlib.Path | None = None) -> "Registrar":
+        """From a workdir or an export file; None = the demo model shipped in the package."""
+        path = pathlib.Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
+        if not path.exists():
+            raise CheckpointError(f"checkpoint not found: {path}" + (
+                "" if checkpoint is not None else " (the package was installed without its default model)"))
+        variables, config, info = load_model(path)
+        reg = cls(variables, config, info)
+        reg.check()
+        return reg
+
+    def check(self) -> None:
+        """Raise CheckpointError if the weights do not fit the config's architecture."""
+        expected = expected_variables(self.config)
+        check_compatible({"params": self.variables["params"]}, {"params": expected["params"]},
+                         f"checkpoint {self.info.get('source', '')}")
+
+    def prior_source(self, prior):
+        from psreg_jax.priors.sources import FPFHRansacPrior, make_prior_source
+
+        if prior is None:
+            prior = self.config.prior.eval_source
+        if isinstance(prior, np.ndarray) or isinstance(prior, (list, tuple)):
+            t = np.asarray(prior, np.float64)
+            return lambda ref, src, **_: t
+        if prior in ("none", "identity"):
+            return make_prior_source("identity")
+        if prior == "fpfh":
+            return FPFHRansacPrior(voxel_size=self.config.eval.fpfh_voxel if "eval" in self.config else 0.05)
+        if prior == "gt":
+            return make_prior_source("gt")
+        if callable(prior):
+            return prior
+        raise ValueError(f"prior must be 'fpfh', 'identity', 'none', a [4, 4] array or a callable, got {prior!r}")
+
+    def register_arrays(self, target: np.ndarray, source: np.ndarray, prior=None, iterations: int | None = None,
+                        **prior_info) -> Registration:
+        """Register source [M, 3] onto target [N, 3] (both float, metres for 3DMatch-scale models)."""
+        from psreg_jax.geometry import build_pair_pyramid, collate_pairs
+        from psreg_jax.inference import register_batch
+        from psreg_jax.priors.sources import iterative_registration
+
+        timings = {}
+        t0 = time.perf_counter()
+        pair = build_pair_pyramid(target, source, self.pyramid_config)
+        timings["preprocess"] = time.perf_counter() - t0
+        prior_t = None
+        if uses_prior(self.config):
+            t1 = time.perf_counter()
+            prior_t = np.asarray(self.prior_source(prior)(target, source, **prior_info), np.float64)
+            timings["prior"] = time.perf_counter() - t1
+            n = iterations or self.config.prior.iterations
+            t1 = time.perf_counter()
+            out = iterative_registration(self.variables, self.model_config, pair, prior_t, self.prior_config,
+                                         self.rule, n)[-1]
+        else:
+            n = 1
+            t1 = time.perf_counter()
+            out = {k: v[0] for k, v in register_batch(self.variables, collate_pairs([pair], self.rule),
+                                                       self.model_config).items()}
+        timings["model"] = time.perf_counter() - t1
+        timings["total"] = time.perf_counter() - t0
+        m = np.asarray(out["corr_valid"], bool)
+        ref_c, src_c = np.asarray(out["ref_corr_points"])[m], np.asarray(out["src_corr_points"])[m]
+        t = np.asarray(out["transform"], np.float64)
+        if len(src_c):
+            res = np.linalg.norm(src_c @ t[:3, :3].T + t[:3, 3] - ref_c, axis=1)
+            ir = float(np.mean(res < self.model_config.acceptance_radius))
+        else:
+            ir = 0.0
+        return Registration(t, bool(out["valid"]), ir, ref_c, src_c, np.asarray(out["corr_scores"])[m],
+                            prior_t, n, timings)
+
+
+_CACHE: dict[str, Registrar] = {}
+
+
+def register(source, target, *, checkpoint=None, params=None, config: ml_collections.ConfigDict | None = None,
+             prior=None, iterations: int | None = None) -> Registration:
+    """Register `source` onto `target` (arrays [N, 3] or file paths); returns a `Registration`.
+
+    checkpoint: a training workdir or an export file (default: the shipped demo model, trained on
+    packaged objects in the unit sphere; 3DMatch-scale use needs trained or converted weights).
+    params/config: in-memory variables and their config instead of a checkpoint.
+    prior: 'fpfh' | 'identity' | a [4, 4] array (default: the config's prior.eval_source).
+    iterations: prior-guided passes (default: the config's prior.iterations).
+    """
+    from psreg_jax.io import load_points
+
+    if params is not None:
+        if config is None:
+            raise ValueError("params given without their config")
+        reg = Registrar(params if "params" in params else {"params": params}, config)
+    else:
+        key = str(checkpoint)
+        if key not in _CACHE:
+            _CACHE[key] = Registrar.load(checkpoint)
+        reg = _CACHE[key]
+    src = load_points(source, "source") if not isinstance(source, np.ndarray) else source
+    tgt = load_points(target, "target") if not isinstance(target, np.ndarray) else target
+    from psreg_jax.io import check_points
+
+    src, tgt = check_points(src, "source"), check_points(tgt, "target")
+    return reg.register_arrays(tgt, src, prior=prior, iterations=iterations)

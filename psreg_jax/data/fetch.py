@@ -1,0 +1,211 @@
+"""Fetch the packaged real data and build its datasets: `python -m psreg_jax.data.fetch`.
+
+  objects: CGAL's libcgal-demo meshes (Debian .deb, unpacked, not installed) and pybullet's
+           random_urdfs (PyPI wheel, only the data is used) -> <cache>/objects/<split>.h5
+  scans:   python3-pcl's example clouds (Debian .deb) -> <cache>/scans/{data,metadata}
+
+Package versions are pinned and every unpacked file is checked against a pinned digest, so an
+update upstream cannot silently change the benchmark. Re-running is a no-op once a part is built.
+Offline: put the package files in <cache>/downloads/ (names printed on failure) and re-run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import io
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import tarfile
+import urllib.request
+import zipfile
+
+from tqdm.auto import tqdm
+
+from psreg_jax.data import packaged
+
+DEBIAN = "http://deb.debian.org/debian/pool/main"
+CGAL_DEB = ("libcgal-demo_5.5.1-2_all.deb", f"{DEBIAN}/c/cgal/libcgal-demo_5.5.1-2_all.deb",
+            "78b09b23d4d6d1bf15552a1060b419ab3fc09918486462faed197e5fc6ac3735")
+PCL_DEB = ("python3-pcl_0.3.0~rc1+dfsg-14+b2_amd64.deb",
+           f"{DEBIAN}/p/python-pcl/python3-pcl_0.3.0~rc1+dfsg-14+b2_amd64.deb",
+           "64de9bb742996e7c8a55c0cb22422dacbf69c003894cc98d33f601c4e486667e")
+PYBULLET = "pybullet==3.2.7"
+PCL_EXAMPLES = "usr/share/doc/python3-pcl/examples/"
+# digest over the sorted (name, sha256) of the files each source contributes (see `_tree_digest`)
+PINNED = {
+    "cgal": "384c0d32f3e473de4b02e4907addd0f7ce1cf94ee8b2919b88f8b2f130504a0f",
+    "pybullet": "47c1ea601ee74e3c46bcb2ddeaa13d601141e30523c80ddfcfc99732c02790ee",
+    "pcl": "2400190a906a43aa26af9c2efc130b808aed32fa5335d68d306eb67ec3ed33e5",
+}
+BUILD_VERSION = 2  # bump when packaged.py's sampling or cutting protocol changes
+
+
+class FetchError(RuntimeError):
+    """A package that could not be obtained (message says how to provide it by hand)."""
+
+
+def default_cache_dir() -> pathlib.Path:
+    if os.environ.get("PSREG_CACHE"):
+        return pathlib.Path(os.environ["PSREG_CACHE"])
+    base = os.environ.get("XDG_CACHE_HOME") or pathlib.Path.home() / ".cache"
+    return pathlib.Path(base) / "psreg_jax"
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _tree_digest(folder: pathlib.Path) -> str:
+    h = hashlib.sha256()
+    for f in sorted(p for p in folder.rglob("*") if p.is_file() and not p.name.startswith(".")):
+        h.update(f"{f.relative_to(folder).as_posix()}:{_sha256(f.read_bytes())}\n".encode())
+    return h.hexdigest()
+
+
+def _download(name: str, url: str, sha256: str, downloads: pathlib.Path) -> pathlib.Path:
+    path = downloads / name
+    if not path.is_file():
+        downloads.mkdir(parents=True, exist_ok=True)
+        try:
+            with urllib.request.urlopen(url, timeout=60) as r, open(path.with_suffix(".part"), "wb") as f:
+                total = int(r.headers.get("content-length") or 0)
+                with tqdm(total=total, unit="B", unit_scale=True, desc=name, leave=False) as bar:
+                    while chunk := r.read(1 << 20):
+                        f.write(chunk)
+                        bar.update(len(chunk))
+            path.with_suffix(".part").rename(path)
+        except OSError as e:
+            path.with_suffix(".part").unlink(missing_ok=True)
+            raise FetchError(f"cannot download {url} ({e}); download it by hand to {path} and re-run") from None
+    if _sha256(path.read_bytes()) != sha256:
+        raise FetchError(f"{path}: checksum mismatch (expected sha256 {sha256}); delete it and re-run")
+    return path
+
+
+def _deb_data(deb: pathlib.Path) -> tarfile.TarFile:
+    """The data.tar.* member of a Debian package (an `ar` archive), opened as a tar file."""
+    raw = deb.read_bytes()
+    if not raw.startswith(b"!<arch>\n"):
+        raise FetchError(f"{deb}: not a Debian package")
+    pos = 8
+    while pos < len(raw):
+        name = raw[pos:pos + 16].decode().strip().rstrip("/")
+        size = int(raw[pos + 48:pos + 58].decode().strip())
+        body = raw[pos + 60:pos + 60 + size]
+        if name.startswith("data.tar"):
+            return tarfile.open(fileobj=io.BytesIO(body), mode="r:*")
+        pos += 60 + size + (size % 2)
+    raise FetchError(f"{deb}: no data.tar member")
+
+
+def _pybullet_wheel(downloads: pathlib.Path) -> pathlib.Path:
+    found = sorted(downloads.glob("pybullet-3.2.7-*.whl"))
+    if found:
+        return found[0]
+    downloads.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:", PYBULLET, "-d", str(downloads)]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    found = sorted(downloads.glob("pybullet-3.2.7-*.whl"))
+    if res.returncode != 0 or not found:
+        raise FetchError(f"cannot download {PYBULLET} with pip ({res.stderr.strip().splitlines()[-1:] or 'no wheel'}); "
+                         f"put a pybullet-3.2.7 wheel in {downloads} and re-run")
+    return found[0]
+
+
+def _check(name: str, folder: pathlib.Path) -> None:
+    got = _tree_digest(folder)
+    if PINNED[name] != got:
+        raise FetchError(f"{name}: unpacked files differ from the pinned version (digest {got}); "
+                         f"delete {folder} and re-run")
+
+
+def fetch_objects(cache: pathlib.Path) -> pathlib.Path:
+    raw = cache / "raw"
+    downloads = cache / "downloads"
+    cgal = raw / "cgal"
+    if not (cgal / ".done").is_file():
+        deb = _download(*CGAL_DEB, downloads)
+        data_tgz = _deb_data(deb).extractfile("./usr/share/doc/libcgal-dev/data.tar.gz").read()
+        cgal.mkdir(parents=True, exist_ok=True)
+        with tarfile.open(fileobj=io.BytesIO(data_tgz), mode="r:gz") as tar:
+            for name in packaged.CGAL_OBJECTS:
+                (cgal / name).write_bytes(tar.extractfile(f"data/meshes/{name}").read())
+        _check("cgal", cgal)
+        (cgal / ".done").touch()
+    pyb = raw / "pybullet"
+    if not (pyb / ".done").is_file():
+        wheel = _pybullet_wheel(downloads)
+        pyb.mkdir(parents=True, exist_ok=True)
+        with zipfile.ZipFile(wheel) as z:
+            for i in range(1000):
+                member = f"pybullet_data/random_urdfs/{i:03d}/{i:03d}.obj"
+                (pyb / f"{i:03d}.obj").write_bytes(z.read(member))
+        _check("pybullet", pyb)
+        (pyb / ".done").touch()
+    out = cache / "objects"
+    stamp = out / "build.json"
+    if not (stamp.is_file() and json.loads(stamp.read_text()).get("version") == BUILD_VERSION):
+        total = 1000 + len(packaged.CGAL_OBJECTS)
+        with tqdm(total=total, desc="sampling meshes", unit="mesh") as bar:
+            counts = packaged.build_objects(raw, out, progress=bar)
+        stamp.write_text(json.dumps({"version": BUILD_VERSION, "shapes": counts}, indent=1))
+    return out
+
+
+def fetch_scans(cache: pathlib.Path) -> pathlib.Path:
+    pcl = cache / "raw" / "pcl"
+    if not (pcl / ".done").is_file():
+        deb = _download(*PCL_DEB, cache / "downloads")
+        with _deb_data(deb) as tar:
+            for m in tar.getmembers():
+                name = m.name.removeprefix("./")
+                if m.isfile() and name.startswith(PCL_EXAMPLES) and name.endswith(".pcd"):
+                    dest = pcl / name[len(PCL_EXAMPLES):]
+                    dest.parent.mkdir(parents=True, exist_ok=True)
+                    dest.write_bytes(tar.extractfile(m).read())
+        _check("pcl", pcl)
+        (pcl / ".done").touch()
+    out = cache / "scans"
+    stamp = out / "build.json"
+    if not (stamp.is_file() and json.loads(stamp.read_text()).get("version") == BUILD_VERSION):
+        with tqdm(total=len(packaged.SCAN_SCENES), desc="cutting scans", unit="scene") as bar:
+            counts = packaged.build_scans(pcl, out, progress=bar)
+        stamp.write_text(json.dumps({"version": BUILD_VERSION, "pairs": counts}, indent=1))
+    return out
+
+
+def fetch(cache_dir: str | pathlib.Path | None = None, only: str | None = None) -> dict[str, pathlib.Path]:
+    """Fetch and build; returns {"objects": folder, "scans": folder} for what was asked."""
+    cache = pathlib.Path(cache_dir) if cache_dir else default_cache_dir()
+    cache.mkdir(parents=True, exist_ok=True)
+    out = {}
+    if only in (None, "objects"):
+        out["objects"] = fetch_objects(cache)
+    if only in (None, "scans"):
+        out["scans"] = fetch_scans(cache)
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m psreg_jax.data.fetch", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cache-dir", default=None, help=f"where to keep everything (default {default_cache_dir()}, "
+                                                      "or $PSREG_CACHE)")
+    ap.add_argument("--only", choices=("objects", "scans"), default=None, help="fetch one part only")
+    args = ap.parse_args(argv)
+    try:
+        paths = fetch(args.cache_dir, args.only)
+    except FetchError as e:
+        print(f"fetch: {e}", file=sys.stderr)
+        return 2
+    for k, v in paths.items():
+        print(f"{k}: {v}  ({(v / 'build.json').read_text().strip()})".replace("\n", " "))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

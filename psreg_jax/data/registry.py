@@ -1,0 +1,58 @@
+"""Config -> dataset: `make_source(config, split)` for every `data.dataset` the configs name."""
+
+from __future__ import annotations
+
+import pathlib
+
+import ml_collections
+
+DATASETS = ("3dmatch", "modelnet", "packaged_objects", "packaged_scans", "synthetic")
+
+
+def _packaged_root(c: ml_collections.ConfigDict, part: str) -> pathlib.Path:
+    if c.data.root:
+        return pathlib.Path(c.data.root)
+    from psreg_jax.data.fetch import default_cache_dir
+
+    return default_cache_dir() / part
+
+
+def protocol(c: ml_collections.ConfigDict):
+    from psreg_jax.data.modelnet import ModelNetProtocol
+
+    return ModelNetProtocol(name=c.data.protocol, p_keep=tuple(c.data.p_keep), num_points=c.data.num_points,
+                            rotation_deg=c.data.rotation_deg)
+
+
+def make_source(c: ml_collections.ConfigDict, split: str | None = None, train: bool = True):
+    """The random-access pair source of `c.data` for `split` (default: c.data.train_split)."""
+    d = c.data
+    split = split or d.train_split
+    if d.dataset == "synthetic":
+        seed = c.seed if train else c.seed + 1
+        return SyntheticPairsFactory(d.synthetic_pairs, d.synthetic_points, seed)
+    if d.dataset in ("3dmatch", "packaged_scans"):
+        from psreg_jax.data.threedmatch import ThreeDMatchPairs
+
+        root = d.root if d.dataset == "3dmatch" else _packaged_root(c, "scans")
+        ds = ThreeDMatchPairs(root, split, point_limit=d.point_limit, train=train, skip_corrupt=d.skip_corrupt)
+        missing = ds.missing_fragments()
+        if missing:
+            raise FileNotFoundError(f"{len(missing)} fragment(s) referenced by {root}/metadata/{split}.pkl are "
+                                    f"missing, e.g. {missing[:3]}")
+        return ds
+    if d.dataset == "modelnet":
+        from psreg_jax.data.modelnet import modelnet_pairs
+
+        return modelnet_pairs(d.root, split, protocol(c), deterministic=not train)
+    if d.dataset == "packaged_objects":
+        from psreg_jax.data.packaged import packaged_objects
+
+        return packaged_objects(_packaged_root(c, "objects"), split, protocol(c), deterministic=not train)
+    raise ValueError(f"data.dataset must be one of {DATASETS}, got {d.dataset!r}")
+
+
+def SyntheticPairsFactory(n, points, seed):
+    from psreg_jax.data.pipeline import SyntheticPairs
+
+    return SyntheticPairs(n, points, seed=seed)

@@ -1,0 +1,161 @@
+"""Register two point clouds from the command line.
+
+    python -m psreg_jax.register SOURCE TARGET [--checkpoint CKPT] [--prior fpfh|identity|FILE]
+        [--iterations N] [--out result.json] [--plot result.png] [--save-aligned aligned.ply]
+
+SOURCE and TARGET are .ply .pcd .xyz .txt .npy or .pth files; the estimated transform maps SOURCE
+onto TARGET. Without --checkpoint the demo model shipped in the package is used: it was trained
+on packaged objects scaled into the unit sphere, so it fits object-sized inputs in those units;
+3DMatch-scale scans (metres, ~2.5 cm spacing) need trained or converted weights
+(see README: importing official GeoTransformer weights). Errors print one line and exit 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import sys
+import tempfile
+import types
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m psreg_jax.register", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("source", help="the cloud to move (.ply .pcd .xyz .txt .npy .pth)")
+    p.add_argument("target", help="the cloud it is aligned to")
+    p.add_argument("--checkpoint", help="a training workdir or an export file (default: the shipped demo model)")
+    p.add_argument("--prior", default=None,
+                   help="prior transform for prior-guided models: 'fpfh' (FPFH + RANSAC), 'identity', or a "
+                        "file holding a 4x4 matrix (.npy or text); default: the model config's prior")
+    p.add_argument("--iterations", type=int, default=None,
+                   help="prior-guided passes, each using the previous estimate as prior (default: config)")
+    p.add_argument("--voxel-size", type=float, default=None,
+                   help="voxelise both inputs at this size first (use when the scale check suggests it)")
+    p.add_argument("--no-scale-check", action="store_true", help="do not warn about units / density")
+    p.add_argument("--out", help="write the result (transform, inlier ratio, timings) as JSON")
+    p.add_argument("--plot", help="write a before/after picture (PNG)")
+    p.add_argument("--save-aligned", help="write the source moved by the estimate (.ply .pcd .npy .xyz)")
+    p.add_argument("--debug", action="store_true", help="show the full traceback on errors")
+    return p
+
+
+def _prior(arg):
+    if arg is None or arg in ("fpfh", "identity", "none"):
+        return arg
+    import numpy as np
+
+    path = pathlib.Path(arg)
+    if not path.is_file():
+        raise ValueError(f"--prior: {arg!r} is neither fpfh / identity nor an existing file")
+    t = np.load(path) if path.suffix == ".npy" else np.loadtxt(path)
+    t = np.asarray(t, np.float64)
+    if t.shape != (4, 4):
+        raise ValueError(f"--prior {path}: expected a 4x4 matrix, got shape {t.shape}")
+    return t
+
+
+def _write_atomic(path: pathlib.Path, write) -> pathlib.Path:
+    """Write through a temporary file in the same folder (so a failure leaves nothing behind)."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=path.suffix, prefix=".tmp-")
+    os.close(fd)
+    try:
+        write(pathlib.Path(tmp))
+    except BaseException:
+        pathlib.Path(tmp).unlink(missing_ok=True)
+        raise
+    return pathlib.Path(tmp)
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from psreg_jax.io import load_points, save_points, scale_warning
+
+    for opt in ("out", "plot", "save_aligned"):
+        v = getattr(args, opt)
+        if v and not pathlib.Path(v).absolute().parent.is_dir():
+            raise ValueError(f"--{opt.replace('_', '-')}: folder {pathlib.Path(v).absolute().parent} does not exist")
+    if args.iterations is not None and args.iterations < 1:
+        raise ValueError(f"--iterations must be >= 1, got {args.iterations}")
+    source = load_points(args.source, "source")
+    target = load_points(args.target, "target")
+    prior = _prior(args.prior)
+    from psreg_jax.api import Registrar  # imports jax: after the cheap checks
+    from psreg_jax.geometry.grid import grid_subsample
+
+    reg = Registrar.load(args.checkpoint)
+    if args.voxel_size:
+        source = np.asarray(grid_subsample(source.astype(np.float32), args.voxel_size), np.float64)
+        target = np.asarray(grid_subsample(target.astype(np.float32), args.voxel_size), np.float64)
+    if not args.no_scale_check:
+        for pts, what in ((source, "source"), (target, "target")):
+            w = scale_warning(pts, reg.pyramid_config.init_voxel_size, what)
+            if w:
+                print(f"warning: {w}", file=sys.stderr)
+    result = reg.register_arrays(target, source, prior=prior, iterations=args.iterations)
+    temps = []
+    try:
+        if args.out:
+            payload = {"source": str(args.source), "target": str(args.target), **result.to_json(),
+                       "model": reg.info}
+            temps.append((_write_atomic(pathlib.Path(args.out), lambda p: p.write_text(json.dumps(payload, indent=1))),
+                          args.out))
+        if args.plot:
+            from psreg_jax.viz import plot_registration
+
+            title = f"{pathlib.Path(args.source).name} -> {pathlib.Path(args.target).name}"
+            temps.append((_write_atomic(pathlib.Path(args.plot), lambda p: plot_registration(
+                p, target, source, result.transform, (result.target_points, result.source_points), title)), args.plot))
+        if args.save_aligned:
+            moved = source @ result.transform[:3, :3].T + result.transform[:3, 3]
+            temps.append((_write_atomic(pathlib.Path(args.save_aligned), lambda p: save_points(p, moved)),
+                          args.save_aligned))
+    except BaseException:
+        for tmp, _ in temps:
+            tmp.unlink(missing_ok=True)
+        raise
+    for tmp, final in temps:
+        tmp.replace(final)
+    np.set_printoptions(precision=6, suppress=True)
+    print(f"transform (source -> target):\n{result.transform}")
+    print(f"valid: {result.valid}  correspondences: {len(result.scores)}  inlier ratio: {result.inlier_ratio:.3f}  "
+          f"time: {result.timings['total']:.2f} s")
+    if not result.valid:
+        print("warning: too few correspondences for a reliable estimate", file=sys.stderr)
+    return 0
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.debug:
+        return run(args)
+    from psreg_jax.checkpoints import CheckpointError
+
+    try:
+        return run(args)
+    except (ValueError, FileNotFoundError, CheckpointError, OSError) as e:
+        print(f"register: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("register: interrupted", file=sys.stderr)
+        return 130
+
+
+class _CallableModule(types.ModuleType):
+    """`import psreg_jax.register` shadows the package's `register` function with this module;
+    keep `psreg_jax.register(source, target)` working either way."""
+
+    def __call__(self, source, target, **kwargs):
+        from psreg_jax.api import register
+
+        return register(source, target, **kwargs)
+
+
+sys.modules[__name__].__class__ = _CallableModule
+
+
+if __name__ == "__main__":
+    sys.exit(main())

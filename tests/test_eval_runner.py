@@ -1,0 +1,111 @@
+"""The benchmark evaluator: metric definitions on hand-made cases, and whole runs on tiny data."""
+
+import json
+import subprocess
+import sys
+import pathlib
+
+import numpy as np
+import pytest
+
+from psreg_jax.config import load_config_file
+from psreg_jax.eval_runner import (chamfer_predator, inlier_ratio, markdown_table, rmse_under, run_evaluation,
+                                   summarize)
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_chamfer_is_zero_for_the_true_transform_and_matches_a_hand_computation():
+    raw = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    t_gt = np.eye(4)
+    t_gt[:3, 3] = [0.5, 0, 0]  # src -> ref
+    src = raw - [0.5, 0, 0]
+    ref = raw.copy()
+    assert chamfer_predator(t_gt, t_gt, src, ref, raw) == pytest.approx(0.0)
+    t_est = np.eye(4)
+    t_est[:3, 3] = [0.6, 0, 0]  # 0.1 too far along x
+    # src under t_est: raw + 0.1 x -> squared NN distances to raw: 0.01 each; the other direction
+    # compares ref with raw moved by t_est t_gt^-1 (= +0.1 x): again 0.01 each
+    assert chamfer_predator(t_est, t_gt, src, ref, raw) == pytest.approx(0.02)
+
+
+def test_rmse_and_inlier_ratio():
+    src = np.array([[0.0, 0, 0], [2, 0, 0]])
+    t = np.eye(4)
+    t[:3, 3] = [0.3, 0, 0]
+    assert rmse_under(t, np.eye(4), src) == pytest.approx(0.3)
+    ref_c = np.array([[0.0, 0, 0], [1, 0, 0]])
+    src_c = np.array([[0.05, 0, 0], [1.2, 0, 0]])
+    assert inlier_ratio(ref_c, src_c, np.eye(4)) == 0.5
+
+
+def test_summaries():
+    rows = [{"rre": 1.0, "rte": 0.01, "success": True, "time_s": 1.0, "cd": 0.1},
+            {"rre": 9.0, "rte": 0.2, "success": False, "time_s": 3.0, "cd": 0.3}]
+    s = summarize(rows, "objects")
+    assert s["success_rate"] == 0.5 and s["rre_median"] == 5.0 and s["cd_mean"] == pytest.approx(0.2)
+    rows = [{"rre": 1.0, "rte": 0.01, "success": True, "time_s": 1.0, "scene": "a", "ir": 0.5},
+            {"rre": 9.0, "rte": 0.2, "success": False, "time_s": 3.0, "scene": "b", "ir": 0.01},
+            {"rre": 9.0, "rte": 0.2, "success": True, "time_s": 3.0, "scene": "b", "ir": 0.2}]
+    s = summarize(rows, "scans")
+    assert s["rr"] == pytest.approx(2 / 3) and s["rr_per_scene_mean"] == pytest.approx(0.75)
+    assert s["fmr"] == pytest.approx(2 / 3)
+
+
+@pytest.fixture(scope="module")
+def modelnet_root(tmp_path_factory):
+    import h5py
+
+    root = tmp_path_factory.mktemp("mn")
+    rng = np.random.default_rng(0)
+    pts = rng.standard_normal((40, 2048, 3)) * [1.0, 0.6, 0.3]
+    pts /= np.linalg.norm(pts, axis=2, keepdims=True).max(axis=1, keepdims=True)
+    with h5py.File(root / "ply_data_test0.h5", "w") as h:
+        h["data"], h["normal"] = pts.astype(np.float32), pts.astype(np.float32)
+        h["label"] = np.arange(40).reshape(-1, 1).astype(np.uint8)
+    (root / "test_files.txt").write_text("data/modelnet40_ply_hdf5_2048/ply_data_test0.h5\n")
+    return root
+
+
+def test_object_evaluation_of_the_baselines(modelnet_root, tmp_path):
+    c = load_config_file(REPO / "configs" / "modelnet.py")
+    c.data.root = str(modelnet_root)
+    res = run_evaluation(c, None, tmp_path, splits=("test",), methods=("fpfh_ransac", "icp"), max_pairs=3,
+                         progress=False)
+    summ = res["splits"]["test"]["summary"]
+    assert set(summ) == {"FPFH + RANSAC", "ICP (point-to-plane, from I)"}
+    assert summ["FPFH + RANSAC"]["pairs"] == 3 and 0 <= summ["ICP (point-to-plane, from I)"]["success_rate"] <= 1
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert len(saved["splits"]["test"]["pairs"]) == 6
+    assert "| FPFH + RANSAC |" in (tmp_path / "results.md").read_text()
+    assert (tmp_path / "rre_hist_test.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_scan_evaluation_with_a_model_and_ransac_rows(tmp_path):
+    import jax
+
+    from tests.test_surface import _real_init
+    from psreg_jax.api import Registrar
+
+    c = load_config_file(REPO / "configs" / "test.py")
+    c.prior.eval_source = "identity"
+    c.prior.iterations = 1
+    c.eval.ransac_samples = (64, 16)
+    reg = Registrar(jax.tree.map(np.asarray, _real_init(c)), c)
+    res = run_evaluation(c, reg, tmp_path, splits=("val",), methods=("model", "icp"), max_pairs=2, progress=False)
+    summ = res["splits"]["val"]["summary"]
+    assert set(summ) == {"ICP (point-to-plane, from I)", "test (LGR)", "test (RANSAC, 64)", "test (RANSAC, 16)"}
+    assert {"fmr", "ir", "rr"} <= set(summ["test (LGR)"])
+    assert (tmp_path / "rr_vs_samples_val.png").is_file()
+    assert "test (RANSAC, 16)" in markdown_table(res)
+
+
+def test_evaluate_cli_baselines_only(modelnet_root, tmp_path):
+    res = subprocess.run([sys.executable, "-m", "psreg_jax.evaluate", "--config", str(REPO / "configs" / "modelnet.py"),
+                          "--set", f"data.root={modelnet_root}", "--methods", "fpfh_ransac", "--max-pairs", "2",
+                          "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert "FPFH + RANSAC" in res.stdout and (tmp_path / "results.json").is_file()
+    bad = subprocess.run([sys.executable, "-m", "psreg_jax.evaluate", "--config", str(REPO / "configs" / "modelnet.py"),
+                          "--set", "data.root=/nonexistent", "--methods", "icp"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "ModelNet root not found" in bad.stderr and "Traceback" not in bad.stderr

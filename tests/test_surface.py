@@ -1,0 +1,160 @@
+"""The front door: psreg_jax.register, the Registrar, exports, and the command line."""
+
+import json
+import pathlib
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+import psreg_jax
+from psreg_jax.api import Registrar
+from psreg_jax.checkpoints import CheckpointError, export_params, import_params
+from psreg_jax.config import load_config_file, model_config
+from psreg_jax.data.synthetic import fragment_pair
+from psreg_jax.inference import registration_fn
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """An export of the tiny test config (prior-guided, identity prior at inference)."""
+    c = load_config_file(REPO / "configs" / "test.py")
+    c.prior.eval_source = "identity"
+    variables = jax.tree.map(np.asarray, _real_init(c))
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.psreg"
+    export_params(path, variables, c)
+    return path, variables, c
+
+
+def _real_init(c):
+    from psreg_jax.config import bucket_rule, prior_config, pyramid_config
+    from psreg_jax.geometry import build_pair_pyramid, collate_pairs
+    from psreg_jax.inference import init_variables
+    from psreg_jax.priors.encode import prior_arrays
+
+    ref, src, _ = fragment_pair(1200, seed=0)
+    pair = build_pair_pyramid(ref, src, pyramid_config(c))
+    batch = collate_pairs([pair], bucket_rule(c), priors=[prior_arrays(pair, np.eye(4), prior_config(c))])
+    return init_variables(model_config(c), batch, seed=1)
+
+
+@pytest.fixture(scope="module")
+def pair_files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("clouds")
+    ref, src, t = fragment_pair(1500, seed=5)
+    np.save(d / "target.npy", ref)
+    np.savetxt(d / "source.xyz", src)
+    return d, ref, src, t
+
+
+def test_export_roundtrip(tiny):
+    path, variables, c = tiny
+    v2, c2 = import_params(path)
+    assert c2.model.to_dict() == c.model.to_dict() and c2.prior.eval_source == "identity"
+    jax.tree.map(np.testing.assert_array_equal, v2["params"], variables["params"])
+
+
+def test_api_register_arrays_and_cache(tiny):
+    path, variables, c = tiny
+    ref, src, _ = fragment_pair(1500, seed=5)
+    a = psreg_jax.register(src, ref, params=variables, config=c, iterations=1)
+    assert a.transform.shape == (4, 4) and np.allclose(a.transform[3], [0, 0, 0, 1])
+    assert np.allclose(a.transform[:3, :3] @ a.transform[:3, :3].T, np.eye(3), atol=1e-4)
+    assert 0.0 <= a.inlier_ratio <= 1.0 and set(a.timings) >= {"preprocess", "model", "total"}
+    fn = registration_fn(model_config(c))
+    n = fn._cache_size()
+    b = psreg_jax.register(src, ref, params=variables, config=c, iterations=1)
+    assert fn._cache_size() == n  # same bucket: no recompilation
+    np.testing.assert_allclose(a.transform, b.transform, atol=1e-6)
+    json.dumps(a.to_json())
+    r = Registrar.load(path)
+    c_ = r.register_arrays(ref, src, iterations=1)
+    np.testing.assert_allclose(c_.transform, a.transform, atol=1e-5)
+
+
+def test_checkpoint_of_another_architecture(tiny, tmp_path):
+    path, variables, c = tiny
+    other = c.copy_and_resolve_references()
+    other.model.transformer_hidden_dim = 48
+    bad = tmp_path / "bad.psreg"
+    export_params(bad, variables, other)  # weights of one model under another model's config
+    with pytest.raises(CheckpointError, match="does not match this model configuration"):
+        Registrar.load(bad)
+    (tmp_path / "junk.psreg").write_bytes(b"\x00\x01junk")
+    with pytest.raises(CheckpointError, match="not a psreg-jax export"):
+        Registrar.load(tmp_path / "junk.psreg")
+
+
+def _cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "psreg_jax.register", *map(str, args)], capture_output=True,
+                          text=True, cwd=cwd, timeout=600)
+
+
+def test_cli_registers_and_writes_outputs(tiny, pair_files, tmp_path):
+    path, _, _ = tiny
+    d, ref, src, t = pair_files
+    res = _cli(d / "source.xyz", d / "target.npy", "--checkpoint", path, "--iterations", "1",
+               "--out", tmp_path / "r.json", "--plot", tmp_path / "r.png", "--save-aligned", tmp_path / "a.ply")
+    assert res.returncode == 0, res.stderr
+    out = json.loads((tmp_path / "r.json").read_text())
+    assert np.asarray(out["transform"]).shape == (4, 4) and out["iterations"] == 1
+    assert (tmp_path / "r.png").read_bytes()[:4] == b"\x89PNG"
+    import open3d as o3d
+    moved = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "a.ply")).points)
+    tr = np.asarray(out["transform"])
+    np.testing.assert_allclose(moved, src @ tr[:3, :3].T + tr[:3, 3], atol=1e-4)
+    assert "transform (source -> target)" in res.stdout
+
+
+def _bad_inputs(d, tmp):
+    (tmp / "empty.ply").write_bytes(b"")
+    (tmp / "mesh.obj").write_text("v 0 0 0\n")
+    nan = np.random.default_rng(0).random((100, 3))
+    nan[3, 1] = np.nan
+    np.save(tmp / "nan.npy", nan)
+    np.save(tmp / "few.npy", np.random.default_rng(0).random((5, 3)))
+    np.save(tmp / "flat.npy", np.zeros((10, 2)))
+    (tmp / "junk.psreg").write_bytes(b"junk")
+    t = d / "target.npy"
+    return {
+        "missing": ([tmp / "nope.ply", t], "source file not found"),
+        "unsupported": ([tmp / "mesh.obj", t], "unsupported format '.obj'"),
+        "empty": ([tmp / "empty.ply", t], "the file is empty"),
+        "nan": ([tmp / "nan.npy", t], "NaN/Inf"),
+        "few": ([tmp / "few.npy", t], "only 5 points"),
+        "shape": ([tmp / "flat.npy", t], "expected shape [N, 3]"),
+        "checkpoint": ([d / "source.xyz", t, "--checkpoint", tmp / "junk.psreg"], "not a psreg-jax export"),
+        "outdir": ([d / "source.xyz", t, "--out", tmp / "no" / "r.json"], "does not exist"),
+    }
+
+
+@pytest.mark.parametrize("case", ["missing", "unsupported", "empty", "nan", "few", "shape", "checkpoint", "outdir"])
+def test_cli_bad_input(case, pair_files, tmp_path):
+    d = pair_files[0]
+    args, message = _bad_inputs(d, tmp_path)[case]
+    before = set(tmp_path.rglob("*"))
+    res = _cli(*args, "--plot", tmp_path / "p.png")
+    assert res.returncode == 2
+    assert message in res.stderr and "Traceback" not in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+    assert set(tmp_path.rglob("*")) == before  # no partial output left behind
+
+
+def test_cli_help_explains_options():
+    res = _cli("--help")
+    assert res.returncode == 0
+    for opt in ("--checkpoint", "--prior", "--iterations", "--out", "--plot", "--save-aligned", "--debug"):
+        assert opt in res.stdout
+
+
+def test_register_submodule_import_keeps_the_function(pair_files, tiny):
+    import psreg_jax.register  # noqa: F401 - shadows the attribute with the (callable) module
+    d, ref, src, _ = pair_files
+    _, variables, c = tiny
+    out = psreg_jax.register(src, ref, params=variables, config=c, iterations=1)
+    assert out.transform.shape == (4, 4)
