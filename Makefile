@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python experiments/bench_preprocess.py
+	$(BIN)/python -m psreg_jax.demo --workdir runs/demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not slow"
@@ -33,6 +33,7 @@ test-slow: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python experiments/bench_preprocess.py
+	$(BIN)/python experiments/bench_pipeline.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -4,7 +4,9 @@
 
 Settings: "3dmatch" = ~20k-point synthetic fragment pairs with the 3DMatch pyramid (the real
 3DMatch training pairs are capped at 30k points); "modelnet" = 717-point pairs with the ModelNet
-pyramid (3 stages, 0.05 m, patches of 128). Augmentation, pyramid, ground-truth node
+pyramid (3 stages, 0.05 m, patches of 128); "objects" / "scans" = the packaged real data
+(ModelNet protocol over the pybullet meshes / the PCL scan fragments, ~16k points; run
+`python -m psreg_jax.data.fetch` first). Augmentation, pyramid, ground-truth node
 correspondences, fine targets and ground-truth priors included; batch size 1. Rows: `points` =
 points per cloud, `median_ms` = milliseconds per pair.
 """
@@ -25,10 +27,25 @@ SETTINGS = {
 }
 
 
+def _packaged(setting):
+    from psreg_jax.config import bucket_rule, load_config_file, pyramid_config
+    from psreg_jax.data.registry import make_source
+
+    import pathlib
+    root = pathlib.Path(__file__).resolve().parents[1] / "configs"
+    c = load_config_file(root / ("packaged_objects.py" if setting == "objects" else "packaged_scans.py"))
+    source = make_source(c, "train", train=True)
+    points = 717 if setting == "objects" else int(sum(len(source[i]["ref_points"]) for i in range(8)) / 8)
+    return source, points, pyramid_config(c), bucket_rule(c)
+
+
 def measure(setting: str, workers: int, batches: int) -> dict:
-    points, pyramid, rule = SETTINGS[setting]
-    # ModelNet-size pairs: the generator's scale is arbitrary, so shrink the voxel instead
-    source = SyntheticPairs(64, points=points, seed=1)
+    if setting in ("objects", "scans"):
+        source, points, pyramid, rule = _packaged(setting)
+    else:
+        points, pyramid, rule = SETTINGS[setting]
+        # ModelNet-size pairs: the generator's scale is arbitrary, so shrink the voxel instead
+        source = SyntheticPairs(64, points=points, seed=1)
     cfg = PipelineConfig(batch_size=1, seed=0, workers=workers, prior="gt")
     it = iter(make_dataset(source, pyramid, rule, cfg))
     next(it)  # start-up (workers, numba kernels)
@@ -46,7 +63,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--batches", type=int, default=12)
-    parser.add_argument("--settings", nargs="+", default=list(SETTINGS))
+    parser.add_argument("--settings", nargs="+", default=[*SETTINGS, "objects", "scans"])
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     rows = [measure(s, w, args.batches) for s in args.settings for w in args.workers]

@@ -26,7 +26,7 @@ paths""",
     """import numpy as np
 from psreg_jax.data.packaged import packaged_objects
 test = packaged_objects(paths["objects"], "test_cgal")   # held-out real-object meshes, ModelNet protocol
-sample = test[10]
+sample = test[29]   # the lion
 print(sample["scene"], sample["src_points"].shape, sample["ref_points"].shape)""",
     """import psreg_jax
 result = psreg_jax.register(sample["src_points"], sample["ref_points"])   # the shipped demo model

@@ -151,6 +151,33 @@ class Registrar:
         return Registration(t, bool(out["valid"]), ir, ref_c, src_c, np.asarray(out["corr_scores"])[m],
                             prior_t, n, timings)
 
+    def plot_experts(self, path, target: np.ndarray, source: np.ndarray, prior_transform=None,
+                     transform=None, layer: int = 0) -> pathlib.Path:
+        """PNG of the superpoints of both clouds coloured by their expert in PSMoE layer `layer`
+        (source moved by `transform`), from one forward pass under `prior_transform`."""
+        import jax
+
+        from psreg_jax.geometry import build_pair_pyramid, collate_pairs
+        from psreg_jax.model.geotransformer import GeoTransformer
+        from psreg_jax.priors.encode import prior_arrays
+        from psreg_jax.routing import moe_layer_aux, plot_expert_assignment
+
+        if self.config.model.moe == "none":
+            raise ValueError("this model has no PSMoE layers (model.moe = 'none'): no expert picture")
+        pair = build_pair_pyramid(target, source, self.pyramid_config)
+        prior = np.eye(4) if prior_transform is None else np.asarray(prior_transform, np.float64)
+        priors = [prior_arrays(pair, prior, self.prior_config)] if uses_prior(self.config) else None
+        batch = collate_pairs([pair], self.rule, priors=priors)
+        single = jax.tree.map(lambda x: np.asarray(x)[0], batch)
+        mc = self.model_config
+        _, aux = jax.jit(lambda v, b: GeoTransformer(mc).apply(v, b, mutable=["aux"]))(self.variables, single)
+        layers = moe_layer_aux(jax.tree.map(np.asarray, aux["aux"]))
+        name = sorted(layers)[layer]
+        plot_expert_assignment(path, pair.ref.points[-1], pair.src.points[-1], layers[name]["expert_index"],
+                               single["points"][-1].shape[1], transform=transform,
+                               title=f"experts of PSMoE layer {name}")
+        return pathlib.Path(path)
+
 
 _CACHE: dict[str, Registrar] = {}
 

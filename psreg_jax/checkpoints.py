@@ -40,10 +40,11 @@ def check_compatible(variables, expected, what: str) -> None:
                           f"{extra}, shape mismatches {shape}); was it trained with another config?")
 
 
-def export_params(path: str | pathlib.Path, variables, config: ml_collections.ConfigDict) -> pathlib.Path:
-    """Write params (+ constants) and the config to one file."""
+def export_params(path: str | pathlib.Path, variables, config: ml_collections.ConfigDict,
+                  description: str = "") -> pathlib.Path:
+    """Write params (+ constants), the config and a one-line description to one file."""
     path = pathlib.Path(path)
-    payload = {"format": FORMAT, "config": config.to_json_best_effort(),
+    payload = {"format": FORMAT, "config": config.to_json_best_effort(), "description": description,
                "variables": jax.tree.map(np.asarray, dict(variables))}
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_bytes(serialization.msgpack_serialize(payload))
@@ -68,8 +69,8 @@ def _update(c, d):
             c[k] = tuple(v) if isinstance(v, list) else v
 
 
-def import_params(path: str | pathlib.Path) -> tuple[dict, ml_collections.ConfigDict]:
-    """(variables, config) of a single-file export."""
+def import_params(path: str | pathlib.Path, with_description: bool = False):
+    """(variables, config) of a single-file export (+ its description if asked)."""
     path = pathlib.Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint file not found: {path}")
@@ -80,7 +81,8 @@ def import_params(path: str | pathlib.Path) -> tuple[dict, ml_collections.Config
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a psreg-jax export (format {payload.get('format') if isinstance(payload, dict) else None!r}, "
                               f"expected {FORMAT!r})")
-    return payload["variables"], config_from_json(payload["config"])
+    out = payload["variables"], config_from_json(payload["config"])
+    return (*out, payload.get("description", "")) if with_description else out
 
 
 def restore_workdir(workdir: str | pathlib.Path, step: int | None = None) -> tuple[dict, ml_collections.ConfigDict, int]:
@@ -111,5 +113,5 @@ def load_model(source: str | pathlib.Path) -> tuple[dict, ml_collections.ConfigD
     if source.is_dir():
         variables, config, step = restore_workdir(source)
         return variables, config, {"source": str(source), "step": step}
-    variables, config = import_params(source)
-    return variables, config, {"source": str(source)}
+    variables, config, description = import_params(source, with_description=True)
+    return variables, config, {"source": str(source), "description": description}

@@ -56,7 +56,10 @@ def main(argv=None) -> int:
     train_and_evaluate(c, workdir)
     train_s = time.perf_counter() - t0
     registrar = Registrar.load(workdir)
-    export = export_params(workdir / "demo.psreg", registrar.variables, registrar.config)
+    step = registrar.info.get("step")
+    export = export_params(workdir / "demo.psreg", registrar.variables, registrar.config,
+                           f"psreg-jax demo model ({c.name}, {step} steps / {train_s / 60:.0f} min) trained on packaged "
+                           "pybullet objects in the unit sphere, 717-point ModelNet-protocol crops")
     print(f"[demo] trained for {train_s / 60:.1f} min; exported {export}", flush=True)
     registrar.config.data.root = c.data.root
     results = run_evaluation(registrar.config, registrar, workdir / "eval", max_pairs=args.max_pairs)

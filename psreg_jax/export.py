@@ -14,11 +14,11 @@ import pathlib
 import sys
 
 
-def export_workdir(workdir, out) -> pathlib.Path:
+def export_workdir(workdir, out, description: str = "") -> pathlib.Path:
     from psreg_jax.checkpoints import export_params, restore_workdir
 
     variables, config, step = restore_workdir(workdir)
-    return export_params(out, variables, config)
+    return export_params(out, variables, config, description or f"{config.name}: {workdir}, step {step}")
 
 
 def export_geotransformer(pth, out, config=None) -> pathlib.Path:
@@ -33,7 +33,8 @@ def export_geotransformer(pth, out, config=None) -> pathlib.Path:
     c = config or base_config()
     state = load_torch_checkpoint(pth)
     variables = convert_state_dict(state, expected_variables(c))
-    return export_params(out, jax.tree.map(np.asarray, variables), c)
+    return export_params(out, jax.tree.map(np.asarray, variables), c,
+                         f"official GeoTransformer weights converted from {pathlib.Path(pth).name}")
 
 
 def main(argv=None) -> int:
@@ -43,11 +44,12 @@ def main(argv=None) -> int:
     src.add_argument("--workdir", help="training run (its latest checkpoint)")
     src.add_argument("--geotransformer", help="official GeoTransformer 3DMatch .pth / .pth.tar")
     ap.add_argument("--out", required=True, help="the export file to write (.psreg)")
+    ap.add_argument("--description", default="", help="one line saying what the model is (shown when loaded)")
     args = ap.parse_args(argv)
     from psreg_jax.checkpoints import CheckpointError
 
     try:
-        path = export_workdir(args.workdir, args.out) if args.workdir else export_geotransformer(args.geotransformer, args.out)
+        path = export_workdir(args.workdir, args.out, args.description) if args.workdir else export_geotransformer(args.geotransformer, args.out)
     except (CheckpointError, ValueError, FileNotFoundError) as e:
         print(f"export: {e}", file=sys.stderr)
         return 2

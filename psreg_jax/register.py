@@ -38,6 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="write the result (transform, inlier ratio, timings) as JSON")
     p.add_argument("--plot", help="write a before/after picture (PNG)")
     p.add_argument("--save-aligned", help="write the source moved by the estimate (.ply .pcd .npy .xyz)")
+    p.add_argument("--plot-experts", help="write the expert assignment of the superpoints in the first PSMoE layer (PNG)")
     p.add_argument("--debug", action="store_true", help="show the full traceback on errors")
     return p
 
@@ -74,7 +75,7 @@ def run(args) -> int:
 
     from psreg_jax.io import load_points, save_points, scale_warning
 
-    for opt in ("out", "plot", "save_aligned"):
+    for opt in ("out", "plot", "save_aligned", "plot_experts"):
         v = getattr(args, opt)
         if v and not pathlib.Path(v).absolute().parent.is_dir():
             raise ValueError(f"--{opt.replace('_', '-')}: folder {pathlib.Path(v).absolute().parent} does not exist")
@@ -109,6 +110,9 @@ def run(args) -> int:
             title = f"{pathlib.Path(args.source).name} -> {pathlib.Path(args.target).name}"
             temps.append((_write_atomic(pathlib.Path(args.plot), lambda p: plot_registration(
                 p, target, source, result.transform, (result.target_points, result.source_points), title)), args.plot))
+        if args.plot_experts:
+            temps.append((_write_atomic(pathlib.Path(args.plot_experts), lambda p: reg.plot_experts(
+                p, target, source, result.prior_transform, result.transform)), args.plot_experts))
         if args.save_aligned:
             moved = source @ result.transform[:3, :3].T + result.transform[:3, 3]
             temps.append((_write_atomic(pathlib.Path(args.save_aligned), lambda p: save_points(p, moved)),
@@ -120,6 +124,8 @@ def run(args) -> int:
     for tmp, final in temps:
         tmp.replace(final)
     np.set_printoptions(precision=6, suppress=True)
+    if reg.info.get("description"):
+        print(f"model: {reg.info['description']}")
     print(f"transform (source -> target):\n{result.transform}")
     print(f"valid: {result.valid}  correspondences: {len(result.scores)}  inlier ratio: {result.inlier_ratio:.3f}  "
           f"time: {result.timings['total']:.2f} s")

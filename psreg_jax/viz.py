@@ -23,7 +23,7 @@ def plot_registration(path: str | pathlib.Path, target: np.ndarray, source: np.n
                       correspondences: tuple[np.ndarray, np.ndarray] | None = None, title: str = "",
                       max_points: int = 4000, max_lines: int = 60) -> pathlib.Path:
     """Two 3D panels: the input pair and the source moved by `transform`; optional correspondence
-    lines (target, source points) drawn in the 'after' panel, green within 1 % of the extent."""
+    lines (target, source points) drawn in the 'after' panel, green within 2.5 % of the extent."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -44,7 +44,7 @@ def plot_registration(path: str | pathlib.Path, target: np.ndarray, source: np.n
             ref_c, src_c = correspondences
             sel = np.random.default_rng(2).permutation(len(ref_c))[:max_lines]
             moved_c = _apply(transform, np.asarray(src_c)[sel])
-            tol = 0.01 * float(np.linalg.norm(hi - lo))
+            tol = 0.025 * float(np.linalg.norm(hi - lo))
             for a, b in zip(np.asarray(ref_c)[sel], moved_c):
                 ax.plot(*np.stack([a, b]).T, color="g" if np.linalg.norm(a - b) < tol else "r", linewidth=0.6)
         ax.set_xlim(lo[0], hi[0]), ax.set_ylim(lo[1], hi[1]), ax.set_zlim(lo[2], hi[2])

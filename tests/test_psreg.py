@@ -251,7 +251,7 @@ def test_fpfh_ransac_prior_recovers_a_clean_motion(pair_and_gt):
     t = np.eye(4)
     t[:3, :3], t[:3, 3] = rot, [0.3, -0.2, 0.1]
     src = (ref - t[:3, 3]) @ rot  # ref = R src + t
-    est = FPFHRansacPrior(voxel_size=0.05, max_iterations=20000)(ref, src)
+    est = FPFHRansacPrior(voxel_size=0.05, max_iterations=50000)(ref, src)
     assert est.shape == (4, 4)
     rel = np.linalg.inv(t) @ est
     assert np.degrees(np.arccos(np.clip((np.trace(rel[:3, :3]) - 1) / 2, -1, 1))) < 5.0

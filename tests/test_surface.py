@@ -99,11 +99,12 @@ def test_cli_registers_and_writes_outputs(tiny, pair_files, tmp_path):
     path, _, _ = tiny
     d, ref, src, t = pair_files
     res = _cli(d / "source.xyz", d / "target.npy", "--checkpoint", path, "--iterations", "1",
-               "--out", tmp_path / "r.json", "--plot", tmp_path / "r.png", "--save-aligned", tmp_path / "a.ply")
+               "--out", tmp_path / "r.json", "--plot", tmp_path / "r.png", "--save-aligned", tmp_path / "a.ply",
+               "--plot-experts", tmp_path / "e.png")
     assert res.returncode == 0, res.stderr
     out = json.loads((tmp_path / "r.json").read_text())
     assert np.asarray(out["transform"]).shape == (4, 4) and out["iterations"] == 1
-    assert (tmp_path / "r.png").read_bytes()[:4] == b"\x89PNG"
+    assert (tmp_path / "r.png").read_bytes()[:4] == b"\x89PNG" and (tmp_path / "e.png").read_bytes()[:4] == b"\x89PNG"
     import open3d as o3d
     moved = np.asarray(o3d.io.read_point_cloud(str(tmp_path / "a.ply")).points)
     tr = np.asarray(out["transform"])

@@ -88,3 +88,54 @@ def test_four_host_devices_give_the_single_device_loss():
     assert out["devices"] == 4
     one, four = out["losses"]
     assert one == pytest.approx(four, rel=1e-5)
+
+
+def test_nan_loss_stops_with_step_and_batch_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    import math
+
+    import psreg_jax.trainer as trainer
+
+    real = trainer.make_train_step
+
+    def poisoned(*args, **kwargs):
+        step_fn = real(*args, **kwargs)
+
+        def wrapped(state, batch):
+            new_state, metrics = step_fn(state, batch)
+            if int(new_state.step) == 3:
+                metrics = {**metrics, "loss": math.nan}
+            return new_state, metrics
+
+        return wrapped
+
+    monkeypatch.setattr(trainer, "make_train_step", poisoned)
+    c = load_config_file(REPO / "configs" / "test.py")
+    c.train.num_steps = 4
+    with pytest.raises(FloatingPointError, match="non-finite loss at step 3"):
+        train_and_evaluate(c, tmp_path, progress=False)
+    bad = json.loads((tmp_path / "nan_batch.json").read_text())
+    assert bad["step"] == 3 and isinstance(bad["batch_index"], list)
+    assert (tmp_path / "checkpoints" / "2").is_dir() and not (tmp_path / "checkpoints" / "3").exists()
+    # logging: JSON lines, TensorBoard events (with the expert-load scalars) and the resolved config
+    rows = [json.loads(l) for l in open(tmp_path / "metrics.jsonl")]
+    assert [r["step"] for r in rows] == [1, 2] and {"lr", "grad_norm", "moe0/dropped_fraction"} <= set(rows[0])
+    events = b"".join(p.read_bytes() for p in (tmp_path / "tensorboard").glob("events.out.tfevents.*"))
+    assert b"train/loss" in events and b"train/moe0/load_e0" in events
+    assert json.loads((tmp_path / "config.json").read_text())["name"] == "test"
+
+
+def test_learning_rate_schedules():
+    from psreg_jax.trainer import lr_schedule
+
+    c = load_config_file(REPO / "configs" / "test.py")
+    c.optim.learning_rate, c.optim.decay_rate = 1e-4, 0.95
+    s = lr_schedule(c, steps_per_epoch=10)
+    assert float(s(9)) == pytest.approx(1e-4) and float(s(10)) == pytest.approx(0.95e-4)
+    assert float(s(25)) == pytest.approx(1e-4 * 0.95**2)
+    c = load_config_file(REPO / "configs" / "modelnet.py")
+    c.train.num_steps, c.optim.warmup_steps = 1000, 100
+    s = lr_schedule(c, steps_per_epoch=10)
+    assert float(s(0)) == pytest.approx(1e-5) and float(s(100)) == pytest.approx(1e-4)
+    assert float(s(50)) == pytest.approx(0.55e-4)  # linear warm-up from 0.1 lr
+    assert float(s(550)) == pytest.approx(1e-5 + 0.5 * 9e-5, rel=1e-4)  # cosine half-way
+    assert float(s(1000)) == pytest.approx(1e-5)
