@@ -103,6 +103,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.eval.ransac_distance = 0.05
     c.eval.fpfh_voxel = 0.05  # the FPFH + RANSAC baseline (and the fpfh prior)
     c.eval.icp_distance = 0.1  # point-to-plane ICP from identity: max correspondence distance
+    # 3DMatch: folder of <split>/<scene>/gt.log + gt.info (the official benchmark files); when set,
+    # every row also gets the official recall ("rr_official") by scoring the est.log files written
+    c.eval.benchmark_dir = ""
     c.eval.success_rre = 5.0  # objects: success at RRE < 5 deg and RTE < 0.1 x object radius
     c.eval.success_rte = 0.1
     c.loss = ml_collections.ConfigDict()

@@ -79,6 +79,7 @@ def icp_point_to_plane(ref, src, distance: float, voxel: float) -> np.ndarray:
 def pair_row(kind: str, c, method: str, t_est, sample, seconds: float, corr=None) -> dict[str, Any]:
     t_gt = np.asarray(sample["transform"], np.float64)
     row = {"method": method, "index": int(sample.get("index", -1)), "scene": str(sample.get("scene", "")),
+           "ref_frame": int(sample.get("ref_frame", -1)), "src_frame": int(sample.get("src_frame", -1)),
            "rre": rotation_error_deg(t_est[:3, :3], t_gt[:3, :3]), "rte": translation_error(t_est[:3, 3], t_gt[:3, 3]),
            "time_s": seconds, "transform": np.asarray(t_est).tolist()}
     if kind == "objects":
@@ -185,12 +186,15 @@ def markdown_table(results: dict[str, Any]) -> str:
                 lines.append(f"| {m} | {s['rre_mean']:.3f} | {s['rre_median']:.3f} | {s['rte_mean']:.4f} | "
                              f"{s['rte_median']:.4f} | {s['cd_mean']:.5f} | {100 * s['success_rate']:.1f} % | {s['time_s_mean']:.3f} |")
         else:
-            lines.append("| method | FMR | IR | RR (pairs) | RR (scene mean) | RRE median (deg) | RTE median | s/pair |")
-            lines.append("|---|---|---|---|---|---|---|---|")
+            official = any("rr_official" in s for s in res["summary"].values())
+            lines.append("| method | FMR | IR | RR (pairs) | RR (scene mean) |" + (" RR (gt.info) |" if official else "")
+                         + " RRE median (deg) | RTE median | s/pair |")
+            lines.append("|---" * (8 + official) + "|")
             for m, s in res["summary"].items():
                 fmr = f"{100 * s['fmr']:.1f} %" if "fmr" in s else "-"
                 ir = f"{100 * s['ir']:.1f} %" if "ir" in s else "-"
-                lines.append(f"| {m} | {fmr} | {ir} | {100 * s['rr']:.1f} % | {100 * s['rr_per_scene_mean']:.1f} % | "
+                off = (f" {100 * s['rr_official']:.1f} % |" if "rr_official" in s else " - |") if official else ""
+                lines.append(f"| {m} | {fmr} | {ir} | {100 * s['rr']:.1f} % | {100 * s['rr_per_scene_mean']:.1f} % |{off} "
                              f"{s['rre_median']:.3f} | {s['rte_median']:.4f} | {s['time_s_mean']:.3f} |")
         lines.append("")
     return "\n".join(lines)
@@ -239,6 +243,25 @@ def plot_results(results: dict[str, Any], out_dir: pathlib.Path) -> list[pathlib
     return written
 
 
+def _slug(method: str) -> str:
+    return "".join(ch if ch.isalnum() else "_" for ch in method).strip("_").lower()
+
+
+def write_est_logs(res: dict[str, Any], out_dir: pathlib.Path, num_fragments: dict[str, int] | None = None) -> pathlib.Path:
+    """est.log files (gt.log format, one block per pair: ref frame i, src frame j, T_est maps j into i)
+    per method and scene: out_dir/<method>/<scene>/est.log, ready for `--score-logs`."""
+    from psreg_jax.data.benchmark_files import write_log
+
+    for m in res["summary"]:
+        for scene in sorted({r["scene"] for r in res["pairs"]}):
+            rows = [r for r in res["pairs"] if r["method"] == m and r["scene"] == scene]
+            n = (num_fragments or {}).get(scene, 1 + max(max(r["ref_frame"], r["src_frame"]) for r in rows))
+            folder = out_dir / _slug(m) / scene
+            folder.mkdir(parents=True, exist_ok=True)
+            write_log(folder / "est.log", [(r["ref_frame"], r["src_frame"], n, r["transform"]) for r in rows])
+    return out_dir
+
+
 def run_evaluation(c: ml_collections.ConfigDict, registrar, out_dir: str | pathlib.Path, splits=None,
                    methods=None, max_pairs=None, progress: bool = True) -> dict[str, Any]:
     """Evaluate every split; writes results.json, results.md and PNG plots into out_dir."""
@@ -249,8 +272,17 @@ def run_evaluation(c: ml_collections.ConfigDict, registrar, out_dir: str | pathl
     results = {"config": c.name, "dataset": c.data.dataset, "methods": list(methods),
                "model": getattr(registrar, "info", None) if registrar is not None else None, "splits": {}}
     for split in splits:
-        results["splits"][split] = evaluate_split(c, registrar, split, methods, progress,
-                                                  max_pairs if max_pairs is not None else c.eval.max_pairs)
+        res = evaluate_split(c, registrar, split, methods, progress,
+                             max_pairs if max_pairs is not None else c.eval.max_pairs)
+        results["splits"][split] = res
+        if res["kind"] == "scans":
+            logs = write_est_logs(res, out_dir / "est_logs" / split)
+            bench = pathlib.Path(c.eval.benchmark_dir) / split if c.eval.benchmark_dir else None
+            if bench is not None and bench.is_dir():  # the official gt.info recall of every row
+                from psreg_jax.evaluate import score_logs
+
+                for m, summ in res["summary"].items():
+                    summ["rr_official"] = score_logs(logs / _slug(m), bench)["mean_recall"]
     (out_dir / "results.json").write_text(json.dumps(results, indent=1, default=str))
     (out_dir / "results.md").write_text(markdown_table(results))
     results["plots"] = [str(p) for p in plot_results(results, out_dir)]

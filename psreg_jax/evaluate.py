@@ -96,9 +96,26 @@ def evaluate_model(args) -> int:
     out = pathlib.Path(args.out or (pathlib.Path(args.workdir) / "eval" if args.workdir else "eval"))
     splits = tuple(args.splits.split(",")) if args.splits else None
     results = run_evaluation(c, registrar, out, splits, methods, args.max_pairs)
+    if args.workdir and registrar is not None and registrar.info.get("step") is not None:
+        log_eval_scalars(pathlib.Path(args.workdir), results, registrar.info["step"])
     print(markdown_table(results))
     print(f"wrote {out / 'results.json'}, {out / 'results.md'} and {len(results['plots'])} plot(s)")
     return 0
+
+
+def log_eval_scalars(workdir: pathlib.Path, results: dict, step: int) -> None:
+    """Summaries as TensorBoard scalars eval/<split>/<method>/<metric> at the checkpoint's step,
+    and one JSON line in metrics_eval.jsonl."""
+    from tensorboardX import SummaryWriter
+
+    with SummaryWriter(str(workdir / "tensorboard")) as w:
+        for split, res in results["splits"].items():
+            for method, summ in res["summary"].items():
+                for k, v in summ.items():
+                    if isinstance(v, (int, float)) and np.isfinite(v):
+                        w.add_scalar(f"eval/{split}/{method}/{k}", v, step)
+    with open(workdir / "metrics_eval.jsonl", "a") as f:
+        f.write(json.dumps({"step": step, **{s: r["summary"] for s, r in results["splits"].items()}}) + "\n")
 
 
 def _override(c, key: str, value: str) -> None:

@@ -9,6 +9,12 @@ import numpy as np
 import pytest
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
+
+# One persistent XLA compilation cache for the whole run, subprocesses and notebook kernels
+# included (they inherit the environment): the tiny test model is compiled by many tests.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(REPO / ".pytest_cache" / "jax_compile"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 SHARED = pathlib.Path(os.environ.get("PSREG_SHARED", REPO.parent / "shared"))
 PARITY_DIR = SHARED / "fixtures" / "geotransformer_parity"
 

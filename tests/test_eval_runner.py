@@ -109,3 +109,52 @@ def test_evaluate_cli_baselines_only(modelnet_root, tmp_path):
     bad = subprocess.run([sys.executable, "-m", "psreg_jax.evaluate", "--config", str(REPO / "configs" / "modelnet.py"),
                           "--set", "data.root=/nonexistent", "--methods", "icp"], capture_output=True, text=True)
     assert bad.returncode == 2 and "ModelNet root not found" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_threedmatch_rows_become_est_logs_scored_with_gt_info(tmp_path):
+    import pickle
+    import shutil
+
+    from psreg_jax.data.benchmark_files import read_log, write_log
+    from psreg_jax.evaluate import score_scene
+    from test_threedmatch import MINI, PAIRS, gt
+    from test_evaluate import write_info
+
+    root = tmp_path / "3dm"
+    shutil.copytree(MINI / "data", root / "data")
+    (root / "metadata").mkdir()
+    meta = [{"scene_name": s, "frag_id0": i, "frag_id1": j, "pcd0": f"test/{s}/cloud_bin_{i}.pth",
+             "pcd1": f"test/{s}/cloud_bin_{j}.pth", "rotation": gt(s, i, j)[:3, :3],
+             "translation": gt(s, i, j)[:3, 3], "overlap": 0.5} for s, i, j in PAIRS]
+    with open(root / "metadata" / "3DMatch.pkl", "wb") as f:
+        pickle.dump(meta, f)
+    bench = tmp_path / "bench" / "3DMatch"
+    for scene in ("7-scenes-mini",):  # the scene with a non-consecutive (scored) pair
+        (bench / scene).mkdir(parents=True)
+        pairs = [(i, j) for s, i, j in PAIRS if s == scene]
+        write_log(bench / scene / "gt.log", [(i, j, 3, gt(scene, i, j)) for i, j in pairs])
+        write_info(bench / scene / "gt.info", pairs)
+    c = load_config_file(REPO / "configs" / "geotransformer_3dmatch.py")
+    c.data.root, c.eval.benchmark_dir = str(root), str(tmp_path / "bench")
+    res = run_evaluation(c, None, tmp_path / "out", splits=("3DMatch",), methods=("icp",), progress=False)
+    summ = res["splits"]["3DMatch"]["summary"]["ICP (point-to-plane, from I)"]
+    logs = tmp_path / "out" / "est_logs" / "3DMatch" / "icp__point_to_plane__from_i"
+    rows = {(r["scene"], r["ref_frame"], r["src_frame"]): r for r in res["splits"]["3DMatch"]["pairs"]}
+    for scene in {s for s, _, _ in PAIRS}:
+        for e in read_log(logs / scene / "est.log"):
+            np.testing.assert_allclose(e.matrix, rows[(scene, e.i, e.j)]["transform"], atol=1e-9)
+    expected = score_scene(bench / "7-scenes-mini", logs / "7-scenes-mini" / "est.log")
+    assert expected["pairs"] == 1 and summ["rr_official"] == expected["recall"]
+    assert "RR (gt.info)" in markdown_table(res)
+
+
+def test_eval_scalars_go_to_tensorboard_and_jsonl(tmp_path):
+    from psreg_jax.evaluate import log_eval_scalars
+
+    results = {"splits": {"test": {"summary": {"demo (LGR)": {"rre_median": 4.4, "success_rate": 0.5, "pairs": 10,
+                                                              "rre_mean": float("nan")}}}}}
+    log_eval_scalars(tmp_path, results, step=811)
+    events = b"".join(p.read_bytes() for p in (tmp_path / "tensorboard").glob("events.out.tfevents.*"))
+    assert b"eval/test/demo__LGR_/rre_median" in events and b"rre_mean" not in events  # tags sanitised
+    row = json.loads((tmp_path / "metrics_eval.jsonl").read_text())
+    assert row["step"] == 811 and row["test"]["demo (LGR)"]["success_rate"] == 0.5

@@ -159,3 +159,20 @@ def test_register_submodule_import_keeps_the_function(pair_files, tiny):
     _, variables, c = tiny
     out = psreg_jax.register(src, ref, params=variables, config=c, iterations=1)
     assert out.transform.shape == (4, 4)
+
+
+def test_converted_official_checkpoint_registers_like_the_official_model(parity_fixture_dir, tmp_path):
+    """The official state_dict of the parity fixture -> export -> the public API on the raw pair
+    reproduces the official estimated transform."""
+    inputs = np.load(parity_fixture_dir / "inputs.npz")
+    outputs = np.load(parity_fixture_dir / "outputs.npz")
+    out = tmp_path / "geotr.psreg"
+    res = subprocess.run([sys.executable, "-m", "psreg_jax.export", "--geotransformer",
+                          str(parity_fixture_dir / "params.npz"), "--reference-config",
+                          str(parity_fixture_dir / "config.json"), "--out", str(out)],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    reg = Registrar.load(out)
+    assert "converted from params.npz" in reg.info["description"]
+    result = reg.register_arrays(inputs["ref_points_raw"], inputs["src_points_raw"])
+    np.testing.assert_allclose(result.transform, outputs["estimated_transform"], atol=1e-4)
