@@ -34,6 +34,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="prior-guided passes, each using the previous estimate as prior (default: config)")
     p.add_argument("--voxel-size", type=float, default=None,
                    help="voxelise both inputs at this size first (use when the scale check suggests it)")
+    p.add_argument("--normalize", action="store_true",
+                   help="object-sized inputs in any unit: move both clouds into the unit sphere (centre and radius "
+                        "of the pair) for the model, and report the transform in the input units")
+    p.add_argument("--max-points", type=int, default=None,
+                   help="randomly keep at most this many points per cloud for the model (the demo model was "
+                        "trained on 717-point clouds); outputs still use every point")
     p.add_argument("--no-scale-check", action="store_true", help="do not warn about units / density")
     p.add_argument("--out", help="write the result (transform, inlier ratio, timings) as JSON")
     p.add_argument("--plot", help="write a before/after picture (PNG)")
@@ -81,8 +87,19 @@ def run(args) -> int:
             raise ValueError(f"--{opt.replace('_', '-')}: folder {pathlib.Path(v).absolute().parent} does not exist")
     if args.iterations is not None and args.iterations < 1:
         raise ValueError(f"--iterations must be >= 1, got {args.iterations}")
-    source = load_points(args.source, "source")
-    target = load_points(args.target, "target")
+    if args.max_points is not None and args.max_points < 16:
+        raise ValueError(f"--max-points must be >= 16, got {args.max_points}")
+    source_full = source = load_points(args.source, "source")
+    target_full = target = load_points(args.target, "target")
+    rng = np.random.default_rng(0)
+    if args.max_points:
+        source = source[np.sort(rng.permutation(len(source))[: args.max_points])]
+        target = target[np.sort(rng.permutation(len(target))[: args.max_points])]
+    centre, scale = np.zeros(3), 1.0
+    if args.normalize:
+        centre = np.concatenate([source, target]).mean(0)
+        scale = 1.0 / max(np.linalg.norm(source - centre, axis=1).max(), np.linalg.norm(target - centre, axis=1).max())
+        source, target = (source - centre) * scale, (target - centre) * scale
     prior = _prior(args.prior)
     from psreg_jax.api import Registrar  # imports jax: after the cheap checks
     from psreg_jax.geometry.grid import grid_subsample
@@ -96,7 +113,22 @@ def run(args) -> int:
             w = scale_warning(pts, reg.pyramid_config.init_voxel_size, what)
             if w:
                 print(f"warning: {w}", file=sys.stderr)
+    if args.normalize and isinstance(prior, np.ndarray):  # a given prior is in input units
+        prior = prior.copy()
+        prior[:3, 3] = (prior[:3, :3] @ centre + prior[:3, 3] - centre) * scale
     result = reg.register_arrays(target, source, prior=prior, iterations=args.iterations)
+    model_view = (target, source, result.prior_transform, result.transform)  # for the expert picture
+    if args.normalize:  # back to input units: T = N^-1 T_n N with N(x) = (x - centre) * scale
+        t = result.transform.copy()
+        t[:3, 3] = centre - t[:3, :3] @ centre + t[:3, 3] / scale
+        result.transform = t
+        result.target_points = result.target_points / scale + centre
+        result.source_points = result.source_points / scale + centre
+        if result.prior_transform is not None:
+            p0 = result.prior_transform.copy()
+            p0[:3, 3] = centre - p0[:3, :3] @ centre + p0[:3, 3] / scale
+            result.prior_transform = p0
+    source, target = source_full, target_full
     temps = []
     try:
         if args.out:
@@ -111,8 +143,7 @@ def run(args) -> int:
             temps.append((_write_atomic(pathlib.Path(args.plot), lambda p: plot_registration(
                 p, target, source, result.transform, (result.target_points, result.source_points), title)), args.plot))
         if args.plot_experts:
-            temps.append((_write_atomic(pathlib.Path(args.plot_experts), lambda p: reg.plot_experts(
-                p, target, source, result.prior_transform, result.transform)), args.plot_experts))
+            temps.append((_write_atomic(pathlib.Path(args.plot_experts), lambda p: reg.plot_experts(p, *model_view)), args.plot_experts))
         if args.save_aligned:
             moved = source @ result.transform[:3, :3].T + result.transform[:3, 3]
             temps.append((_write_atomic(pathlib.Path(args.save_aligned), lambda p: save_points(p, moved)),

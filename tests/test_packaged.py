@@ -28,7 +28,8 @@ def test_fetch_is_idempotent_and_pinned(cache, capsys):
     assert fetch_mod.main(["--cache-dir", str(cache)]) == 0
     assert (cache / "objects" / "build.json").stat().st_mtime_ns == stamp  # nothing rebuilt
     assert '"train": 799' in capsys.readouterr().out  # one pybullet mesh has NaN vertices
-    for name, folder in (("cgal", "raw/cgal"), ("pybullet", "raw/pybullet"), ("pcl", "raw/pcl")):
+    for name, folder in (("cgal", "raw/cgal"), ("cgal_points", "raw/cgal_points"), ("pybullet", "raw/pybullet"),
+                         ("pcl", "raw/pcl")):
         fetch_mod._check(name, cache / folder)  # raises on any changed file
 
 

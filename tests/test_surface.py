@@ -176,3 +176,20 @@ def test_converted_official_checkpoint_registers_like_the_official_model(parity_
     assert "converted from params.npz" in reg.info["description"]
     result = reg.register_arrays(inputs["ref_points_raw"], inputs["src_points_raw"])
     np.testing.assert_allclose(result.transform, outputs["estimated_transform"], atol=1e-4)
+
+
+def test_cli_normalize_reports_the_transform_in_input_units(tiny, pair_files, tmp_path):
+    from psreg_jax.register import main
+
+    path = tiny[0]
+    d, ref, src, _ = pair_files
+    outs = []
+    for k, unit in enumerate((1.0, 1000.0)):  # the same pair in metres and in millimetres
+        np.save(tmp_path / f"s{k}.npy", src * unit)
+        np.save(tmp_path / f"t{k}.npy", ref * unit)
+        assert main([str(tmp_path / f"s{k}.npy"), str(tmp_path / f"t{k}.npy"), "--checkpoint", str(path),
+                     "--iterations", "1", "--normalize", "--max-points", "1000", "--no-scale-check",
+                     "--out", str(tmp_path / f"r{k}.json")]) == 0
+        outs.append(np.asarray(json.loads((tmp_path / f"r{k}.json").read_text())["transform"]))
+    np.testing.assert_allclose(outs[1][:3, :3], outs[0][:3, :3], atol=1e-5)
+    np.testing.assert_allclose(outs[1][:3, 3], 1000.0 * outs[0][:3, 3], atol=1e-2)

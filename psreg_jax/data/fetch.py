@@ -40,6 +40,7 @@ PINNED = {
     "cgal": "384c0d32f3e473de4b02e4907addd0f7ce1cf94ee8b2919b88f8b2f130504a0f",
     "pybullet": "47c1ea601ee74e3c46bcb2ddeaa13d601141e30523c80ddfcfc99732c02790ee",
     "pcl": "2400190a906a43aa26af9c2efc130b808aed32fa5335d68d306eb67ec3ed33e5",
+    "cgal_points": "ad703c91ca43d8c11c12e5cc971e2bc80c5ca2c3e03f4596ac5756aee4f1a310",
 }
 BUILD_VERSION = 2  # bump when packaged.py's sampling or cutting protocol changes
 
@@ -136,6 +137,16 @@ def fetch_objects(cache: pathlib.Path) -> pathlib.Path:
                 (cgal / name).write_bytes(tar.extractfile(f"data/meshes/{name}").read())
         _check("cgal", cgal)
         (cgal / ".done").touch()
+    points = raw / "cgal_points"  # two real partial scans of one figurine (no ground truth): examples
+    if not (points / ".done").is_file():
+        deb = _download(*CGAL_DEB, downloads)
+        data_tgz = _deb_data(deb).extractfile("./usr/share/doc/libcgal-dev/data.tar.gz").read()
+        points.mkdir(parents=True, exist_ok=True)
+        with tarfile.open(fileobj=io.BytesIO(data_tgz), mode="r:gz") as tar:
+            for name in ("hippo1.ply", "hippo2.ply"):
+                (points / name).write_bytes(tar.extractfile(f"data/points_3/{name}").read())
+        _check("cgal_points", points)
+        (points / ".done").touch()
     pyb = raw / "pybullet"
     if not (pyb / ".done").is_file():
         wheel = _pybullet_wheel(downloads)
