@@ -266,7 +266,6 @@ def run_evaluation(c: ml_collections.ConfigDict, registrar, out_dir: str | pathl
                    methods=None, max_pairs=None, progress: bool = True) -> dict[str, Any]:
     """Evaluate every split; writes results.json, results.md and PNG plots into out_dir."""
     out_dir = pathlib.Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     splits = tuple(splits or c.data.eval_splits)
     methods = tuple(methods or c.eval.methods)
     results = {"config": c.name, "dataset": c.data.dataset, "methods": list(methods),
@@ -274,6 +273,7 @@ def run_evaluation(c: ml_collections.ConfigDict, registrar, out_dir: str | pathl
     for split in splits:
         res = evaluate_split(c, registrar, split, methods, progress,
                              max_pairs if max_pairs is not None else c.eval.max_pairs)
+        out_dir.mkdir(parents=True, exist_ok=True)  # only once there is something to write
         results["splits"][split] = res
         if res["kind"] == "scans":
             logs = write_est_logs(res, out_dir / "est_logs" / split)

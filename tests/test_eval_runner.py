@@ -107,8 +107,10 @@ def test_evaluate_cli_baselines_only(modelnet_root, tmp_path):
     assert res.returncode == 0, res.stderr
     assert "FPFH + RANSAC" in res.stdout and (tmp_path / "results.json").is_file()
     bad = subprocess.run([sys.executable, "-m", "psreg_jax.evaluate", "--config", str(REPO / "configs" / "modelnet.py"),
-                          "--set", "data.root=/nonexistent", "--methods", "icp"], capture_output=True, text=True)
+                          "--set", "data.root=/nonexistent", "--methods", "icp", "--out", str(tmp_path / "bad")],
+                         capture_output=True, text=True)
     assert bad.returncode == 2 and "ModelNet root not found" in bad.stderr and "Traceback" not in bad.stderr
+    assert not (tmp_path / "bad").exists()
 
 
 def test_threedmatch_rows_become_est_logs_scored_with_gt_info(tmp_path):
