@@ -34,6 +34,9 @@ def _packaged(setting):
     import pathlib
     root = pathlib.Path(__file__).resolve().parents[1] / "configs"
     c = load_config_file(root / ("packaged_objects.py" if setting == "objects" else "packaged_scans.py"))
+    from psreg_jax.data.fetch import fetch
+
+    fetch(only=setting)  # a no-op once built
     source = make_source(c, "train", train=True)
     points = 717 if setting == "objects" else int(sum(len(source[i]["ref_points"]) for i in range(8)) / 8)
     return source, points, pyramid_config(c), bucket_rule(c)

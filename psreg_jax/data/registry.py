@@ -35,6 +35,9 @@ def make_source(c: ml_collections.ConfigDict, split: str | None = None, train: b
         from psreg_jax.data.threedmatch import ThreeDMatchPairs
 
         root = d.root if d.dataset == "3dmatch" else _packaged_root(c, "scans")
+        if d.dataset == "packaged_scans" and not pathlib.Path(root, "metadata").is_dir():
+            raise FileNotFoundError(f"packaged scans not found in {root}; run "
+                                    f"`python -m psreg_jax.data.fetch --only scans` (or set data.root)")
         ds = ThreeDMatchPairs(root, split, point_limit=d.point_limit, train=train, skip_corrupt=d.skip_corrupt)
         missing = ds.missing_fragments()
         if missing:
