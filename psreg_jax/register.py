@@ -33,7 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--iterations", type=int, default=None,
                    help="prior-guided passes, each using the previous estimate as prior (default: config)")
     p.add_argument("--voxel-size", type=float, default=None,
-                   help="voxelise both inputs at this size first (use when the scale check suggests it)")
+                   help="voxelise both inputs at this size first, in the model's units (after --normalize); use it "
+                        "when the scale check suggests it")
     p.add_argument("--normalize", action="store_true",
                    help="object-sized inputs in any unit: move both clouds into the unit sphere (centre and radius "
                         "of the pair) for the model, and report the transform in the input units")
