@@ -76,6 +76,7 @@ class Registrar:
         self.pyramid_config = pyramid_config(config)
         self.rule = bucket_rule(config)
         self.prior_config = prior_config(config)
+        self._prior_model = None
 
     @classmethod
     def load(cls, checkpoint: str | pathlib.Path | None = None) -> "Registrar":
@@ -96,22 +97,38 @@ class Registrar:
                          f"checkpoint {self.info.get('source', '')}")
 
     def prior_source(self, prior):
-        from psreg_jax.priors.sources import FPFHRansacPrior, make_prior_source
+        """A callable (ref, src, **info) -> [4, 4] for a prior given by name, array or callable."""
+        from psreg_jax.priors.sources import FPFHRansacPrior, NpzPriorFile, make_prior_source
 
         if prior is None:
             prior = self.config.prior.eval_source
-        if isinstance(prior, np.ndarray) or isinstance(prior, (list, tuple)):
+        if isinstance(prior, (np.ndarray, list, tuple)):
             t = np.asarray(prior, np.float64)
             return lambda ref, src, **_: t
+        if callable(prior):
+            return prior
         if prior in ("none", "identity"):
             return make_prior_source("identity")
         if prior == "fpfh":
             return FPFHRansacPrior(voxel_size=self.config.eval.fpfh_voxel if "eval" in self.config else 0.05)
         if prior == "gt":
             return make_prior_source("gt")
-        if callable(prior):
-            return prior
-        raise ValueError(f"prior must be 'fpfh', 'identity', 'none', a [4, 4] array or a callable, got {prior!r}")
+        if prior == "file":
+            if not self.config.prior.file_root:
+                raise ValueError("prior 'file' needs prior.file_root (a folder of <scene>/<i>_<j>.npz)")
+            return NpzPriorFile(self.config.prior.file_root)
+        if prior == "model":
+            if not self.config.prior.model_checkpoint:
+                raise ValueError("this config takes its prior from a prior model (prior.eval_source = 'model'): "
+                                 "set prior.model_checkpoint to an export of it, or pass prior='fpfh', "
+                                 "'identity' or a [4, 4] array")
+            if self._prior_model is None:
+                self._prior_model = Registrar.load(self.config.prior.model_checkpoint)
+                if uses_prior(self._prior_model.config):
+                    raise ValueError("the prior model must not itself need a prior")
+            return lambda ref, src, **_: self._prior_model.register_arrays(ref, src).transform
+        raise ValueError(f"prior must be 'fpfh', 'identity', 'none', 'gt', 'file', 'model', a [4, 4] array or a "
+                         f"callable, got {prior!r}")
 
     def register_arrays(self, target: np.ndarray, source: np.ndarray, prior=None, iterations: int | None = None,
                         **prior_info) -> Registration:

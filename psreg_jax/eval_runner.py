@@ -149,7 +149,8 @@ def evaluate_split(c: ml_collections.ConfigDict, registrar, split: str, methods,
             if prior == "fpfh" and fpfh_t is not None:
                 prior = fpfh_t  # reuse the baseline's estimate (same seed, same result)
             t0 = time.perf_counter()
-            res = registrar.register_arrays(ref, src, prior=prior, transform=s["transform"])
+            res = registrar.register_arrays(ref, src, prior=prior, transform=s["transform"], scene=s.get("scene"),
+                                            ref_frame=s.get("ref_frame"), src_frame=s.get("src_frame"))
             dt = time.perf_counter() - t0 + (fpfh_s if isinstance(prior, np.ndarray) else 0.0)
             corr = (res.target_points, res.source_points)
             rows.append(pair_row(kind, c, f"{name} (LGR)", res.transform, s, dt, corr))

@@ -193,3 +193,19 @@ def test_cli_normalize_reports_the_transform_in_input_units(tiny, pair_files, tm
         outs.append(np.asarray(json.loads((tmp_path / f"r{k}.json").read_text())["transform"]))
     np.testing.assert_allclose(outs[1][:3, :3], outs[0][:3, :3], atol=1e-5)
     np.testing.assert_allclose(outs[1][:3, 3], 1000.0 * outs[0][:3, 3], atol=1e-2)
+
+
+def test_prior_sources_by_name(tiny):
+    _, variables, c = tiny
+    c = c.copy_and_resolve_references()
+    reg = Registrar(variables, c)
+    t = np.eye(4)
+    t[:3, 3] = [0.1, 0.2, 0.3]
+    assert np.array_equal(reg.prior_source(t)(None, None), t)
+    assert np.array_equal(reg.prior_source("identity")(None, None), np.eye(4))
+    with pytest.raises(ValueError, match="prior.model_checkpoint"):
+        reg.prior_source("model")
+    with pytest.raises(ValueError, match="prior.file_root"):
+        reg.prior_source("file")
+    with pytest.raises(ValueError, match="got 'bogus'"):
+        reg.prior_source("bogus")
