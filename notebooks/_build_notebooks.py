@@ -53,7 +53,7 @@ from psreg_jax.config import load_config_file
 from psreg_jax.trainer import train_and_evaluate
 config_path = pathlib.Path(psreg_jax.__file__).resolve().parents[1] / "configs" / "test.py"
 c = load_config_file(config_path)
-c.train.num_steps = 4
+c.train.num_steps = 2
 workdir = pathlib.Path(tempfile.mkdtemp()) / "run"
 out = train_and_evaluate(c, workdir, progress=False)
 [(r["step"], round(r["loss"], 3)) for r in out["history"]]""",
@@ -63,7 +63,7 @@ from psreg_jax.eval_runner import run_evaluation, markdown_table
 reg = Registrar.load(workdir)                   # the latest checkpoint
 reg.config.prior.eval_source = "identity"
 reg.config.prior.iterations = 1
-res = run_evaluation(reg.config, reg, workdir / "eval", splits=("val",), methods=("model", "icp"), max_pairs=2, progress=False)
+res = run_evaluation(reg.config, reg, workdir / "eval", splits=("val",), methods=("model", "icp"), max_pairs=1, progress=False)
 print(markdown_table(res))""",
 ], "notebooks/train_small.ipynb")
 
