@@ -15,9 +15,8 @@ def get_config():
     c.data.eval_splits = ("test", "test_cgal")
     c.data.num_targets = 64
     c.data.max_gt_correspondences = 1024
-    c.pyramid.patch_size = 32
+    c.pyramid.patch_size = 32  # the geometry (stages, patch size, voxel -> radius) is set in pyramid.* only
     c.pyramid.bucket_multiple = (768, 384, 160)  # two or three shapes in all: few compiles
-    c.model.num_points_in_patch = 32
     c.model.num_correspondences = 64
     c.model.init_dim = 32
     c.model.group_norm = 8

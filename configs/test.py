@@ -8,7 +8,6 @@ def get_config():
     c.name = "test"
     c.pyramid.patch_size = 32
     c.pyramid.bucket_multiple = (1024, 256, 128, 64)  # one shape for all generated training pairs
-    c.model.num_points_in_patch = 32
     c.model.init_dim = 16
     c.model.group_norm = 8
     c.model.backbone_output_dim = 32

@@ -52,12 +52,12 @@ def measure(points: int, repeats: int) -> dict:
     return {
         "points": points,
         "ref_points": int(ref.shape[0]), "src_points": int(src.shape[0]),
-        "superpoints": [int(x) for x in np.asarray(batch["lengths"])[0, :, -1]],
+        "superpoints": [int(x) for x in np.asarray(batch.pyramid.lengths)[0, :, -1]],
         "median_ms": round(statistics.median(times[1:]) * 1e3, 1),
         "compile_s": round(compile_s, 2),
         "xla_temp_mb": round(temp / 2**20, 1),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-        "num_correspondences": int(np.asarray(out["num_correspondences"])[0]),
+        "num_correspondences": int(np.asarray(out.num_correspondences)[0]),
         "reference_ms": REFERENCE_S[points] * 1e3 if points in REFERENCE_S else None,
     }
 
@@ -66,10 +66,11 @@ def superpoint_scan(sizes=(256, 512, 1024, 2048)) -> list[dict]:
     import jax
     import jax.numpy as jnp
 
+    from psreg_jax.model.config import ModelConfig
     from psreg_jax.model.transformer import GeometricTransformer
 
     rows = []
-    model = GeometricTransformer()
+    model = GeometricTransformer(ModelConfig())
     for n in sizes:
         pts = jax.random.uniform(jax.random.key(0), (2, n, 3)) * 5.0
         feats = jnp.zeros((2, n, 1024))

@@ -16,6 +16,7 @@ import time
 import jax
 import jax.numpy as jnp
 
+from psreg_jax.model.config import Dispatcher, MoEConfig
 from psreg_jax.model.moe import SwitchMoE
 
 
@@ -40,7 +41,7 @@ def main(argv=None):
         mask = jnp.ones(s, bool)
         row = {"points": s}
         for name in ("index", "einsum"):
-            moe = SwitchMoE(dispatcher=name)
+            moe = SwitchMoE(MoEConfig(dispatcher=Dispatcher(name)), 512)
             params = moe.init(jax.random.key(1), x, mask, None, True)
             fwd = jax.jit(lambda p, x: moe.apply(p, x, mask, None, True)[0])
             grad = jax.jit(jax.grad(lambda p, x: jnp.sum(moe.apply(p, x, mask, None, True)[0] ** 2)))

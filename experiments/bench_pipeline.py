@@ -17,18 +17,19 @@ import argparse
 import json
 import time
 
-from psreg_jax.data.pipeline import PipelineConfig, SyntheticPairs, make_dataset
-from psreg_jax.geometry import BucketRule, PyramidConfig
+from psreg_jax.config import config_with
+from psreg_jax.data.pipeline import make_dataset
+from psreg_jax.data.synthetic import SyntheticPairs
 
-SETTINGS = {
-    "3dmatch": (20000, PyramidConfig(), BucketRule(128)),
-    "modelnet": (717, PyramidConfig(num_stages=3, init_voxel_size=0.05, neighbor_limits=(24, 24, 24),
-                                    fine_stage=0, patch_size=128, min_coarse_points=4), BucketRule(64)),
+SETTINGS = {  # points per cloud and the config overrides of each setting
+    "3dmatch": (20000, ("pyramid.bucket_multiple=128",)),
+    "modelnet": (717, ("pyramid.num_stages=3", "pyramid.init_voxel_size=0.05", "pyramid.neighbor_limits=(24, 24, 24)",
+                       "pyramid.fine_stage=0", "pyramid.patch_size=128", "pyramid.bucket_multiple=64")),
 }
 
 
-def _packaged(setting):
-    from psreg_jax.config import bucket_rule, load_config_file, pyramid_config
+def _packaged(setting, workers: int):
+    from psreg_jax.config import load_config_file
     from psreg_jax.data.registry import make_source
 
     import pathlib
@@ -37,20 +38,22 @@ def _packaged(setting):
     from psreg_jax.data.fetch import fetch
 
     fetch(only=setting)  # a no-op once built
-    source = make_source(c, "train", train=True)
+    cfg = config_with("data.batch_size=1", "seed=0", f"data.workers={workers}", "prior.train_source='gt'", base=c)
+    source = make_source(cfg, "train", train=True)
     points = 717 if setting == "objects" else int(sum(len(source[i]["ref_points"]) for i in range(8)) / 8)
-    return source, points, pyramid_config(c), bucket_rule(c)
+    return source, points, cfg
 
 
 def measure(setting: str, workers: int, batches: int) -> dict:
     if setting in ("objects", "scans"):
-        source, points, pyramid, rule = _packaged(setting)
+        source, points, cfg = _packaged(setting, workers)
     else:
-        points, pyramid, rule = SETTINGS[setting]
+        points, overrides = SETTINGS[setting]
+        cfg = config_with(*overrides, "data.batch_size=1", "seed=0", f"data.workers={workers}",
+                          "prior.train_source='gt'")
         # ModelNet-size pairs: the generator's scale is arbitrary, so shrink the voxel instead
         source = SyntheticPairs(64, points=points, seed=1)
-    cfg = PipelineConfig(batch_size=1, seed=0, workers=workers, prior="gt")
-    it = iter(make_dataset(source, pyramid, rule, cfg))
+    it = iter(make_dataset(source, cfg))
     next(it)  # start-up (workers, numba kernels)
     t0 = time.perf_counter()
     for _ in range(batches):

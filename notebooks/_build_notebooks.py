@@ -60,15 +60,15 @@ out = train_and_evaluate(c, workdir, progress=False)
     """sorted(p.name for p in workdir.iterdir())   # checkpoints/, metrics.jsonl, tensorboard/, config.json""",
     """from psreg_jax.api import Registrar
 from psreg_jax.eval_runner import run_evaluation, markdown_table
-reg = Registrar.load(workdir)                   # the latest checkpoint
-reg.config.prior.eval_source = "identity"
-reg.config.prior.iterations = 1
-res = run_evaluation(reg.config, reg, workdir / "eval", splits=("val",), methods=("model", "icp"), max_pairs=1, progress=False)
+from psreg_jax.config import config_with
+reg = Registrar.load(workdir)                   # the latest checkpoint; reg.config is the typed config
+cfg = config_with("prior.eval_source='identity'", "prior.iterations=1", base=reg.config.surface())
+res = run_evaluation(cfg, reg, workdir / "eval", splits=("val",), methods=("model", "icp"), max_pairs=1, progress=False)
 print(markdown_table(res))""",
 ], "notebooks/train_small.ipynb")
 
 nb([
-    "md:# The jitted core inside your own JAX code\n`registration_fn(config)` is a pure function `(variables, batch) -> outputs` of padded arrays: use it under your own `jit`, `vmap` or `grad`.",
+    "md:# The jitted core inside your own JAX code\n`registration_fn(config)` is a pure function `(variables, PairBatch) -> RegistrationOutputs` of padded pytrees: use it under your own `jit`, `vmap` or `grad`. A `PairBatch` has a `pyramid`, an optional `prior` and optional training `targets`.",
     INSTALL,
     """import jax, jax.numpy as jnp, numpy as np
 from psreg_jax.data.synthetic import fragment_pair
@@ -76,9 +76,9 @@ from psreg_jax.geometry import PyramidConfig, BucketRule, build_pair_pyramid, co
 from psreg_jax.model.geotransformer import ModelConfig
 from psreg_jax.inference import registration_fn, init_variables
 
-config = ModelConfig(init_dim=16, group_norm=8, backbone_output_dim=32, transformer_hidden_dim=32,
-                     transformer_output_dim=32, num_points_in_patch=32, num_correspondences=64)
-pyramid = PyramidConfig(patch_size=32)
+pyramid = PyramidConfig(patch_size=32)                 # the geometry, shared by the pipeline and the model
+config = ModelConfig(geometry=pyramid, init_dim=16, group_norm=8, backbone_output_dim=32, transformer_hidden_dim=32,
+                     transformer_output_dim=32, num_correspondences=64)
 pairs = [build_pair_pyramid(*fragment_pair(1200, seed=s)[:2], pyramid) for s in range(2)]
 batch = collate_pairs(pairs, BucketRule(256))      # static padded shapes + validity masks, leading [B]
 variables = init_variables(config, batch)         # or Registrar.load(...).variables for trained weights
@@ -86,12 +86,12 @@ fn = registration_fn(config)""",
     """@jax.jit
 def my_pipeline(variables, batch):
     out = fn(variables, batch)                     # called inside the user's own jit
-    r = out["transform"][:, :3, :3]
-    return jnp.einsum("bij,bij->b", r, r), out["valid"]
+    r = out.transform[:, :3, :3]
+    return jnp.einsum("bij,bij->b", r, r), out.valid
 
 my_pipeline(variables, batch)""",
     """# padding never changes a result: the same pair in a larger bucket gives the same transform
 big = collate_pairs(pairs[:1], BucketRule(512))
-a, b = fn(variables, collate_pairs(pairs[:1], BucketRule(256)))["transform"], fn(variables, big)["transform"]
+a, b = fn(variables, collate_pairs(pairs[:1], BucketRule(256))).transform, fn(variables, big).transform
 float(jnp.abs(a - b).max())""",
 ], "notebooks/jax_integration.ipynb")

@@ -15,11 +15,12 @@ import pathlib
 import time
 from typing import Any
 
-import ml_collections
 import numpy as np
 
 from psreg_jax.checkpoints import CheckpointError, check_compatible, load_model
-from psreg_jax.config import bucket_rule, model_config, prior_config, pyramid_config
+from psreg_jax.config import Config, translate
+from psreg_jax.metrics import inlier_ratio
+from psreg_jax.priors.sources import make_prior_source
 
 DEFAULT_CHECKPOINT = pathlib.Path(__file__).parent / "model" / "data" / "demo_packaged_objects.psreg"
 
@@ -45,12 +46,8 @@ class Registration:
                 "iterations": self.iterations, "timings_s": self.timings}
 
 
-def uses_prior(c: ml_collections.ConfigDict) -> bool:
-    return c.model.moe == "prior" or bool(c.model.one_way_attention)
-
-
-def expected_variables(c: ml_collections.ConfigDict):
-    """The variable tree (shapes only, `jax.eval_shape`) of the model a config describes."""
+def expected_variables(cfg: Config):
+    """The variable tree (shapes only, `jax.eval_shape`) of the model a typed config describes."""
     import jax
 
     from psreg_jax.data.synthetic import fragment_pair
@@ -58,25 +55,23 @@ def expected_variables(c: ml_collections.ConfigDict):
     from psreg_jax.inference import init_variables
     from psreg_jax.priors.encode import prior_arrays
 
-    pyr = pyramid_config(c)
     ref, src, _ = fragment_pair(1200, seed=0)
-    scale = pyr.init_voxel_size / 0.025  # a room corner at the model's resolution
-    pair = build_pair_pyramid(ref * scale, src * scale, pyr)
-    priors = [prior_arrays(pair, np.eye(4), prior_config(c))] if uses_prior(c) else None
-    batch = collate_pairs([pair], bucket_rule(c), priors=priors)
-    return jax.eval_shape(lambda: init_variables(model_config(c), batch))
+    scale = cfg.pyramid.init_voxel_size / 0.025  # a room corner at the model's resolution
+    pair = build_pair_pyramid(ref * scale, src * scale, cfg.pyramid)
+    priors = [prior_arrays(pair, np.eye(4), cfg.prior)] if cfg.model.needs_prior else None
+    batch = collate_pairs([pair], cfg.bucket, priors=priors)
+    return jax.eval_shape(lambda: init_variables(cfg.model, batch))
 
 
 class Registrar:
-    """A model with its config, ready to register pairs (compiled functions cached per bucket)."""
+    """A model with its config, ready to register pairs (compiled functions cached per bucket).
 
-    def __init__(self, variables, config: ml_collections.ConfigDict, info: dict | None = None):
-        self.variables, self.config, self.info = variables, config, info or {}
-        self.model_config = model_config(config)
-        self.pyramid_config = pyramid_config(config)
-        self.rule = bucket_rule(config)
-        self.prior_config = prior_config(config)
-        self._prior_model = None
+    config: the surface ConfigDict (as stored with the weights) or a typed `Config`."""
+
+    def __init__(self, variables, config, info: dict | None = None):
+        self.variables, self.info = variables, info or {}
+        self.config = translate(config)
+        self._prior_sources: dict = {}
 
     @classmethod
     def load(cls, checkpoint: str | pathlib.Path | None = None) -> "Registrar":
@@ -97,38 +92,14 @@ class Registrar:
                          f"checkpoint {self.info.get('source', '')}")
 
     def prior_source(self, prior):
-        """A callable (ref, src, **info) -> [4, 4] for a prior given by name, array or callable."""
-        from psreg_jax.priors.sources import FPFHRansacPrior, NpzPriorFile, make_prior_source
-
-        if prior is None:
-            prior = self.config.prior.eval_source
-        if isinstance(prior, (np.ndarray, list, tuple)):
-            t = np.asarray(prior, np.float64)
-            return lambda ref, src, **_: t
-        if callable(prior):
-            return prior
-        if prior in ("none", "identity"):
-            return make_prior_source("identity")
-        if prior == "fpfh":
-            return FPFHRansacPrior(voxel_size=self.config.eval.fpfh_voxel if "eval" in self.config else 0.05)
-        if prior == "gt":
-            return make_prior_source("gt")
-        if prior == "file":
-            if not self.config.prior.file_root:
-                raise ValueError("prior 'file' needs prior.file_root (a folder of <scene>/<i>_<j>.npz)")
-            return NpzPriorFile(self.config.prior.file_root)
-        if prior == "model":
-            if not self.config.prior.model_checkpoint:
-                raise ValueError("this config takes its prior from a prior model (prior.eval_source = 'model'): "
-                                 "set prior.model_checkpoint to an export of it, or pass prior='fpfh', "
-                                 "'identity' or a [4, 4] array")
-            if self._prior_model is None:
-                self._prior_model = Registrar.load(self.config.prior.model_checkpoint)
-                if uses_prior(self._prior_model.config):
-                    raise ValueError("the prior model must not itself need a prior")
-            return lambda ref, src, **_: self._prior_model.register_arrays(ref, src).transform
-        raise ValueError(f"prior must be 'fpfh', 'identity', 'none', 'gt', 'file', 'model', a [4, 4] array or a "
-                         f"callable, got {prior!r}")
+        """A callable (ref, src, **info) -> [4, 4] for a prior given by name, array or callable
+        (None = the config's prior.eval_source); named sources are built once."""
+        prior = self.config.prior.eval_source if prior is None else prior
+        if not isinstance(prior, str):
+            return make_prior_source(prior, self.config)
+        if prior not in self._prior_sources:
+            self._prior_sources[prior] = make_prior_source(prior, self.config)
+        return self._prior_sources[prior]
 
     def register_arrays(self, target: np.ndarray, source: np.ndarray, prior=None, iterations: int | None = None,
                         **prior_info) -> Registration:
@@ -137,34 +108,28 @@ class Registrar:
         from psreg_jax.inference import register_batch
         from psreg_jax.priors.sources import iterative_registration
 
+        cfg = self.config
         timings = {}
         t0 = time.perf_counter()
-        pair = build_pair_pyramid(target, source, self.pyramid_config)
+        pair = build_pair_pyramid(target, source, cfg.pyramid)
         timings["preprocess"] = time.perf_counter() - t0
-        prior_t = None
-        if uses_prior(self.config):
-            t1 = time.perf_counter()
+        prior_t, n = None, 1
+        t1 = time.perf_counter()
+        if cfg.model.needs_prior:
             prior_t = np.asarray(self.prior_source(prior)(target, source, **prior_info), np.float64)
             timings["prior"] = time.perf_counter() - t1
-            n = iterations or self.config.prior.iterations
+            n = iterations or cfg.prior.iterations
             t1 = time.perf_counter()
-            out = iterative_registration(self.variables, self.model_config, pair, prior_t, self.prior_config,
-                                         self.rule, n)[-1]
+            out = iterative_registration(self.variables, cfg.model, pair, prior_t, cfg.prior, cfg.bucket, n)[-1]
         else:
-            n = 1
-            t1 = time.perf_counter()
-            out = {k: v[0] for k, v in register_batch(self.variables, collate_pairs([pair], self.rule),
-                                                       self.model_config).items()}
+            res = register_batch(self.variables, collate_pairs([pair], cfg.bucket), cfg.model)
+            out = {k: v[0] for k, v in vars(res).items()}
         timings["model"] = time.perf_counter() - t1
         timings["total"] = time.perf_counter() - t0
         m = np.asarray(out["corr_valid"], bool)
         ref_c, src_c = np.asarray(out["ref_corr_points"])[m], np.asarray(out["src_corr_points"])[m]
         t = np.asarray(out["transform"], np.float64)
-        if len(src_c):
-            res = np.linalg.norm(src_c @ t[:3, :3].T + t[:3, 3] - ref_c, axis=1)
-            ir = float(np.mean(res < self.model_config.acceptance_radius))
-        else:
-            ir = 0.0
+        ir = inlier_ratio(ref_c, src_c, t, cfg.model.acceptance_radius)
         return Registration(t, bool(out["valid"]), ir, ref_c, src_c, np.asarray(out["corr_scores"])[m],
                             prior_t, n, timings)
 
@@ -175,23 +140,22 @@ class Registrar:
         import jax
 
         from psreg_jax.geometry import build_pair_pyramid, collate_pairs
-        from psreg_jax.model.geotransformer import GeoTransformer
+        from psreg_jax.inference import forward_pair
         from psreg_jax.priors.encode import prior_arrays
-        from psreg_jax.routing import moe_layer_aux, plot_expert_assignment
+        from psreg_jax.routing import moe_layer_metrics, plot_expert_assignment
 
-        if self.config.model.moe == "none":
+        cfg = self.config
+        if not cfg.model.moe.enabled:
             raise ValueError("this model has no PSMoE layers (model.moe = 'none'): no expert picture")
-        pair = build_pair_pyramid(target, source, self.pyramid_config)
+        pair = build_pair_pyramid(target, source, cfg.pyramid)
         prior = np.eye(4) if prior_transform is None else np.asarray(prior_transform, np.float64)
-        priors = [prior_arrays(pair, prior, self.prior_config)] if uses_prior(self.config) else None
-        batch = collate_pairs([pair], self.rule, priors=priors)
-        single = jax.tree.map(lambda x: np.asarray(x)[0], batch)
-        mc = self.model_config
-        _, aux = jax.jit(lambda v, b: GeoTransformer(mc).apply(v, b, mutable=["aux"]))(self.variables, single)
-        layers = moe_layer_aux(jax.tree.map(np.asarray, aux["aux"]))
+        priors = [prior_arrays(pair, prior, cfg.prior)] if cfg.model.needs_prior else None
+        single = collate_pairs([pair], cfg.bucket, priors=priors).pair(0)
+        out = jax.jit(lambda v, b: forward_pair(v, b, cfg.model)["moe"])(self.variables, single)
+        layers = moe_layer_metrics(out)
         name = sorted(layers)[layer]
         plot_expert_assignment(path, pair.ref.points[-1], pair.src.points[-1], layers[name]["expert_index"],
-                               single["points"][-1].shape[1], transform=transform,
+                               single.pyramid.points[-1].shape[1], transform=transform,
                                title=f"experts of PSMoE layer {name}")
         return pathlib.Path(path)
 
@@ -199,13 +163,14 @@ class Registrar:
 _CACHE: dict[str, Registrar] = {}
 
 
-def register(source, target, *, checkpoint=None, params=None, config: ml_collections.ConfigDict | None = None,
+def register(source, target, *, checkpoint=None, params=None, config=None,
              prior=None, iterations: int | None = None) -> Registration:
     """Register `source` onto `target` (arrays [N, 3] or file paths); returns a `Registration`.
 
     checkpoint: a training workdir or an export file (default: the shipped demo model, trained on
     packaged objects in the unit sphere; 3DMatch-scale use needs trained or converted weights).
-    params/config: in-memory variables and their config instead of a checkpoint.
+    params/config: in-memory variables and their config (surface ConfigDict or typed Config)
+    instead of a checkpoint.
     prior: 'fpfh' | 'identity' | a [4, 4] array (default: the config's prior.eval_source).
     iterations: prior-guided passes (default: the config's prior.iterations).
     """

@@ -7,7 +7,6 @@ so it loads without the training workdir or the config file it came from.
 
 from __future__ import annotations
 
-import json
 import pathlib
 from typing import Any
 
@@ -40,11 +39,14 @@ def check_compatible(variables, expected, what: str) -> None:
                           f"{extra}, shape mismatches {shape}); was it trained with another config?")
 
 
-def export_params(path: str | pathlib.Path, variables, config: ml_collections.ConfigDict,
-                  description: str = "") -> pathlib.Path:
-    """Write params (+ constants), the config and a one-line description to one file."""
+def export_params(path: str | pathlib.Path, variables, config, description: str = "") -> pathlib.Path:
+    """Write params (+ constants), the config (surface ConfigDict or typed Config) and a one-line
+    description to one file."""
+    from psreg_jax.config import Config
+
     path = pathlib.Path(path)
-    payload = {"format": FORMAT, "config": config.to_json_best_effort(), "description": description,
+    surface = config.surface() if isinstance(config, Config) else config
+    payload = {"format": FORMAT, "config": surface.to_json_best_effort(), "description": description,
                "variables": jax.tree.map(np.asarray, dict(variables))}
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_bytes(serialization.msgpack_serialize(payload))
@@ -52,21 +54,17 @@ def export_params(path: str | pathlib.Path, variables, config: ml_collections.Co
     return path
 
 
-def config_from_json(text: str) -> ml_collections.ConfigDict:
-    from psreg_jax.config import base_config
+def _config(text: str, where) -> ml_collections.ConfigDict:
+    """The surface config stored with weights, checked to translate (a clear error if it does not)."""
+    from psreg_jax.checks import ConfigError
+    from psreg_jax.config import config_from_json, translate
 
-    c = base_config()
-    c.unlock()
-    _update(c, json.loads(text))
+    try:
+        c = config_from_json(text)
+        translate(c)
+    except ConfigError as e:
+        raise CheckpointError(f"{where}: its config does not load in this psreg-jax version ({e})") from None
     return c
-
-
-def _update(c, d):
-    for k, v in d.items():
-        if isinstance(v, dict) and k in c and isinstance(c[k], ml_collections.ConfigDict):
-            _update(c[k], v)
-        else:
-            c[k] = tuple(v) if isinstance(v, list) else v
 
 
 def import_params(path: str | pathlib.Path, with_description: bool = False):
@@ -81,12 +79,14 @@ def import_params(path: str | pathlib.Path, with_description: bool = False):
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a psreg-jax export (format {payload.get('format') if isinstance(payload, dict) else None!r}, "
                               f"expected {FORMAT!r})")
-    out = payload["variables"], config_from_json(payload["config"])
+    out = payload["variables"], _config(payload["config"], path)
     return (*out, payload.get("description", "")) if with_description else out
 
 
-def restore_workdir(workdir: str | pathlib.Path, step: int | None = None) -> tuple[dict, ml_collections.ConfigDict, int]:
-    """(variables, config, step) of the latest (or given) checkpoint of a training workdir."""
+def restore_workdir(workdir: str | pathlib.Path, step: int | None = None,
+                    best: bool = False) -> tuple[dict, ml_collections.ConfigDict, int]:
+    """(variables, config, step) of the latest (or given) checkpoint of a training workdir;
+    best=True: the best validation checkpoint (train.eval_every)."""
     import orbax.checkpoint as ocp
 
     workdir = pathlib.Path(workdir).absolute()
@@ -95,7 +95,10 @@ def restore_workdir(workdir: str | pathlib.Path, step: int | None = None) -> tup
     cfg_path = workdir / "config.json"
     if not cfg_path.is_file():
         raise CheckpointError(f"{cfg_path} missing: cannot tell which model the checkpoint holds")
-    with ocp.CheckpointManager(workdir / "checkpoints") as manager:
+    folder = workdir / ("best" if best else "checkpoints")
+    if best and not folder.is_dir():
+        raise CheckpointError(f"no best checkpoint in {workdir} (train with train.eval_every set)")
+    with ocp.CheckpointManager(folder) as manager:
         step = manager.latest_step() if step is None else step
         if step is None:
             raise CheckpointError(f"no checkpoints in {workdir / 'checkpoints'}")
@@ -104,7 +107,7 @@ def restore_workdir(workdir: str | pathlib.Path, step: int | None = None) -> tup
     variables = {"params": state["params"]}
     if state.get("constants"):
         variables["constants"] = state["constants"]
-    return variables, config_from_json(cfg_path.read_text()), int(step)
+    return variables, _config(cfg_path.read_text(), cfg_path), int(step)
 
 
 def load_model(source: str | pathlib.Path) -> tuple[dict, ml_collections.ConfigDict, dict[str, Any]]:

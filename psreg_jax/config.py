@@ -1,121 +1,373 @@
-"""Configuration: the base ml-collections config and its translation to the typed configs.
+"""Configuration: ml-collections files are the user surface, translated once into a typed `Config`.
 
-Config files in `configs/` start from `base_config()` and change what their experiment changes;
-every value can be overridden on the command line (`--config.model.num_experts=16`).
+    c = load_config_file("configs/demo.py")      # ml_collections.ConfigDict (what files build)
+    apply_overrides(c, ["model.num_experts=16"])  # what --config.model.num_experts=16 does
+    cfg = translate(c)                            # frozen, validated psreg_jax.config.Config
+
+Every number has one home, the typed dataclass that uses it (`PyramidConfig`, `ModelConfig`,
+`MoEConfig`, `PriorConfig`, and the sections below); `base_config()` is generated from their
+defaults, so a default is written once. The surface keeps the flat names users type
+(`model.num_experts`, `model.moe`, ...); the geometry the model shares with the pyramid is set in
+`pyramid.*` only, and `model.num_stages / fine_stage / init_radius / num_points_in_patch` are
+aliases kept for old configs and exports (they must agree with `pyramid.*`).
+A bad value, an unknown key or a missing file raises `ConfigError` naming it.
 """
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import difflib
+import enum
 import importlib.util
+import json
 import pathlib
+import types
+import typing
 
 import ml_collections
 from ml_collections import config_dict
 
+from psreg_jax import checks
+from psreg_jax.checks import ConfigError
 from psreg_jax.geometry.pyramid import BucketRule, PyramidConfig
-from psreg_jax.model.geotransformer import ModelConfig
+from psreg_jax.model.config import Dispatcher, ModelConfig, MoEConfig, Router
 from psreg_jax.priors.encode import PriorConfig
 
-_OPTIONAL = {"init_radius": float, "upsampling_width": int, "expert_dim": int, "capacity_factor_train": float,
-             "capacity_factor_eval": float, "max_correspondences": int, "moe_layers": tuple,
-             "bucket_growth": float}
+DATASETS = ("3dmatch", "modelnet", "packaged_objects", "packaged_scans", "synthetic")
+OBJECT_DATASETS = ("modelnet", "packaged_objects")
 
 
-def _section(dc) -> ml_collections.ConfigDict:
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    dataset: str = "3dmatch"  # 3dmatch | modelnet | packaged_objects | packaged_scans | synthetic
+    # dataset root: 3DMatch the folder holding data/ and metadata/; ModelNet the
+    # modelnet40_ply_hdf5_2048 folder; packaged_*: "" = the fetch cache (python -m psreg_jax.data.fetch)
+    root: str = ""
+    train_split: str = "train"
+    val_split: str = "val"  # periodic validation (train.eval_every)
+    eval_splits: tuple[str, ...] = ("3DMatch", "3DLoMatch")
+    skip_corrupt: bool = False  # skip unreadable fragments with a counted warning instead of failing
+    # ModelNet-style datasets (modelnet, packaged_objects): the registration protocol
+    protocol: str = "rpmnet"  # rpmnet (RPM-Net/Predator) | geotransformer
+    p_keep: tuple[float, float] = (0.7, 0.7)  # ModelLoNet: (0.5, 0.5)
+    num_points: int = 717
+    rotation_deg: float = 45.0
+    point_limit: int = 30000
+    synthetic_pairs: int = 64  # dataset = synthetic: number of generated pairs and their size
+    synthetic_points: int = 1500
+    batch_size: int = 1
+    workers: int = 0
+    augment: bool = True
+    rotation: float = 1.0  # GeoTransformer's augmentation_rotation (1 = full range)
+    noise: float = 0.005  # uniform noise of this total width on every coordinate
+    matching_radius: float = 0.05  # ground-truth node correspondences (spec 3.3)
+    max_gt_correspondences: int = 4096
+    num_targets: int = 128  # fine-stage training pairs ...
+    target_overlap: float = 0.1  # ... drawn among ground-truth pairs with more overlap than this
+
+    def __post_init__(self):
+        w = "data."
+        checks.choice(w + "dataset", self.dataset, DATASETS)
+        checks.choice(w + "protocol", self.protocol, ("rpmnet", "geotransformer"))
+        if len(self.p_keep) != 2:
+            checks.fail(w + "p_keep", self.p_keep, "must be (src, ref) keep ratios")
+        for p in self.p_keep:
+            checks.number(w + "p_keep", p, lo=0.0, lo_open=True, hi=1.0)
+        for name in ("num_points", "point_limit", "synthetic_pairs", "synthetic_points", "batch_size",
+                     "max_gt_correspondences", "num_targets"):
+            checks.integer_at_least(w + name, getattr(self, name), 1)
+        checks.integer_at_least(w + "workers", self.workers, 0)
+        checks.number(w + "rotation_deg", self.rotation_deg, lo=0.0, hi=180.0)
+        checks.number(w + "rotation", self.rotation, lo=0.0, hi=1.0)
+        checks.number(w + "noise", self.noise, lo=0.0)
+        checks.positive(w + "matching_radius", self.matching_radius)
+        checks.fraction(w + "target_overlap", self.target_overlap)
+
+    @property
+    def kind(self) -> str:
+        """objects (ModelNet-style metrics) or scans (3DMatch-style metrics)."""
+        return "objects" if self.dataset in OBJECT_DATASETS else "scans"
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    name: str = "adam"  # adam (coupled L2, as the reference) | adamw
+    learning_rate: float = 1e-4
+    weight_decay: float = 1e-6
+    schedule: str = "exponential"  # exponential (x decay_rate per epoch) | warmup_cosine (ModelNet)
+    decay_rate: float = 0.95  # per epoch
+    warmup_steps: int = 10000  # warmup_cosine: linear from warmup_init * lr ...
+    warmup_init: float = 0.1
+    min_lr_ratio: float = 0.1  # ... then cosine down to min_lr_ratio * lr at train.num_steps
+    steps_per_epoch: int | None = None  # None = pairs / batch size
+    grad_clip: float | None = None
+
+    def __post_init__(self):
+        w = "optim."
+        checks.choice(w + "name", self.name, ("adam", "adamw"))
+        checks.positive(w + "learning_rate", self.learning_rate)
+        checks.number(w + "weight_decay", self.weight_decay, lo=0.0)
+        checks.choice(w + "schedule", self.schedule, ("exponential", "warmup_cosine"))
+        checks.number(w + "decay_rate", self.decay_rate, lo=0.0, lo_open=True, hi=1.0)
+        checks.integer_at_least(w + "warmup_steps", self.warmup_steps, 0)
+        checks.fraction(w + "warmup_init", self.warmup_init)
+        checks.fraction(w + "min_lr_ratio", self.min_lr_ratio)
+        checks.integer_at_least(w + "steps_per_epoch", self.steps_per_epoch, 1, optional=True)
+        checks.positive(w + "grad_clip", self.grad_clip, optional=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    num_steps: int = 40 * 20642
+    log_every: int = 50  # metrics leave the device (and go to metrics.jsonl) this often
+    ckpt_every: int = 1000
+    max_to_keep: int = 3
+    max_seconds: float | None = None  # stop (and checkpoint) after this wall time
+    tensorboard: bool = True
+    eval_every: int | None = None  # validate on data.val_split this often; keeps the best checkpoint
+    eval_pairs: int = 32  # validation pairs per evaluation (the first ones of the split)
+
+    def __post_init__(self):
+        w = "train."
+        for name in ("num_steps", "log_every", "ckpt_every", "max_to_keep", "eval_pairs"):
+            checks.integer_at_least(w + name, getattr(self, name), 1)
+        checks.positive(w + "max_seconds", self.max_seconds, optional=True)
+        checks.integer_at_least(w + "eval_every", self.eval_every, 1, optional=True)
+
+
+METHODS = ("model", "fpfh_ransac", "icp")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    max_pairs: int | None = None  # per split; None = all
+    methods: tuple[str, ...] = METHODS  # model = this config's network
+    ransac_samples: tuple[int, ...] = (5000, 2500, 1000, 500, 250)  # 3DMatch-like: RANSAC on the top-N matches
+    ransac_distance: float = 0.05
+    ransac_iterations: int = 50000  # Open3D RANSAC (the papers' "RANSAC-50k")
+    ransac_confidence: float = 0.999
+    fpfh_voxel: float = 0.05  # the FPFH + RANSAC baseline (and the fpfh prior)
+    icp_distance: float = 0.1  # point-to-plane ICP from identity: max correspondence distance
+    # 3DMatch: folder of <split>/<scene>/gt.log + gt.info (the official benchmark files); when set,
+    # every row also gets the official recall ("rr_official") by scoring the est.log files written
+    benchmark_dir: str = ""
+    success_rre: float = 5.0  # objects: success at RRE < 5 deg and RTE < 0.1 x object radius
+    success_rte: float = 0.1
+    rr_rmse: float = 0.2  # scans: registered when the RMSE under T_gt^-1 T_est is below this (m)
+    inlier_radius: float = 0.1  # scans: IR counts correspondences within this under T_gt (m)
+    fmr_inlier_ratio: float = 0.05  # scans: FMR counts pairs with IR above this
+
+    def __post_init__(self):
+        w = "eval."
+        checks.integer_at_least(w + "max_pairs", self.max_pairs, 1, optional=True)
+        for m in self.methods:
+            checks.choice(w + "methods", m, METHODS)
+        for k in self.ransac_samples:
+            checks.integer_at_least(w + "ransac_samples", k, 3)
+        for name in ("ransac_distance", "fpfh_voxel", "icp_distance", "success_rre", "success_rte", "rr_rmse",
+                     "inlier_radius"):
+            checks.positive(w + name, getattr(self, name))
+        checks.integer_at_least(w + "ransac_iterations", self.ransac_iterations, 1)
+        checks.number(w + "ransac_confidence", self.ransac_confidence, lo=0.0, lo_open=True, hi=1.0)
+        checks.fraction(w + "fmr_inlier_ratio", self.fmr_inlier_ratio)
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    coarse_weight: float = 1.0
+    fine_weight: float = 1.0
+    # Switch load-balancing: the paper writes L = L_c + L_f + L_g with coefficient 1; Switch's L_g
+    # carries its own alpha = 0.01, which is this weight (summed over PSMoE layers)
+    balance_weight: float = 0.01
+    router_z_weight: float = 0.0
+    # overlap-aware circle loss (spec 5.1; 3DMatch and ModelNet alike)
+    positive_margin: float = 0.1
+    negative_margin: float = 1.4
+    positive_optimal: float = 0.1
+    negative_optimal: float = 1.4
+    log_scale: float = 24.0
+    positive_overlap: float = 0.1
+    positive_radius: float = 0.05  # point-matching NLL: ground-truth matches within this (spec 5.2)
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("log_scale", "positive_radius"):
+                checks.positive(f"loss.{f.name}", v)
+            else:
+                checks.number(f"loss.{f.name}", v, lo=0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """A whole experiment, typed and validated; `translate` makes one from the surface."""
+
+    name: str = "geotransformer_3dmatch"
+    seed: int = 7351
+    pyramid: PyramidConfig = PyramidConfig()
+    bucket: BucketRule = BucketRule(128)
+    model: ModelConfig = ModelConfig()
+    prior: PriorConfig = PriorConfig()
+    data: DataConfig = DataConfig()
+    optim: OptimConfig = OptimConfig()
+    train: TrainConfig = TrainConfig()
+    eval: EvalConfig = EvalConfig()
+    loss: LossConfig = LossConfig()
+
+    def __post_init__(self):
+        if self.model.geometry != self.pyramid:
+            raise ConfigError("model.geometry must be the config's pyramid (build configs with translate())")
+        if self.model.moe.router is Router.PRIOR and self.prior.train_source == "none" \
+                and self.prior.eval_source == "none":
+            raise ConfigError("model.moe = 'prior' needs a prior source: set prior.train_source and/or "
+                              "prior.eval_source")
+
+    def surface(self) -> ml_collections.ConfigDict:
+        return to_surface(self)
+
+
+# ---- surface <-> typed: the names users type, mapped once
+
+# model.<surface key> -> MoEConfig field
+MOE_KEYS = {"moe": "router", "coding": "coding", "num_experts": "num_experts", "expert_dim": "expert_dim",
+            "capacity_factor_train": "capacity_factor_train", "capacity_factor_eval": "capacity_factor_eval",
+            "min_capacity": "min_capacity", "moe_layers": "layers", "moe_dispatcher": "dispatcher"}
+# model.<alias> -> PyramidConfig field it must agree with
+GEOMETRY_ALIASES = {"num_stages": "num_stages", "fine_stage": "fine_stage", "init_radius": "radius",
+                    "num_points_in_patch": "patch_size"}
+BUCKET_KEYS = {"bucket_multiple": "multiple", "bucket_growth": "growth"}
+SECTIONS = {"prior": PriorConfig, "data": DataConfig, "optim": OptimConfig, "train": TrainConfig,
+            "eval": EvalConfig, "loss": LossConfig}
+
+
+def _hint(cls, name: str):
+    """The declared type of a field, Optional stripped: (type, is_optional)."""
+    t = typing.get_type_hints(cls)[name]
+    args = typing.get_args(t)
+    if isinstance(t, types.UnionType) or typing.get_origin(t) is typing.Union:
+        inner = [a for a in args if a is not type(None)]
+        return inner[0], True
+    return t, False
+
+
+def _to_surface_value(cls, name: str, value):
+    base, _ = _hint(cls, name)
+    if value is None:
+        origin = typing.get_origin(base) or base
+        return config_dict.placeholder(origin)
+    if isinstance(value, enum.Enum):
+        return value.value
+    return tuple(value) if isinstance(value, list) else value
+
+
+def _section(obj, skip=(), rename=None) -> ml_collections.ConfigDict:
     out = ml_collections.ConfigDict()
-    for f in dataclasses.fields(dc):
-        v = getattr(dc, f.name)
-        if v is None:
-            out[f.name] = config_dict.placeholder(_OPTIONAL.get(f.name, object))
-        else:
-            out[f.name] = tuple(v) if isinstance(v, list) else v
+    rename = rename or {}
+    for f in dataclasses.fields(obj):
+        if f.name not in skip:
+            out[rename.get(f.name, f.name)] = _to_surface_value(type(obj), f.name, getattr(obj, f.name))
     return out
+
+
+def to_surface(cfg: Config) -> ml_collections.ConfigDict:
+    """The ml-collections view of a typed config (what config files edit and exports store)."""
+    c = ml_collections.ConfigDict()
+    c.name, c.seed = cfg.name, cfg.seed
+    c.pyramid = _section(cfg.pyramid)
+    m = cfg.bucket.multiple
+    c.pyramid.bucket_multiple = m if isinstance(m, tuple) else (m,)  # one value for all stages, or one per stage
+    c.pyramid.bucket_growth = _to_surface_value(BucketRule, "growth", cfg.bucket.growth)
+    c.model = _section(cfg.model, skip=("geometry", "moe"))
+    inverse = {v: k for k, v in MOE_KEYS.items()}
+    for key, value in _section(cfg.model.moe, skip=("router_init_std",), rename=inverse).items():
+        c.model[key] = value
+    for alias in GEOMETRY_ALIASES:  # None = take pyramid.*
+        c.model[alias] = config_dict.placeholder(float if alias == "init_radius" else int)
+    for name in SECTIONS:
+        c[name] = _section(getattr(cfg, name))
+    return c
 
 
 def base_config() -> ml_collections.ConfigDict:
     """GeoTransformer's 3DMatch setting (no MoE, no prior); experiments change it."""
-    c = ml_collections.ConfigDict()
-    c.name = "geotransformer_3dmatch"
-    c.seed = 7351
-    c.pyramid = _section(PyramidConfig())
-    c.pyramid.bucket_multiple = (128,)  # one value for all stages, or one per stage
-    c.pyramid.bucket_growth = config_dict.placeholder(float)
-    c.model = _section(ModelConfig())
-    c.prior = _section(PriorConfig())
-    c.prior.train_source = "none"  # none | gt | noisy_gt (a prior that training pairs carry)
-    # noisy_gt: the ground truth moved by a rotation U[0, noise_deg] and translation U[0, noise_trans]
-    # about random axes, replaced by a random motion with probability noise_outlier (priors that are
-    # imperfect or wrong, like a first model's or FPFH's)
-    c.prior.noise_deg = 15.0
-    c.prior.noise_trans = 0.1
-    c.prior.noise_outlier = 0.3
-    c.prior.eval_source = "none"  # none | gt | file | model | fpfh
-    c.prior.file_root = ""  # folder of <scene>/<i>_<j>.npz with estimated_transform
-    c.prior.model_checkpoint = ""  # a psreg-jax export of the prior model (source = model)
-    c.prior.iterations = 1  # passes at evaluation; PEAL/PSReg: 7 (the prior + 6 updates)
-    c.prior.safeguard_min_points = 50  # training: fewer prior point matches -> use the ground truth
-    c.data = ml_collections.ConfigDict()
-    c.data.dataset = "3dmatch"  # 3dmatch | modelnet | packaged_objects | packaged_scans | synthetic
-    # dataset root: 3DMatch the folder holding data/ and metadata/; ModelNet the
-    # modelnet40_ply_hdf5_2048 folder; packaged_*: "" = the fetch cache (python -m psreg_jax.data.fetch)
-    c.data.root = ""
-    c.data.train_split = "train"
-    c.data.eval_splits = ("3DMatch", "3DLoMatch")
-    c.data.skip_corrupt = False  # skip unreadable fragments with a counted warning instead of failing
-    # ModelNet-style datasets (modelnet, packaged_objects): the registration protocol
-    c.data.protocol = "rpmnet"  # rpmnet (RPM-Net/Predator) | geotransformer
-    c.data.p_keep = (0.7, 0.7)  # ModelLoNet: (0.5, 0.5)
-    c.data.num_points = 717
-    c.data.rotation_deg = 45.0
-    c.data.point_limit = 30000
-    c.data.synthetic_pairs = 64  # dataset = synthetic: number of generated pairs and their size
-    c.data.synthetic_points = 1500
-    c.data.batch_size = 1
-    c.data.workers = 0
-    c.data.augment = True
-    c.data.rotation = 1.0
-    c.data.noise = 0.005
-    c.data.max_gt_correspondences = 4096
-    c.data.num_targets = 128
-    c.optim = ml_collections.ConfigDict()
-    c.optim.name = "adam"  # adam (coupled L2, as the reference) | adamw
-    c.optim.learning_rate = 1e-4
-    c.optim.weight_decay = 1e-6
-    c.optim.schedule = "exponential"  # exponential (x decay_rate per epoch) | warmup_cosine (ModelNet)
-    c.optim.decay_rate = 0.95  # per epoch
-    c.optim.warmup_steps = 10000  # warmup_cosine: linear from warmup_init * lr ...
-    c.optim.warmup_init = 0.1
-    c.optim.min_lr_ratio = 0.1  # ... then cosine down to min_lr_ratio * lr at train.num_steps
-    c.optim.steps_per_epoch = config_dict.placeholder(int)  # None = pairs / batch size
-    c.optim.grad_clip = config_dict.placeholder(float)
-    c.train = ml_collections.ConfigDict()
-    c.train.num_steps = 40 * 20642
-    c.train.log_every = 50
-    c.train.ckpt_every = 1000
-    c.train.max_to_keep = 3
-    c.train.max_seconds = config_dict.placeholder(float)  # stop (and checkpoint) after this wall time
-    c.train.tensorboard = True
-    c.eval = ml_collections.ConfigDict()
-    c.eval.max_pairs = config_dict.placeholder(int)  # per split; None = all
-    c.eval.methods = ("model", "fpfh_ransac", "icp")  # model = this config's network
-    c.eval.ransac_samples = (5000, 2500, 1000, 500, 250)  # 3DMatch-like: RANSAC on the top-N matches
-    c.eval.ransac_distance = 0.05
-    c.eval.fpfh_voxel = 0.05  # the FPFH + RANSAC baseline (and the fpfh prior)
-    c.eval.icp_distance = 0.1  # point-to-plane ICP from identity: max correspondence distance
-    # 3DMatch: folder of <split>/<scene>/gt.log + gt.info (the official benchmark files); when set,
-    # every row also gets the official recall ("rr_official") by scoring the est.log files written
-    c.eval.benchmark_dir = ""
-    c.eval.success_rre = 5.0  # objects: success at RRE < 5 deg and RTE < 0.1 x object radius
-    c.eval.success_rte = 0.1
-    c.loss = ml_collections.ConfigDict()
-    c.loss.coarse_weight = 1.0
-    c.loss.fine_weight = 1.0
-    # Switch load-balancing: the paper writes L = L_c + L_f + L_g with coefficient 1; Switch's L_g
-    # carries its own alpha = 0.01, which is this weight (summed over PSMoE layers)
-    c.loss.balance_weight = 0.01
-    c.loss.router_z_weight = 0.0
-    return c
+    return to_surface(Config())
+
+
+def _convert(cls, name: str, value, where: str):
+    base, optional = _hint(cls, name)
+    if value is None:
+        if not optional:
+            checks.fail(where, value, "a value is required")
+        return None
+    if isinstance(base, type) and issubclass(base, enum.Enum):
+        checks.choice(where, value.value if isinstance(value, enum.Enum) else value, [e.value for e in base])
+        return base(value.value if isinstance(value, enum.Enum) else value)
+    origin = typing.get_origin(base) or base
+    if origin is tuple:
+        if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
+            value = (value,)
+        return tuple(value)
+    if base is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if base in (int, float, str, bool) and not isinstance(value, base):
+        checks.fail(where, value, f"must be {base.__name__}")
+    return value
+
+
+def _unknown(section: str, keys, known) -> None:
+    extra = sorted(set(keys) - set(known))
+    if extra:
+        close = difflib.get_close_matches(extra[0], list(known), n=1)
+        hint = f" (did you mean {section}.{close[0]}?)" if close else ""
+        raise ConfigError(f"unknown config key {section}.{extra[0]}{hint}")
+
+
+def _build(cls, section: str, values: dict, mapping: dict | None = None):
+    """cls(**values) with surface names mapped (mapping {surface: field}), converted and checked."""
+    mapping = mapping or {f.name: f.name for f in dataclasses.fields(cls)}
+    _unknown(section, values, mapping)
+    kw = {mapping[k]: _convert(cls, mapping[k], v, f"{section}.{k}") for k, v in values.items()}
+    return cls(**kw)
+
+
+def _geometry(pyr_values: dict, model_values: dict) -> PyramidConfig:
+    pyr = _build(PyramidConfig, "pyramid", pyr_values)
+    for alias, field in GEOMETRY_ALIASES.items():
+        v = model_values.get(alias)
+        if v is not None and v != getattr(pyr, field):
+            raise ConfigError(f"model.{alias} = {v!r} disagrees with pyramid.{field.replace('radius', 'init_radius')}"
+                              f" = {getattr(pyr, field)!r}; the geometry is set once, in pyramid.*")
+    return pyr
+
+
+def translate(c: ml_collections.ConfigDict) -> Config:
+    """The surface ConfigDict -> a frozen, validated `Config` (raises ConfigError naming the field)."""
+    if isinstance(c, Config):
+        return c
+    d = c.to_dict() if isinstance(c, ml_collections.ConfigDict) else dict(c)
+    _unknown("config", d, ("name", "seed", "pyramid", "model", *SECTIONS))
+    pyr_values = dict(d.get("pyramid", {}))
+    bucket_values = {k: pyr_values.pop(k) for k in BUCKET_KEYS if k in pyr_values}
+    model_values = dict(d.get("model", {}))
+    geometry = _geometry(pyr_values, model_values)
+    multiple = bucket_values.get("bucket_multiple", 128)
+    multiple = tuple(multiple) if isinstance(multiple, (tuple, list)) else (multiple,)
+    if len(multiple) not in (1, geometry.num_stages):
+        checks.fail("pyramid.bucket_multiple", multiple, f"needs one value or one per stage ({geometry.num_stages})")
+    growth = bucket_values.get("bucket_growth")
+    bucket = BucketRule(multiple[0] if len(multiple) == 1 else multiple,
+                        None if growth is None else float(growth))
+    moe = _build(MoEConfig, "model", {k: model_values.pop(k) for k in MOE_KEYS if k in model_values}, MOE_KEYS)
+    for alias in GEOMETRY_ALIASES:
+        model_values.pop(alias, None)
+    model_fields = {f.name: f.name for f in dataclasses.fields(ModelConfig) if f.name not in ("geometry", "moe")}
+    model = _build(ModelConfig, "model", model_values, model_fields)
+    model = dataclasses.replace(model, geometry=geometry, moe=moe)
+    sections = {name: _build(cls, name, dict(d.get(name, {}))) for name, cls in SECTIONS.items()}
+    name = _convert(Config, "name", d.get("name", Config.name), "name")
+    seed = _convert(Config, "seed", d.get("seed", Config.seed), "seed")
+    return Config(name=name, seed=seed, pyramid=geometry, bucket=bucket, model=model, **sections)
 
 
 def psreg_config() -> ml_collections.ConfigDict:
@@ -136,20 +388,15 @@ def modelnet_config() -> ml_collections.ConfigDict:
     c = psreg_config()
     c.name = "psreg_modelnet"
     c.data.dataset = "modelnet"
+    c.data.val_split = "val"
     c.data.eval_splits = ("test",)
     c.data.augment = False  # the protocol itself draws crops, motions and noise per sample
     c.pyramid.num_stages = 3
-    c.pyramid.init_voxel_size = 0.05
-    c.pyramid.init_radius = 0.125
+    c.pyramid.init_voxel_size = 0.05  # -> kernel radius 0.125, sigma 0.1 (2.5 and 2.0 voxels)
     c.pyramid.neighbor_limits = (20, 28, 39)  # calibrate_neighbor_limits on protocol samples
     c.pyramid.fine_stage = 0
     c.pyramid.patch_size = 128
     c.pyramid.bucket_multiple = (768, 256, 128)
-    c.model.num_stages = 3
-    c.model.fine_stage = 0
-    c.model.init_radius = 0.125
-    c.model.init_sigma = 0.1
-    c.model.num_points_in_patch = 128
     c.model.num_correspondences = 128
     c.optim.schedule = "warmup_cosine"
     c.optim.warmup_steps = 10000
@@ -158,47 +405,77 @@ def modelnet_config() -> ml_collections.ConfigDict:
     return c
 
 
-def model_config(c: ml_collections.ConfigDict) -> ModelConfig:
-    m = dict(c.model)
-    m["blocks"] = tuple(m["blocks"])
-    if m.get("moe_layers") is not None:
-        m["moe_layers"] = tuple(m["moe_layers"])
-    return ModelConfig(**m)
-
-
-def pyramid_config(c: ml_collections.ConfigDict) -> PyramidConfig:
-    p = {k: v for k, v in c.pyramid.items() if k not in ("bucket_multiple", "bucket_growth")}
-    p["neighbor_limits"] = tuple(p["neighbor_limits"])
-    return PyramidConfig(**p)
-
-
-def bucket_rule(c: ml_collections.ConfigDict) -> BucketRule:
-    m = c.pyramid.bucket_multiple
-    m = tuple(m) if isinstance(m, (tuple, list)) else (m,)
-    return BucketRule(m[0] if len(m) == 1 else m, c.pyramid.bucket_growth)
-
-
-def prior_config(c: ml_collections.ConfigDict) -> PriorConfig:
-    return PriorConfig(**{f.name: c.prior[f.name] for f in dataclasses.fields(PriorConfig)})
-
-
-def check_consistency(c: ml_collections.ConfigDict) -> None:
-    """Cross-section checks that a single section cannot make."""
-    if c.model.num_points_in_patch != c.pyramid.patch_size:
-        raise ValueError(f"model.num_points_in_patch ({c.model.num_points_in_patch}) != "
-                         f"pyramid.patch_size ({c.pyramid.patch_size})")
-    if c.model.num_stages != c.pyramid.num_stages or c.model.fine_stage != c.pyramid.fine_stage:
-        raise ValueError("model and pyramid disagree on num_stages / fine_stage")
-    if c.model.moe == "prior" and c.prior.train_source == "none" and c.prior.eval_source == "none":
-        raise ValueError("model.moe = 'prior' needs a prior source (prior.train_source / prior.eval_source)")
-
-
 def load_config_file(path: str | pathlib.Path) -> ml_collections.ConfigDict:
     """Load `get_config()` from a config file (what `--config=FILE` does)."""
     path = pathlib.Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"config file not found: {path}")
+        raise ConfigError(f"config file not found: {path}")
     spec = importlib.util.spec_from_file_location(f"psreg_config_{path.stem}", path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
+    if not hasattr(module, "get_config"):
+        raise ConfigError(f"{path} defines no get_config()")
     return module.get_config()
+
+
+def parse_value(text: str):
+    """A command-line value: a Python literal if it parses as one, else the string."""
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def apply_overrides(c: ml_collections.ConfigDict, overrides) -> ml_collections.ConfigDict:
+    """Apply "a.b=value" overrides to a surface config; unknown keys and wrong types -> ConfigError."""
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise ConfigError(f"override {item!r} is not KEY=VALUE")
+        parts = key.split(".")
+        node = c
+        for i, p in enumerate(parts):
+            known = list(node.keys()) if isinstance(node, ml_collections.ConfigDict) else []
+            if p not in known:
+                _unknown(".".join(parts[:i]) if i else "config", [p], known)
+            if i < len(parts) - 1:
+                node = node[p]
+        value = parse_value(text)
+        if isinstance(node[parts[-1]], tuple) and not isinstance(value, (tuple, list)):
+            value = (value,)  # one value where a tuple is expected (e.g. data.eval_splits=test)
+        try:
+            node[parts[-1]] = tuple(value) if isinstance(value, list) else value
+        except (TypeError, ValueError, KeyError, AttributeError):
+            old = node[parts[-1]]
+            raise ConfigError(f"{key} = {text!r}: expects {type(old).__name__} like {old!r}") from None
+    return c
+
+
+def config_with(*overrides: str, base: ml_collections.ConfigDict | None = None) -> Config:
+    """A typed config from a surface (default: `base_config()`) and "a.b=value" overrides."""
+    c = base_config() if base is None else base
+    return translate(apply_overrides(c, overrides))
+
+
+def config_from_json(text: str, base: ml_collections.ConfigDict | None = None) -> ml_collections.ConfigDict:
+    """A surface config from its JSON (exports and workdirs store it): the base config updated."""
+    c = base_config() if base is None else base
+    _update(c, json.loads(text), "")
+    return c
+
+
+def _update(c: ml_collections.ConfigDict, d: dict, prefix: str) -> None:
+    for k, v in d.items():
+        if k not in c:
+            raise ConfigError(f"unknown config key {prefix}{k} (written by another psreg-jax version?)")
+        if isinstance(v, dict) and isinstance(c[k], ml_collections.ConfigDict):
+            _update(c[k], v, f"{prefix}{k}.")
+        else:
+            with c.ignore_type():
+                c[k] = tuple(v) if isinstance(v, list) else v
+
+
+__all__ = ["Config", "ConfigError", "DataConfig", "Dispatcher", "EvalConfig", "LossConfig", "ModelConfig",
+           "MoEConfig", "OptimConfig", "PriorConfig", "PyramidConfig", "Router", "TrainConfig", "apply_overrides",
+           "base_config", "config_from_json", "config_with", "load_config_file", "modelnet_config", "psreg_config", "to_surface",
+           "translate"]

@@ -15,6 +15,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from psreg_jax.batch import PyramidArrays
 from psreg_jax.geometry.partition import point_to_node_partition
 
 _PARAM_BUFFERS = {"div_term"}  # torch buffers we recompute (checked, not stored)
@@ -118,32 +119,54 @@ def convert_state_dict(state_dict: Mapping[str, np.ndarray], target: Mapping[str
     return {"params": tree.get("params", {}), "constants": tree.get("constants", {})}
 
 
-def model_config_from_reference(config: Mapping[str, Any]):
-    """A `ModelConfig` from a reference config (the parity fixtures' config.json layout).
+def _reference_sections(config: Mapping[str, Any]):
+    m = config["model"] if "backbone" not in config else config
+    return m, m["backbone"], m["geotransformer"], m["coarse_matching"], m["fine_matching"], m.get("model", {})
+
+
+def pyramid_from_reference(config: Mapping[str, Any]):
+    """The `PyramidConfig` (shared geometry) of a reference config (the parity fixtures' layout).
 
     `fine_stage` is not part of the reference config (it is fixed per experiment: 3DMatch uses
     stage 1, ModelNet stage 0); pass it in `config["fine_stage"]` or it defaults to 1.
     """
-    from psreg_jax.model.geotransformer import ModelConfig
+    from psreg_jax.geometry.pyramid import PyramidConfig
 
-    m = config["model"] if "backbone" not in config else config
-    bb, gt, cm, fm = m["backbone"], m["geotransformer"], m["coarse_matching"], m["fine_matching"]
-    mm = m.get("model", {})
+    _, bb, _, _, _, mm = _reference_sections(config)
+    pre = config.get("preprocessing", {})
+    kw = {"num_stages": bb["num_stages"], "fine_stage": int(config.get("fine_stage", 1)),
+          "patch_size": mm.get("num_points_in_patch", 64),
+          "init_voxel_size": pre.get("init_voxel_size", bb.get("init_voxel_size", 0.025))}
+    if "init_radius" in bb or "init_search_radius" in pre:
+        kw["init_radius"] = pre.get("init_search_radius", bb.get("init_radius"))
+    if "neighbor_limits" in pre:
+        kw["neighbor_limits"] = tuple(pre["neighbor_limits"])
+    elif bb["num_stages"] != 4:
+        kw["neighbor_limits"] = (38,) * bb["num_stages"]
+    return PyramidConfig(**kw)
+
+
+def model_config_from_reference(config: Mapping[str, Any], geometry=None):
+    """A `ModelConfig` from a reference config (geometry: its `pyramid_from_reference` by default)."""
+    from psreg_jax.model.config import ModelConfig
+
+    _, bb, gt, cm, fm, mm = _reference_sections(config)
     if fm.get("use_dustbin") or fm.get("use_global_score"):
         raise ValueError("fine_matching.use_dustbin / use_global_score = true are not supported")
     if fm.get("correspondence_limit") is not None:
         raise ValueError("fine_matching.correspondence_limit is not supported (the 3DMatch config uses none)")
     if gt.get("input_dim") not in (None, bb["init_dim"] * 2 ** bb["num_stages"]):
         raise ValueError(f"geotransformer.input_dim {gt['input_dim']} != backbone coarse width")
+    geometry = geometry or pyramid_from_reference(config)
+    if abs(geometry.radius - bb["init_radius"]) > 1e-9:
+        raise ValueError(f"backbone.init_radius {bb['init_radius']} != the pyramid's radius {geometry.radius}")
     return ModelConfig(
-        num_stages=bb["num_stages"], init_dim=bb["init_dim"], backbone_output_dim=bb["output_dim"],
-        kernel_size=bb["kernel_size"], init_radius=bb["init_radius"], init_sigma=bb["init_sigma"],
-        group_norm=bb["group_norm"], fine_stage=int(config.get("fine_stage", 1)),
+        geometry=geometry, init_dim=bb["init_dim"], backbone_output_dim=bb["output_dim"],
+        kernel_size=bb["kernel_size"], init_sigma=bb["init_sigma"], group_norm=bb["group_norm"],
         transformer_hidden_dim=gt["hidden_dim"], transformer_output_dim=gt["output_dim"],
         num_heads=gt["num_heads"], blocks=tuple(gt["blocks"]), sigma_d=gt["sigma_d"],
         sigma_a=gt["sigma_a"], angle_k=gt["angle_k"], reduction_a=gt["reduction_a"],
         num_correspondences=cm["num_correspondences"], dual_normalization=cm["dual_normalization"],
-        num_points_in_patch=mm.get("num_points_in_patch", 64),
         num_sinkhorn_iterations=mm.get("num_sinkhorn_iterations", 100),
         fine_topk=fm["topk"], fine_mutual=fm["mutual"], confidence_threshold=fm["confidence_threshold"],
         acceptance_radius=fm["acceptance_radius"], correspondence_threshold=fm["correspondence_threshold"],
@@ -183,8 +206,8 @@ def batch_from_stacked(
     fine_stage: int,
     patch_size: int,
     sizes: list[int] | None = None,
-) -> dict[str, Any]:
-    """Re-lay a reference stack-mode collate as one padded pair (cloud axis [2]).
+) -> PyramidArrays:
+    """Re-lay a reference stack-mode collate as the PyramidArrays of one padded pair (cloud axis [2]).
 
     Point order is kept, so row r of cloud c here is row r of that cloud in the reference.
     """
@@ -215,14 +238,6 @@ def batch_from_stacked(
         o[: a.shape[0]] = a
         return o
 
-    batch: dict[str, Any] = {
-        "points": [np.stack([pad_rows(p, sizes[s]) for p in split_points(s)]) for s in range(num_stages)],
-        "masks": [np.stack([np.arange(sizes[s]) < lengths[s][c] for c in range(2)]) for s in range(num_stages)],
-        "neighbors": [split_table(f"neighbors_{s}", s, s) for s in range(num_stages)],
-        "subsampling": [split_table(f"subsampling_{s}", s + 1, s) for s in range(num_stages - 1)],
-        "upsampling": [split_table(f"upsampling_{s}", s, s + 1) for s in range(num_stages - 1)],
-        "lengths": np.stack([[int(lengths[s][c]) for s in range(num_stages)] for c in range(2)]).astype(np.int32),
-    }
     f, k = fine_stage, num_stages - 1
     p2n, nmask, knn, kmask = [], [], [], []
     fine, coarse = split_points(f), split_points(k)
@@ -233,6 +248,13 @@ def batch_from_stacked(
         idx = np.where(part.node_knn_masks, part.node_knn_indices, sizes[f]).astype(np.int32)
         knn.append(pad_rows(idx, sizes[k], sizes[f]))
         kmask.append(pad_rows(part.node_knn_masks, sizes[k], False))
-    batch.update(point_to_node=np.stack(p2n), node_masks=np.stack(nmask),
-                 node_knn_indices=np.stack(knn), node_knn_masks=np.stack(kmask))
-    return batch
+    return PyramidArrays(
+        points=tuple(np.stack([pad_rows(p, sizes[s]) for p in split_points(s)]) for s in range(num_stages)),
+        masks=tuple(np.stack([np.arange(sizes[s]) < lengths[s][c] for c in range(2)]) for s in range(num_stages)),
+        neighbors=tuple(split_table(f"neighbors_{s}", s, s) for s in range(num_stages)),
+        subsampling=tuple(split_table(f"subsampling_{s}", s + 1, s) for s in range(num_stages - 1)),
+        upsampling=tuple(split_table(f"upsampling_{s}", s, s + 1) for s in range(num_stages - 1)),
+        lengths=np.stack([[int(lengths[s][c]) for s in range(num_stages)] for c in range(2)]).astype(np.int32),
+        point_to_node=np.stack(p2n), node_masks=np.stack(nmask), node_knn_indices=np.stack(knn),
+        node_knn_masks=np.stack(kmask),
+    )

@@ -10,93 +10,70 @@ Baselines in the same loop: Open3D FPFH + RANSAC (50k, 0.999) and point-to-plane
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 import time
 from typing import Any
 
-import ml_collections
 import numpy as np
-from scipy.spatial import cKDTree
 
-from psreg_jax.metrics import rotation_error_deg, translation_error
-
-OBJECT_DATASETS = ("modelnet", "packaged_objects")
-
-
-def chamfer_predator(t_est, t_gt, src, ref, raw) -> float:
-    """Predator/RPM-Net modified Chamfer distance (squared NN distances) against the clean shape
-    `raw` (reference frame)."""
-    src_t = src @ t_est[:3, :3].T + t_est[:3, 3]
-    m = t_est @ np.linalg.inv(t_gt)
-    src_clean = raw @ m[:3, :3].T + m[:3, 3]
-    return float(np.mean(cKDTree(raw).query(src_t)[0] ** 2) + np.mean(cKDTree(src_clean).query(ref)[0] ** 2))
+from psreg_jax import baselines
+from psreg_jax.config import Config, translate
+from psreg_jax.metrics import (chamfer_predator, inlier_ratio, per_scene_mean, rmse_under, rotation_error_deg,
+                               translation_error)
 
 
-def rmse_under(t_est, t_gt, src) -> float:
-    a = src @ t_est[:3, :3].T + t_est[:3, 3]
-    b = src @ t_gt[:3, :3].T + t_gt[:3, 3]
-    return float(np.mean(np.linalg.norm(a - b, axis=1)))
+@dataclasses.dataclass(frozen=True)
+class EvalMethod:
+    """One row of the tables: how an estimate is made. kind: fpfh_ransac | icp | lgr | ransac;
+    samples: RANSAC on the top-N correspondences (None = all)."""
+
+    kind: str
+    label: str
+    samples: int | None = None
+
+    @property
+    def is_model(self) -> bool:
+        return self.kind in ("lgr", "ransac")
 
 
-def inlier_ratio(ref_c, src_c, t_gt, radius=0.1) -> float:
-    if len(ref_c) == 0:
-        return 0.0
-    return float(np.mean(np.linalg.norm(src_c @ t_gt[:3, :3].T + t_gt[:3, 3] - ref_c, axis=1) < radius))
+def model_methods(cfg: Config) -> list[EvalMethod]:
+    """The model's rows: LGR, then RANSAC on all (objects) or the top-N (scans) correspondences."""
+    rows = [EvalMethod("lgr", f"{cfg.name} (LGR)")]
+    if cfg.data.kind == "objects":  # the ModelNet tables' "RANSAC 50K" row: all correspondences
+        return rows + [EvalMethod("ransac", f"{cfg.name} (RANSAC 50k)")]
+    return rows + [EvalMethod("ransac", f"{cfg.name} (RANSAC, {k})", k) for k in cfg.eval.ransac_samples]
 
 
-def ransac_on_correspondences(ref_c, src_c, distance: float, seed: int = 0) -> np.ndarray:
-    """Open3D RANSAC (50k iterations, 0.999) over given correspondences (src -> ref)."""
-    import open3d as o3d
-
-    reg = o3d.pipelines.registration
-    if len(ref_c) < 3:
-        return np.eye(4)
-    o3d.utility.random.seed(seed)
-    ref_pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(ref_c, np.float64)))
-    src_pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(src_c, np.float64)))
-    idx = np.repeat(np.arange(len(ref_c), dtype=np.int32)[:, None], 2, axis=1)
-    res = reg.registration_ransac_based_on_correspondence(
-        src_pc, ref_pc, o3d.utility.Vector2iVector(idx), distance,
-        reg.TransformationEstimationPointToPoint(False), 3,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(distance)],
-        reg.RANSACConvergenceCriteria(50000, 0.999))
-    return np.asarray(res.transformation)
+BASELINES = {"fpfh_ransac": EvalMethod("fpfh_ransac", "FPFH + RANSAC"),
+             "icp": EvalMethod("icp", "ICP (point-to-plane, from I)")}
 
 
-def icp_point_to_plane(ref, src, distance: float, voxel: float) -> np.ndarray:
-    import open3d as o3d
-
-    reg = o3d.pipelines.registration
-    ref_pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(ref, np.float64)))
-    src_pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(src, np.float64)))
-    ref_pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
-    res = reg.registration_icp(src_pc, ref_pc, distance, np.eye(4), reg.TransformationEstimationPointToPlane(),
-                               reg.ICPConvergenceCriteria(max_iteration=100))
-    return np.asarray(res.transformation)
-
-
-def pair_row(kind: str, c, method: str, t_est, sample, seconds: float, corr=None) -> dict[str, Any]:
+def pair_row(cfg: Config, method: EvalMethod, t_est, sample, seconds: float, corr=None) -> dict[str, Any]:
+    """Metrics of one estimate on one pair (see the module docstring)."""
     t_gt = np.asarray(sample["transform"], np.float64)
-    row = {"method": method, "index": int(sample.get("index", -1)), "scene": str(sample.get("scene", "")),
+    row = {"method": method.label, "method_kind": method.kind, "samples": method.samples,
+           "index": int(sample.get("index", -1)), "scene": str(sample.get("scene", "")),
            "ref_frame": int(sample.get("ref_frame", -1)), "src_frame": int(sample.get("src_frame", -1)),
            "rre": rotation_error_deg(t_est[:3, :3], t_gt[:3, :3]), "rte": translation_error(t_est[:3, 3], t_gt[:3, 3]),
            "time_s": seconds, "transform": np.asarray(t_est).tolist()}
-    if kind == "objects":
+    e = cfg.eval
+    if cfg.data.kind == "objects":
         raw = np.asarray(sample["raw_points"], np.float64)
         scale = float(np.linalg.norm(raw - raw.mean(0), axis=1).max())
         row["cd"] = chamfer_predator(t_est, t_gt, sample["src_points"], sample["ref_points"], raw)
-        row["success"] = bool(row["rre"] < c.eval.success_rre and row["rte"] < c.eval.success_rte * scale)
+        row["success"] = bool(row["rre"] < e.success_rre and row["rte"] < e.success_rte * scale)
     else:
         row["rmse"] = rmse_under(t_est, t_gt, sample["src_points"])
-        row["success"] = bool(row["rmse"] < 0.2)
+        row["success"] = bool(row["rmse"] < e.rr_rmse)
         if corr is not None:
-            row["ir"] = inlier_ratio(corr[0], corr[1], t_gt)
+            row["ir"] = inlier_ratio(corr[0], corr[1], t_gt, e.inlier_radius)
             row["num_corr"] = int(len(corr[0]))
     return row
 
 
-def summarize(rows: list[dict], kind: str) -> dict[str, float]:
+def summarize(rows: list[dict], kind: str, fmr_inlier_ratio: float = 0.05) -> dict[str, float]:
     if not rows:
         return {}
     g = lambda k: np.array([r[k] for r in rows], np.float64)  # noqa: E731
@@ -107,25 +84,64 @@ def summarize(rows: list[dict], kind: str) -> dict[str, float]:
     if kind == "objects":
         out["cd_mean"] = float(g("cd").mean())
     else:
-        scenes = sorted({r["scene"] for r in rows})
-        out["rr_per_scene_mean"] = float(np.mean([np.mean([r["success"] for r in rows if r["scene"] == s]) for s in scenes]))
+        scenes = [r["scene"] for r in rows]
+        out["rr_per_scene_mean"] = per_scene_mean(g("success"), scenes)
         if "ir" in rows[0]:
             out["ir"] = float(g("ir").mean())
-            out["fmr"] = float(np.mean(g("ir") >= 0.05))
+            out["fmr"] = float(np.mean(g("ir") >= fmr_inlier_ratio))
     return out
 
 
-def evaluate_split(c: ml_collections.ConfigDict, registrar, split: str, methods, progress: bool = True,
+def _timed(fn, *args):
+    t0 = time.perf_counter()
+    out = fn(*args)
+    return out, time.perf_counter() - t0
+
+
+def baseline_rows(cfg: Config, sample, methods) -> tuple[list[dict], tuple | None]:
+    """FPFH + RANSAC and ICP rows of one pair; also (fpfh estimate, seconds) for reuse as a prior."""
+    e, ref, src = cfg.eval, sample["ref_points"], sample["src_points"]
+    rows, fpfh = [], None
+    if "fpfh_ransac" in methods:
+        fpfh = _timed(baselines.fpfh_ransac, ref, src, e.fpfh_voxel, e.ransac_iterations, e.ransac_confidence)
+        rows.append(pair_row(cfg, BASELINES["fpfh_ransac"], fpfh[0], sample, fpfh[1]))
+    if "icp" in methods:
+        t, dt = _timed(baselines.icp_point_to_plane, ref, src, e.icp_distance, e.fpfh_voxel)
+        rows.append(pair_row(cfg, BASELINES["icp"], t, sample, dt))
+    return rows, fpfh
+
+
+def model_rows(cfg: Config, registrar, sample, fpfh=None) -> list[dict]:
+    """The model's LGR row and its RANSAC rows for one pair. An FPFH prior reuses the baseline's
+    estimate (same seed, same result) and its time is counted."""
+    prior, extra_s = cfg.prior.eval_source, 0.0
+    if prior == "fpfh" and fpfh is not None:
+        prior, extra_s = fpfh
+    res, dt = _timed(lambda: registrar.register_arrays(
+        sample["ref_points"], sample["src_points"], prior=prior, transform=sample["transform"],
+        scene=sample.get("scene"), ref_frame=sample.get("ref_frame"), src_frame=sample.get("src_frame")))
+    dt += extra_s
+    order = np.argsort(-res.scores)
+    e, rows = cfg.eval, []
+    for m in model_methods(cfg):
+        if m.kind == "lgr":
+            rows.append(pair_row(cfg, m, res.transform, sample, dt, (res.target_points, res.source_points)))
+            continue
+        sel = order[: m.samples] if m.samples else order
+        corr = (res.target_points[sel], res.source_points[sel])
+        t, rdt = _timed(baselines.ransac_on_correspondences, *corr, e.ransac_distance, e.ransac_iterations,
+                        e.ransac_confidence)
+        rows.append(pair_row(cfg, m, t, sample, rdt + (dt if m.samples is None else 0.0), corr))
+    return rows
+
+
+def evaluate_split(cfg: Config, registrar, split: str, methods, progress: bool = True,
                    max_pairs: int | None = None) -> dict[str, Any]:
     from psreg_jax.data.registry import make_source
-    from psreg_jax.priors.sources import FPFHRansacPrior
 
-    kind = "objects" if c.data.dataset in OBJECT_DATASETS else "scans"
-    source = make_source(c, split, train=False)
+    source = make_source(cfg, split, train=False)
     n = len(source) if max_pairs is None else min(len(source), max_pairs)
-    name = c.name
     rows: list[dict] = []
-    fpfh = FPFHRansacPrior(voxel_size=c.eval.fpfh_voxel)
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -133,46 +149,18 @@ def evaluate_split(c: ml_collections.ConfigDict, registrar, split: str, methods,
         bar = tqdm(total=n, desc=f"eval {split}", unit="pair", dynamic_ncols=True)
     for i in range(n):
         s = source[i]
-        ref, src = s["ref_points"], s["src_points"]
-        fpfh_t, fpfh_s = None, 0.0
-        if "fpfh_ransac" in methods:
-            t0 = time.perf_counter()
-            fpfh_t = fpfh(ref, src)
-            fpfh_s = time.perf_counter() - t0
-            rows.append(pair_row(kind, c, "FPFH + RANSAC", fpfh_t, s, fpfh_s))
-        if "icp" in methods:
-            t0 = time.perf_counter()
-            t = icp_point_to_plane(ref, src, c.eval.icp_distance, c.eval.fpfh_voxel)
-            rows.append(pair_row(kind, c, "ICP (point-to-plane, from I)", t, s, time.perf_counter() - t0))
+        base, fpfh = baseline_rows(cfg, s, methods)
+        rows += base
         if "model" in methods and registrar is not None:
-            prior = c.prior.eval_source
-            if prior == "fpfh" and fpfh_t is not None:
-                prior = fpfh_t  # reuse the baseline's estimate (same seed, same result)
-            t0 = time.perf_counter()
-            res = registrar.register_arrays(ref, src, prior=prior, transform=s["transform"], scene=s.get("scene"),
-                                            ref_frame=s.get("ref_frame"), src_frame=s.get("src_frame"))
-            dt = time.perf_counter() - t0 + (fpfh_s if isinstance(prior, np.ndarray) else 0.0)
-            corr = (res.target_points, res.source_points)
-            rows.append(pair_row(kind, c, f"{name} (LGR)", res.transform, s, dt, corr))
-            order = np.argsort(-res.scores)
-            if kind == "objects":  # the ModelNet tables' "RANSAC 50K" row: all correspondences
-                t0 = time.perf_counter()
-                t = ransac_on_correspondences(res.target_points, res.source_points, c.eval.ransac_distance)
-                rows.append(pair_row(kind, c, f"{name} (RANSAC 50k)", t, s, time.perf_counter() - t0 + dt, corr))
-            else:
-                for k in c.eval.ransac_samples:
-                    sel = order[:k]
-                    t0 = time.perf_counter()
-                    t = ransac_on_correspondences(res.target_points[sel], res.source_points[sel], c.eval.ransac_distance)
-                    rows.append(pair_row(kind, c, f"{name} (RANSAC, {k})", t, s, time.perf_counter() - t0,
-                                         (res.target_points[sel], res.source_points[sel])))
+            rows += model_rows(cfg, registrar, s, fpfh)
         if bar is not None:
             bar.update(1)
     if bar is not None:
         bar.close()
-    methods_seen = list(dict.fromkeys(r["method"] for r in rows))
-    return {"kind": kind, "split": split, "summary": {m: summarize([r for r in rows if r["method"] == m], kind)
-                                                     for m in methods_seen}, "pairs": rows}
+    labels = list(dict.fromkeys(r["method"] for r in rows))
+    summary = {m: summarize([r for r in rows if r["method"] == m], cfg.data.kind, cfg.eval.fmr_inlier_ratio)
+               for m in labels}
+    return {"kind": cfg.data.kind, "split": split, "summary": summary, "pairs": rows}
 
 
 def markdown_table(results: dict[str, Any]) -> str:
@@ -201,46 +189,63 @@ def markdown_table(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _save(fig, path: pathlib.Path) -> pathlib.Path:
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _rre_histogram(res: dict, title: str, path: pathlib.Path) -> pathlib.Path:
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    bins = np.logspace(-2, np.log10(180), 40)
+    for m in res["summary"]:
+        e = [max(r["rre"], 1e-2) for r in res["pairs"] if r["method"] == m]
+        ax.hist(e, bins=bins, histtype="step", linewidth=1.5, label=m)
+    ax.set_xscale("log")
+    ax.set_xlabel("rotation error RRE (deg)")
+    ax.set_ylabel("pairs")
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    return _save(fig, path)
+
+
+def _rr_vs_samples(res: dict, path: pathlib.Path) -> pathlib.Path | None:
+    """RR of RANSAC on the top-N correspondences against N, LGR as a line (scans only)."""
+    import matplotlib.pyplot as plt
+
+    first = {r["method"]: r for r in res["pairs"]}
+    ransac = {first[m]["samples"]: s for m, s in res["summary"].items()
+              if first[m]["method_kind"] == "ransac" and first[m]["samples"]}
+    if not ransac:
+        return None
+    ks = sorted(ransac, reverse=True)
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.plot(range(len(ks)), [100 * ransac[k]["rr"] for k in ks], "o-", label="RANSAC on top-N")
+    lgr = [s for m, s in res["summary"].items() if first[m]["method_kind"] == "lgr"]
+    if lgr:
+        ax.axhline(100 * lgr[0]["rr"], color="k", linestyle="--", label="LGR")
+    ax.set_xticks(range(len(ks)), [str(k) for k in ks])
+    ax.set_xlabel("sampled correspondences")
+    ax.set_ylabel("registration recall (%)")
+    ax.legend()
+    return _save(fig, path)
+
+
 def plot_results(results: dict[str, Any], out_dir: pathlib.Path) -> list[pathlib.Path]:
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     written = []
     for split, res in results["splits"].items():
-        fig, ax = plt.subplots(figsize=(6, 4))
-        bins = np.logspace(-2, np.log10(180), 40)
-        for m in res["summary"]:
-            e = [max(r["rre"], 1e-2) for r in res["pairs"] if r["method"] == m]
-            ax.hist(e, bins=bins, histtype="step", linewidth=1.5, label=m)
-        ax.set_xscale("log")
-        ax.set_xlabel("rotation error RRE (deg)")
-        ax.set_ylabel("pairs")
-        ax.set_title(f"{results['dataset']} / {split}")
-        ax.legend(fontsize=7)
-        fig.tight_layout()
-        p = out_dir / f"rre_hist_{split}.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        written.append(p)
-        ransac = {int(m.split(", ")[1].rstrip(")")): s for m, s in res["summary"].items() if "(RANSAC, " in m}
-        if ransac:
-            ks = sorted(ransac, reverse=True)
-            fig, ax = plt.subplots(figsize=(5, 3.5))
-            ax.plot(range(len(ks)), [100 * ransac[k]["rr"] for k in ks], "o-", label="RANSAC on top-N")
-            lgr = [s for m, s in res["summary"].items() if m.endswith("(LGR)")]
-            if lgr:
-                ax.axhline(100 * lgr[0]["rr"], color="k", linestyle="--", label="LGR")
-            ax.set_xticks(range(len(ks)), [str(k) for k in ks])
-            ax.set_xlabel("sampled correspondences")
-            ax.set_ylabel("registration recall (%)")
-            ax.legend()
-            fig.tight_layout()
-            p = out_dir / f"rr_vs_samples_{split}.png"
-            fig.savefig(p, dpi=110)
-            plt.close(fig)
-            written.append(p)
+        written.append(_rre_histogram(res, f"{results['dataset']} / {split}", out_dir / f"rre_hist_{split}.png"))
+        curve = _rr_vs_samples(res, out_dir / f"rr_vs_samples_{split}.png")
+        if curve is not None:
+            written.append(curve)
     return written
 
 
@@ -263,9 +268,10 @@ def write_est_logs(res: dict[str, Any], out_dir: pathlib.Path, num_fragments: di
     return out_dir
 
 
-def run_evaluation(c: ml_collections.ConfigDict, registrar, out_dir: str | pathlib.Path, splits=None,
+def run_evaluation(c: Config, registrar, out_dir: str | pathlib.Path, splits=None,
                    methods=None, max_pairs=None, progress: bool = True) -> dict[str, Any]:
-    """Evaluate every split; writes results.json, results.md and PNG plots into out_dir."""
+    """Evaluate every split of a typed config; writes results.json, results.md and PNG plots."""
+    c = translate(c)
     out_dir = pathlib.Path(out_dir)
     splits = tuple(splits or c.data.eval_splits)
     methods = tuple(methods or c.eval.methods)

@@ -17,7 +17,6 @@ is computed per scene, then averaged over scenes (GeoTransformer's protocol).
 
 from __future__ import annotations
 
-import argparse
 import json
 import pathlib
 import sys
@@ -72,16 +71,13 @@ def score_logs(est_dir, benchmark_dir) -> dict:
             "pair_recall": sum(v["registered"] for v in per_scene.values()) / max(sum(v["pairs"] for v in per_scene.values()), 1)}
 
 
-def evaluate_model(args) -> int:
+def evaluate_model(args, overrides) -> int:
     from psreg_jax.api import Registrar
     from psreg_jax.checkpoints import CheckpointError
-    from psreg_jax.config import load_config_file
+    from psreg_jax.cli import load_config
     from psreg_jax.eval_runner import markdown_table, run_evaluation
 
-    c = load_config_file(args.config)
-    for item in args.override or []:
-        key, _, value = item.partition("=")
-        _override(c, key, value)
+    _, cfg = load_config(args.config, [*(args.override or []), *overrides])
     methods = tuple(args.methods.split(",")) if args.methods else None
     registrar = None
     if methods is None or "model" in methods:
@@ -90,12 +86,11 @@ def evaluate_model(args) -> int:
             raise CheckpointError("give --workdir (a training run) or --checkpoint (an export), "
                                   "or --methods without 'model'")
         registrar = Registrar.load(source)
-        model_c = registrar.config
-        if model_c.model.to_dict() != c.model.to_dict():
+        if registrar.config.model.resolved() != cfg.model.resolved():
             raise CheckpointError(f"{source} holds a model of another configuration than {args.config}")
     out = pathlib.Path(args.out or (pathlib.Path(args.workdir) / "eval" if args.workdir else "eval"))
     splits = tuple(args.splits.split(",")) if args.splits else None
-    results = run_evaluation(c, registrar, out, splits, methods, args.max_pairs)
+    results = run_evaluation(cfg, registrar, out, splits, methods, args.max_pairs)
     if args.workdir and registrar is not None and registrar.info.get("step") is not None:
         log_eval_scalars(pathlib.Path(args.workdir), results, registrar.info["step"])
     print(markdown_table(results))
@@ -118,53 +113,42 @@ def log_eval_scalars(workdir: pathlib.Path, results: dict, step: int) -> None:
         f.write(json.dumps({"step": step, **{s: r["summary"] for s, r in results["splits"].items()}}) + "\n")
 
 
-def _override(c, key: str, value: str) -> None:
-    import ast
-
-    node = c
-    parts = key.split(".")
-    for p in parts[:-1]:
-        node = node[p]
-    try:
-        v = ast.literal_eval(value)
-    except (ValueError, SyntaxError):
-        v = value
-    node[parts[-1]] = v
-
-
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m psreg_jax.evaluate", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--config", help="experiment config file (configs/*.py)")
+    from psreg_jax.cli import ArgumentParser, parse_args, run_main
+
+    parser = ArgumentParser(prog="python -m psreg_jax.evaluate", description=__doc__)
+    parser.add_argument("--config", help="experiment config file (configs/*.py); override values with "
+                                          "--config.SECTION.KEY=VALUE")
     parser.add_argument("--workdir", help="training run whose latest checkpoint is evaluated")
     parser.add_argument("--checkpoint", help="a checkpoint export file (or workdir) instead of --workdir")
     parser.add_argument("--splits", help="comma-separated evaluation splits (default: data.eval_splits)")
     parser.add_argument("--methods", help="comma-separated: model, fpfh_ransac, icp (default: eval.methods)")
     parser.add_argument("--max-pairs", type=int, help="evaluate at most this many pairs per split")
     parser.add_argument("--set", dest="override", action="append", metavar="KEY=VALUE",
-                        help="override a config value, e.g. --set data.root=/data/3dmatch (repeatable)")
+                        help="override a config value, e.g. --set data.root=/data/3dmatch (= --config.data.root=...)")
     parser.add_argument("--score-logs", metavar="EST_DIR", help="folder of <scene>/est.log")
     parser.add_argument("--benchmark-dir", metavar="GT_DIR", help="folder of <scene>/gt.log, gt.info")
     parser.add_argument("--out", help="output folder (model evaluation) or JSON file (--score-logs)")
-    args = parser.parse_args(argv)
-    from psreg_jax.checkpoints import CheckpointError
+    parser.add_argument("--debug", action="store_true", help="show the full traceback on errors")
+    args, overrides = parse_args(parser, argv)
+    if (args.score_logs or args.benchmark_dir) and not (args.score_logs and args.benchmark_dir):
+        parser.error("--score-logs and --benchmark-dir go together")
+    if not (args.score_logs or args.config):
+        parser.error("give --config (model evaluation) or --score-logs with --benchmark-dir")
+    if args.max_pairs is not None and args.max_pairs < 1:
+        parser.error(f"--max-pairs must be >= 1, got {args.max_pairs}")
 
-    try:
-        if args.score_logs or args.benchmark_dir:
-            if not (args.score_logs and args.benchmark_dir):
-                parser.error("--score-logs and --benchmark-dir go together")
+    def run() -> int:
+        if args.score_logs:
             report = score_logs(args.score_logs, args.benchmark_dir)
             text = json.dumps(report, indent=1)
             print(text)
             if args.out:
                 pathlib.Path(args.out).write_text(text)
             return 0
-        if not args.config:
-            parser.error("give --config (model evaluation) or --score-logs with --benchmark-dir")
-        return evaluate_model(args)
-    except (FileNotFoundError, ValueError, KeyError, CheckpointError) as exc:
-        print(f"evaluate: {exc}", file=sys.stderr)
-        return 2
+        return evaluate_model(args, overrides)
+
+    return run_main("evaluate", run, args.debug)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,8 @@
 
 * overlap_circle_loss: GeoTransformer's overlap-aware circle loss on superpoint features.
 * point_matching_nll: negative log-likelihood of the Sinkhorn log-assignment, dustbin labels.
-* moe_auxiliary_losses: Switch load-balancing (+ router z) summed over PSMoE layers.
+* registration_losses: the weighted total with the Switch load-balancing (+ router z) losses
+  the model sums over its PSMoE layers (outputs["moe"]).
 """
 
 from __future__ import annotations
@@ -25,8 +26,8 @@ def _masked_mean(x, mask):
 
 
 def overlap_circle_loss(ref_feats, src_feats, ref_mask, src_mask, gt_ref_idx, gt_src_idx, gt_overlaps,
-                        gt_mask, positive_margin=0.1, negative_margin=1.4, positive_optimal=0.1,
-                        negative_optimal=1.4, log_scale=24.0, positive_overlap=0.1):
+                        gt_mask, positive_margin, negative_margin, positive_optimal, negative_optimal, log_scale,
+                        positive_overlap):
     """ref_feats [N, D], src_feats [M, D] (L2-normalised), masks [N] / [M] (real superpoints, empty
     nodes included as in the reference); ground-truth node correspondences gt_* [G].
 
@@ -52,7 +53,7 @@ def overlap_circle_loss(ref_feats, src_feats, ref_mask, src_mask, gt_ref_idx, gt
 
 
 def point_matching_nll(log_assignment, ref_knn_points, src_knn_points, ref_knn_masks, src_knn_masks,
-                       transform, positive_radius=0.05):
+                       transform, positive_radius):
     """log_assignment [P, K+1, K+1] (dustbins last), patch points [P, K, 3], masks [P, K], the
     ground truth [4, 4] (src -> ref). Valid ref slots without a partner within the radius are
     labelled at the dustbin column, src slots likewise at the dustbin row."""
@@ -67,14 +68,24 @@ def point_matching_nll(log_assignment, ref_knn_points, src_knn_points, ref_knn_m
     return -_masked_mean(log_assignment, labels)
 
 
-def moe_auxiliary_losses(aux_tree) -> dict:
-    """Sum of load_balancing_loss / router_z_loss over the PSMoE layers of an `aux` collection."""
-    stats = [a for a in jax.tree.leaves(aux_tree, is_leaf=lambda x: isinstance(x, dict) and "load_balancing_loss" in x)
-             if isinstance(a, dict)]
-    zero = jnp.zeros((), jnp.float32)
-    return {
-        "load_balancing_loss": sum((s["load_balancing_loss"] for s in stats), zero),
-        "router_z_loss": sum((s["router_z_loss"] for s in stats), zero),
-        "num_moe_layers": len(stats),
-        "layers": stats,
-    }
+def registration_losses(out: dict, pyramid, targets, lc) -> tuple[jax.Array, dict]:
+    """Total loss and its terms for one pair: model outputs `out` (GeoTransformer, trained on the
+    ground-truth node correspondences of `targets`), its PyramidArrays, TrainTargets, LossConfig."""
+    masks = pyramid.masks[-1]
+    coarse = overlap_circle_loss(
+        out["feats_c"][0], out["feats_c"][1], masks[0], masks[1], targets.gt_ref_idx, targets.gt_src_idx,
+        targets.gt_overlaps, targets.gt_mask, lc.positive_margin, lc.negative_margin, lc.positive_optimal,
+        lc.negative_optimal, lc.log_scale, lc.positive_overlap)
+    fine = point_matching_nll(out["matching_scores"], out["ref_node_corr_knn_points"],
+                              out["src_node_corr_knn_points"], out["ref_node_corr_knn_masks"],
+                              out["src_node_corr_knn_masks"], targets.transform, lc.positive_radius)
+    moe = out["moe"]
+    total = (lc.coarse_weight * coarse + lc.fine_weight * fine + lc.balance_weight * moe["load_balancing_loss"]
+             + lc.router_z_weight * moe["router_z_loss"])
+    metrics = {"loss": total, "coarse_loss": coarse, "fine_loss": fine,
+               "balance_loss": moe["load_balancing_loss"], "router_z_loss": moe["router_z_loss"]}
+    for name, layer in moe["layers"].items():  # per PSMoE layer: token share of each expert, drops
+        metrics[f"moe/{name}/dropped_fraction"] = layer["dropped_fraction"]
+        for e in range(layer["expert_load"].shape[-1]):
+            metrics[f"moe/{name}/load_e{e}"] = layer["expert_load"][e]
+    return total, metrics

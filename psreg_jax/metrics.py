@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from psreg_jax.transforms import apply_transform_np
+
 
 def rotation_error_deg(r_est, r_gt) -> float:
     """RRE = arccos((tr(R_est^T R_gt) - 1) / 2) in degrees (clamped)."""
@@ -35,3 +37,31 @@ def threedmatch_transform_error(t_gt: np.ndarray, t_est: np.ndarray, info: np.nd
     delta = np.linalg.inv(t_gt) @ t_est
     xi = np.concatenate([delta[:3, 3], mat2quat(delta[:3, :3])[1:]])
     return float(xi @ info @ xi / info[0, 0])
+
+
+def chamfer_predator(t_est, t_gt, src, ref, raw) -> float:
+    """Predator/RPM-Net modified Chamfer distance (squared NN distances) against the clean shape
+    `raw` (reference frame): src under T_est to raw, and ref to raw moved by T_est T_gt^-1."""
+    from scipy.spatial import cKDTree
+
+    src_t = apply_transform_np(src, t_est)
+    src_clean = apply_transform_np(raw, np.asarray(t_est) @ np.linalg.inv(t_gt))
+    return float(np.mean(cKDTree(raw).query(src_t)[0] ** 2) + np.mean(cKDTree(src_clean).query(ref)[0] ** 2))
+
+
+def rmse_under(t_est, t_gt, src) -> float:
+    """Mean distance between src under T_est and under T_gt (the training-time RR criterion)."""
+    return float(np.mean(np.linalg.norm(apply_transform_np(src, t_est) - apply_transform_np(src, t_gt), axis=1)))
+
+
+def inlier_ratio(ref_c, src_c, transform, radius: float = 0.1) -> float:
+    """Fraction of correspondences with |ref - T src| < radius (0 for none)."""
+    if len(ref_c) == 0:
+        return 0.0
+    return float(np.mean(np.linalg.norm(apply_transform_np(src_c, transform) - ref_c, axis=1) < radius))
+
+
+def per_scene_mean(values, scenes) -> float:
+    """Mean over scenes of the per-scene mean of `values` (the 3DMatch averaging)."""
+    values, scenes = np.asarray(values, np.float64), np.asarray(scenes)
+    return float(np.mean([values[scenes == s].mean() for s in np.unique(scenes)]))

@@ -8,6 +8,7 @@ to bucket sizes, so padding is exercised too) and compares every stage that the 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import pathlib
@@ -60,17 +61,35 @@ def _split(stacked: np.ndarray, n_ref: int) -> tuple[np.ndarray, np.ndarray]:
     return stacked[:n_ref], stacked[n_ref:]
 
 
-def run_parity(fixture_dir: str | pathlib.Path, tolerances: dict | None = None) -> dict[str, Any]:
-    tol = {**TOLERANCES, **(tolerances or {})}
-    fixture_dir = pathlib.Path(fixture_dir)
+@dataclasses.dataclass
+class _ParityRun:
+    """One forward pass of our model on a fixture, and what the stage comparisons need."""
+
+    tol: dict
+    outputs: dict
+    batch: Any  # PyramidArrays
+    out: dict
+    inter: dict
+    variables: dict
+    cfg: Any  # ModelConfig
+    lengths: list
+    n_fine: tuple
+    n_c: list
+    c_stage: int
+    sizes: list
+
+
+def _load_fixture(fixture_dir: pathlib.Path) -> tuple[dict, dict, dict, dict]:
     for name in ("config.json", "params.npz", "inputs.npz", "outputs.npz"):
         if not (fixture_dir / name).is_file():
             raise FileNotFoundError(f"fixture {fixture_dir} has no {name}")
     config = json.loads((fixture_dir / "config.json").read_text())
-    inputs = dict(np.load(fixture_dir / "inputs.npz"))
-    outputs = dict(np.load(fixture_dir / "outputs.npz"))
-    state = dict(np.load(fixture_dir / "params.npz"))
+    return (config, dict(np.load(fixture_dir / "inputs.npz")), dict(np.load(fixture_dir / "outputs.npz")),
+            dict(np.load(fixture_dir / "params.npz")))
 
+
+def _forward(fixture_dir: pathlib.Path, tol: dict) -> _ParityRun:
+    config, inputs, outputs, state = _load_fixture(fixture_dir)
     num_stages = config["model"]["backbone"]["num_stages"]
     lengths = [np.asarray(inputs[f"lengths_{s}"]) for s in range(num_stages)]
     n_fine = (outputs["ref_feats_f"].shape[0], outputs["src_feats_f"].shape[0])
@@ -78,22 +97,45 @@ def run_parity(fixture_dir: str | pathlib.Path, tolerances: dict | None = None) 
     if not fine:
         raise ValueError(f"no stage has the fine point counts {n_fine} of outputs.npz")
     cfg = model_config_from_reference({**config, "fine_stage": fine[0]})
-    f_stage, c_stage = cfg.fine_stage, num_stages - 1
     sizes = [128 * math.ceil(int(max(l)) / 128) for l in lengths]  # padding is part of the test
-    batch = batch_from_stacked(inputs, num_stages, f_stage, cfg.num_points_in_patch, sizes)
-
+    batch = batch_from_stacked(inputs, num_stages, cfg.fine_stage, cfg.num_points_in_patch, sizes)
     model = GeoTransformer(cfg)
     target = jax.eval_shape(lambda: model.init(jax.random.key(0), batch))
     variables = convert_state_dict(state, target)
-    apply = jax.jit(lambda v, b: model.apply(v, b, mutable=["intermediates"]))
-    out, inter = apply(variables, batch)
-    out = jax.tree.map(np.asarray, out)
-    inter = jax.tree.map(np.asarray, inter["intermediates"])
-    stages: dict[str, dict] = {}
-    n_c = [int(x) for x in lengths[c_stage]]
+    out, inter = jax.jit(lambda v, b: model.apply(v, b, mutable=["intermediates"]))(variables, batch)
+    c_stage = num_stages - 1
+    return _ParityRun(tol, outputs, batch, jax.tree.map(np.asarray, out),
+                      jax.tree.map(np.asarray, inter["intermediates"]), variables, cfg, lengths, n_fine,
+                      [int(x) for x in lengths[c_stage]], c_stage, sizes)
 
-    # ---- backbone, block by block
-    bb = inter["backbone"]
+
+def run_parity(fixture_dir: str | pathlib.Path, tolerances: dict | None = None) -> dict[str, Any]:
+    """Compare every stage the fixture stores; {"ok", "failed", "stages", ...}."""
+    fixture_dir = pathlib.Path(fixture_dir)
+    run = _forward(fixture_dir, {**TOLERANCES, **(tolerances or {})})
+    stages: dict[str, dict] = {}
+    for compare in (_backbone_stages, _embedding_stages, _transformer_stages, _patches_stages, _matching_stages, _sinkhorn_stages,
+                    _end_to_end_stages, _final_stages):
+        stages.update(compare(run))
+    return {
+        "fixture": str(fixture_dir),
+        "padded_sizes": run.sizes,
+        "ok": all(s["ok"] for s in stages.values()),
+        "failed": [k for k, s in stages.items() if not s["ok"]],
+        "stages": stages,
+    }
+
+
+def _backbone_stages(run: "_ParityRun") -> dict[str, dict]:
+    """backbone, block by block"""
+    tol = run.tol
+    outputs = run.outputs
+    out = run.out
+    lengths = run.lengths
+    n_fine = run.n_fine
+    n_c = run.n_c
+    stages: dict[str, dict] = {}
+    bb = run.inter["backbone"]
     for key in sorted(k for k in outputs if k.startswith("backbone/") and not k.startswith("backbone/rows_")):
         block = key[len("backbone/"):].split("@")[0]
         if block in ("ref_feats_c", "src_feats_c"):
@@ -116,11 +158,16 @@ def run_parity(fixture_dir: str | pathlib.Path, tolerances: dict | None = None) 
         stages[f"backbone/{name}_feats_c"] = _entry(e["max_rel"], tol["feature_rel"], "max_rel", e)
         e = _rel(out["feats_f"][c, : n_fine[c]], outputs[f"{name}_feats_f"])
         stages[f"{name}_feats_f"] = _entry(e["max_rel"], tol["feature_rel"], "max_rel", e)
+    return stages
 
-    # ---- geometric structure embedding and transformer
-    pts_c, mask_c = jnp.asarray(batch["points"][c_stage]), jnp.asarray(batch["masks"][c_stage])
+
+def _embedding_stages(run: "_ParityRun") -> dict[str, dict]:
+    """geometric structure embedding: distance / angle indices and embedding rows"""
+    tol, outputs, batch, cfg, n_c, c_stage = run.tol, run.outputs, run.batch, run.cfg, run.n_c, run.c_stage
+    stages: dict[str, dict] = {}
+    pts_c, mask_c = jnp.asarray(batch.points[c_stage]), jnp.asarray(batch.masks[c_stage])
     d_idx, a_idx = map(np.asarray, structure_indices(pts_c, mask_c, cfg.sigma_d, cfg.sigma_a, cfg.angle_k))
-    emb_params = variables["params"]["transformer"]["embedding"]
+    emb_params = run.variables["params"]["transformer"]["embedding"]
     rows_fn = make_row_embedding(
         pts_c, mask_c,
         (emb_params["proj_d"]["kernel"], emb_params["proj_d"]["bias"]),
@@ -152,7 +199,14 @@ def run_parity(fixture_dir: str | pathlib.Path, tolerances: dict | None = None) 
         r = np.asarray(rows_fn(jnp.arange(ref_emb.shape[0])))[0, :, : n_c[0]]
         e = _rel(r, ref_emb)
         stages[emb_key] = _entry(e["max_abs"], tol["embedding_abs"], "max_abs", e)
-    layers = inter["transformer"]["transformer"]
+    return stages
+
+
+def _transformer_stages(run: "_ParityRun") -> dict[str, dict]:
+    """transformer layers and outputs"""
+    tol, outputs, out, cfg, n_c = run.tol, run.outputs, run.out, run.cfg, run.n_c
+    stages: dict[str, dict] = {}
+    layers = run.inter["transformer"]["transformer"]
     for i in range(len(cfg.blocks)):
         ours = layers[f"out:layer{i}"][0]
         for c, name in enumerate(("ref", "src")):
@@ -165,30 +219,58 @@ def run_parity(fixture_dir: str | pathlib.Path, tolerances: dict | None = None) 
         stages[f"transformer/{name}_feats_out"] = _entry(e["max_rel"], tol["feature_rel"], "max_rel", e)
         e = _rel(out["feats_c"][c, : n_c[c]], outputs[f"{name}_feats_c"])
         stages[f"{name}_feats_c"] = _entry(e["max_abs"], tol["normalised_abs"], "max_abs", e)
+    return stages
 
-    # ---- patches (geometry on the fixture's own points)
+
+def _patches_stages(run: "_ParityRun") -> dict[str, dict]:
+    """patches (geometry on the fixture's own points)"""
+    tol = run.tol
+    outputs = run.outputs
+    batch = run.batch
+    n_fine = run.n_fine
+    n_c = run.n_c
+    stages: dict[str, dict] = {}
     for c, name in enumerate(("ref", "src")):
-        p2n = batch["point_to_node"][c, : n_fine[c]]
+        p2n = batch.point_to_node[c, : n_fine[c]]
         mism = int(np.sum(p2n != outputs[f"{name}_point_to_node"]))
         stages[f"{name}_point_to_node"] = _entry(mism, 0, "mismatches")
-        knn, kmask = batch["node_knn_indices"][c], batch["node_knn_masks"][c]
+        knn, kmask = batch.node_knn_indices[c], batch.node_knn_masks[c]
         fk, fm = outputs[f"{name}_node_knn_indices"], outputs[f"{name}_node_knn_masks"]
         same = np.mean([set(knn[j][kmask[j]].tolist()) == set(fk[j][fm[j]].tolist()) for j in range(n_c[c])])
         stages[f"{name}_node_knn_sets"] = _entry(float(same), tol["set_fraction"], "fraction_identical",
                                                  below=False)
+    return stages
 
-    # ---- superpoint matching
-    valid = out["node_corr_valid"]
-    ours_pairs = list(zip(out["ref_node_corr_indices"][valid].tolist(), out["src_node_corr_indices"][valid].tolist()))
-    fix_pairs = list(zip(outputs["ref_node_corr_indices"].tolist(), outputs["src_node_corr_indices"].tolist()))
+
+def _node_pairs(run: "_ParityRun"):
+    valid = run.out["node_corr_valid"]
+    ours = list(zip(run.out["ref_node_corr_indices"][valid].tolist(), run.out["src_node_corr_indices"][valid].tolist()))
+    fix = list(zip(run.outputs["ref_node_corr_indices"].tolist(), run.outputs["src_node_corr_indices"].tolist()))
+    return valid, ours, fix
+
+
+def _matching_stages(run: "_ParityRun") -> dict[str, dict]:
+    """superpoint matching"""
+    tol = run.tol
+    outputs = run.outputs
+    out = run.out
+    stages: dict[str, dict] = {}
+    valid, ours_pairs, fix_pairs = _node_pairs(run)
     frac = _set_fraction(set(ours_pairs), set(fix_pairs))
     stages["node_correspondences"] = _entry(frac, tol["set_fraction"], "fraction_identical",
                                             {"ours": len(ours_pairs), "reference": len(fix_pairs)}, below=False)
     e = _rel(np.sort(out["node_corr_scores"][valid])[::-1], outputs["node_corr_scores"])
     stages["node_corr_scores"] = _entry(e["max_rel"], tol["score_rel"], "max_rel", e)
+    return stages
 
-    # ---- Sinkhorn in isolation: the fixture's own score matrices and masks
-    alpha = variables["params"]["optimal_transport"]["alpha"]
+
+def _sinkhorn_stages(run: "_ParityRun") -> dict[str, dict]:
+    """Sinkhorn in isolation: the fixture's own score matrices and masks"""
+    tol = run.tol
+    outputs = run.outputs
+    cfg = run.cfg
+    stages: dict[str, dict] = {}
+    alpha = run.variables["params"]["optimal_transport"]["alpha"]
     key = next((k for k in outputs if k.startswith("sinkhorn_input_scores")), None)
     if key is not None:
         scores = outputs[key]
@@ -203,17 +285,26 @@ def run_parity(fixture_dir: str | pathlib.Path, tolerances: dict | None = None) 
         stages["sinkhorn(fixture inputs)"] = _entry(e["max_abs"], tol["log_score_abs"], "max_abs",
                                                      {**e, "masked_pattern_equal": pattern})
         stages["sinkhorn(fixture inputs)"]["ok"] &= pattern
+    return stages
 
-    # ---- end to end: Sinkhorn output for node pairs whose patches coincide slot by slot
+
+def _end_to_end_stages(run: "_ParityRun") -> dict[str, dict]:
+    """end to end: Sinkhorn output for node pairs whose patches coincide slot by slot"""
+    tol = run.tol
+    outputs = run.outputs
+    batch = run.batch
+    out = run.out
+    stages: dict[str, dict] = {}
+    valid, ours_pairs, fix_pairs = _node_pairs(run)
     pos = {p: i for i, p in enumerate(ours_pairs)}
     errs, compared = [], 0
     for j, pair in enumerate(fix_pairs):
         i = pos.get(pair)
         if i is None:
             continue
-        r_same = np.array_equal(batch["node_knn_indices"][0][pair[0]][outputs["ref_node_corr_knn_masks"][j]],
+        r_same = np.array_equal(batch.node_knn_indices[0][pair[0]][outputs["ref_node_corr_knn_masks"][j]],
                                 outputs["ref_node_corr_knn_indices"][j][outputs["ref_node_corr_knn_masks"][j]])
-        s_same = np.array_equal(batch["node_knn_indices"][1][pair[1]][outputs["src_node_corr_knn_masks"][j]],
+        s_same = np.array_equal(batch.node_knn_indices[1][pair[1]][outputs["src_node_corr_knn_masks"][j]],
                                 outputs["src_node_corr_knn_indices"][j][outputs["src_node_corr_knn_masks"][j]])
         if not (r_same and s_same):
             continue
@@ -223,8 +314,15 @@ def run_parity(fixture_dir: str | pathlib.Path, tolerances: dict | None = None) 
         compared += 1
     stages["matching_scores(end to end)"] = _entry(max(errs) if errs else 0.0, tol["log_score_abs"], "max_abs",
                                                    {"patches_compared": compared, "patches": len(fix_pairs)})
+    return stages
 
-    # ---- final correspondences and transform
+
+def _final_stages(run: "_ParityRun") -> dict[str, dict]:
+    """final correspondences and transform"""
+    tol = run.tol
+    outputs = run.outputs
+    out = run.out
+    stages: dict[str, dict] = {}
     cv = out["corr_valid"]
     key_of = lambda r, s: (tuple(np.round(r, 5)), tuple(np.round(s, 5)))
     ours_corr = {key_of(r, s): w for r, s, w in zip(out["ref_corr_points"][cv], out["src_corr_points"][cv],
@@ -244,10 +342,4 @@ def run_parity(fixture_dir: str | pathlib.Path, tolerances: dict | None = None) 
     stages["estimated_transform/translation"] = _entry(
         float(np.linalg.norm(t_ours[:3, 3] - t_ref[:3, 3])), tol["translation_m"], "error_m")
     stages["estimated_transform/valid"] = {"value": bool(out["valid"]), "ok": bool(out["valid"])}
-    return {
-        "fixture": str(fixture_dir),
-        "padded_sizes": sizes,
-        "ok": all(s["ok"] for s in stages.values()),
-        "failed": [k for k, s in stages.items() if not s["ok"]],
-        "stages": stages,
-    }
+    return stages

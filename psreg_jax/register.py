@@ -12,7 +12,6 @@ on packaged objects scaled into the unit sphere, so it fits object-sized inputs 
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import pathlib
@@ -21,9 +20,10 @@ import tempfile
 import types
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m psreg_jax.register", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+def build_parser():
+    from psreg_jax.cli import ArgumentParser
+
+    p = ArgumentParser(prog="python -m psreg_jax.register", description=__doc__)
     p.add_argument("source", help="the cloud to move (.ply .pcd .xyz .txt .npy .pth)")
     p.add_argument("target", help="the cloud it is aligned to")
     p.add_argument("--checkpoint", help="a training workdir or an export file (default: the shipped demo model)")
@@ -77,11 +77,7 @@ def _write_atomic(path: pathlib.Path, write) -> pathlib.Path:
     return pathlib.Path(tmp)
 
 
-def run(args) -> int:
-    import numpy as np
-
-    from psreg_jax.io import load_points, save_points, scale_warning
-
+def _check_args(args) -> None:
     for opt in ("out", "plot", "save_aligned", "plot_experts"):
         v = getattr(args, opt)
         if v and not pathlib.Path(v).absolute().parent.is_dir():
@@ -90,8 +86,12 @@ def run(args) -> int:
         raise ValueError(f"--iterations must be >= 1, got {args.iterations}")
     if args.max_points is not None and args.max_points < 16:
         raise ValueError(f"--max-points must be >= 16, got {args.max_points}")
-    source_full = source = load_points(args.source, "source")
-    target_full = target = load_points(args.target, "target")
+
+
+def _model_inputs(args, source, target):
+    """Thinned / normalised clouds for the model, and the normalisation (centre, scale)."""
+    import numpy as np
+
     rng = np.random.default_rng(0)
     if args.max_points:
         source = source[np.sort(rng.permutation(len(source))[: args.max_points])]
@@ -101,60 +101,90 @@ def run(args) -> int:
         centre = np.concatenate([source, target]).mean(0)
         scale = 1.0 / max(np.linalg.norm(source - centre, axis=1).max(), np.linalg.norm(target - centre, axis=1).max())
         source, target = (source - centre) * scale, (target - centre) * scale
-    prior = _prior(args.prior)
-    from psreg_jax.api import Registrar  # imports jax: after the cheap checks
-    from psreg_jax.geometry.grid import grid_subsample
+    return source, target, centre, scale
 
-    reg = Registrar.load(args.checkpoint)
+
+def _voxelize_and_warn(args, reg, source, target):
+    import numpy as np
+
+    from psreg_jax.geometry.grid import grid_subsample
+    from psreg_jax.io import scale_warning
+
     if args.voxel_size:
         source = np.asarray(grid_subsample(source.astype(np.float32), args.voxel_size), np.float64)
         target = np.asarray(grid_subsample(target.astype(np.float32), args.voxel_size), np.float64)
     if not args.no_scale_check:
         for pts, what in ((source, "source"), (target, "target")):
-            w = scale_warning(pts, reg.pyramid_config.init_voxel_size, what)
+            w = scale_warning(pts, reg.config.pyramid.init_voxel_size, what)
             if w:
                 print(f"warning: {w}", file=sys.stderr)
-    if args.normalize and isinstance(prior, np.ndarray):  # a given prior is in input units
-        prior = prior.copy()
-        prior[:3, 3] = (prior[:3, :3] @ centre + prior[:3, 3] - centre) * scale
-    result = reg.register_arrays(target, source, prior=prior, iterations=args.iterations)
-    model_view = (target, source, result.prior_transform, result.transform)  # for the expert picture
-    if args.normalize:  # back to input units: T = N^-1 T_n N with N(x) = (x - centre) * scale
-        t = result.transform.copy()
-        t[:3, 3] = centre - t[:3, :3] @ centre + t[:3, 3] / scale
-        result.transform = t
-        result.target_points = result.target_points / scale + centre
-        result.source_points = result.source_points / scale + centre
-        if result.prior_transform is not None:
-            p0 = result.prior_transform.copy()
-            p0[:3, 3] = centre - p0[:3, :3] @ centre + p0[:3, 3] / scale
-            result.prior_transform = p0
-    source, target = source_full, target_full
+    return source, target
+
+
+def _to_input_units(result, centre, scale) -> None:
+    """Back to input units: T = N^-1 T_n N with N(x) = (x - centre) * scale."""
+    from psreg_jax.transforms import normalized_frame_transform
+
+    result.transform = normalized_frame_transform(result.transform, centre, scale)
+    result.target_points = result.target_points / scale + centre
+    result.source_points = result.source_points / scale + centre
+    if result.prior_transform is not None:
+        result.prior_transform = normalized_frame_transform(result.prior_transform, centre, scale)
+
+
+def _write_outputs(args, reg, result, source, target, model_view) -> None:
+    """--out / --plot / --plot-experts / --save-aligned, all or none (temporary files, then renames)."""
+    from psreg_jax.io import save_points
+    from psreg_jax.transforms import apply_transform_np
+
+    writers = []
+    if args.out:
+        payload = {"source": str(args.source), "target": str(args.target), **result.to_json(), "model": reg.info}
+        writers.append((args.out, lambda p: p.write_text(json.dumps(payload, indent=1))))
+    if args.plot:
+        from psreg_jax.viz import plot_registration
+
+        title = f"{pathlib.Path(args.source).name} -> {pathlib.Path(args.target).name}"
+        writers.append((args.plot, lambda p: plot_registration(
+            p, target, source, result.transform, (result.target_points, result.source_points), title)))
+    if args.plot_experts:
+        writers.append((args.plot_experts, lambda p: reg.plot_experts(p, *model_view)))
+    if args.save_aligned:
+        writers.append((args.save_aligned, lambda p: save_points(p, apply_transform_np(source, result.transform))))
     temps = []
     try:
-        if args.out:
-            payload = {"source": str(args.source), "target": str(args.target), **result.to_json(),
-                       "model": reg.info}
-            temps.append((_write_atomic(pathlib.Path(args.out), lambda p: p.write_text(json.dumps(payload, indent=1))),
-                          args.out))
-        if args.plot:
-            from psreg_jax.viz import plot_registration
-
-            title = f"{pathlib.Path(args.source).name} -> {pathlib.Path(args.target).name}"
-            temps.append((_write_atomic(pathlib.Path(args.plot), lambda p: plot_registration(
-                p, target, source, result.transform, (result.target_points, result.source_points), title)), args.plot))
-        if args.plot_experts:
-            temps.append((_write_atomic(pathlib.Path(args.plot_experts), lambda p: reg.plot_experts(p, *model_view)), args.plot_experts))
-        if args.save_aligned:
-            moved = source @ result.transform[:3, :3].T + result.transform[:3, 3]
-            temps.append((_write_atomic(pathlib.Path(args.save_aligned), lambda p: save_points(p, moved)),
-                          args.save_aligned))
+        for final, write in writers:
+            temps.append((_write_atomic(pathlib.Path(final), write), final))
     except BaseException:
         for tmp, _ in temps:
             tmp.unlink(missing_ok=True)
         raise
     for tmp, final in temps:
         tmp.replace(final)
+
+
+def run(args) -> int:
+    import numpy as np
+
+    from psreg_jax.io import load_points
+    from psreg_jax.transforms import to_normalized_frame
+
+    _check_args(args)
+    source_full = load_points(args.source, "source")
+    target_full = load_points(args.target, "target")
+    source, target, centre, scale = _model_inputs(args, source_full, target_full)
+    prior = _prior(args.prior)
+    from psreg_jax.api import Registrar  # imports jax: after the cheap checks
+
+    reg = Registrar.load(args.checkpoint)
+    source, target = _voxelize_and_warn(args, reg, source, target)
+    if args.normalize and isinstance(prior, np.ndarray):  # a given prior is in input units
+        prior = to_normalized_frame(prior, centre, scale)
+    result = reg.register_arrays(target, source, prior=prior, iterations=args.iterations)
+    model_view = (target, source, result.prior_transform, result.transform)  # for the expert picture
+    if args.normalize:
+        _to_input_units(result, centre, scale)
+    _write_outputs(args, reg, result, source_full, target_full, model_view)
     np.set_printoptions(precision=6, suppress=True)
     if reg.info.get("description"):
         print(f"model: {reg.info['description']}")
@@ -167,19 +197,10 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.debug:
-        return run(args)
-    from psreg_jax.checkpoints import CheckpointError
+    from psreg_jax.cli import run_main
 
-    try:
-        return run(args)
-    except (ValueError, FileNotFoundError, CheckpointError, OSError) as e:
-        print(f"register: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("register: interrupted", file=sys.stderr)
-        return 130
+    args = build_parser().parse_args(argv)
+    return run_main("register", lambda: run(args), args.debug)
 
 
 class _CallableModule(types.ModuleType):

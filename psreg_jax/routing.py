@@ -10,16 +10,12 @@ from typing import Any
 
 import numpy as np
 
+from psreg_jax.transforms import apply_transform_np
 
-def moe_layer_aux(aux_tree: dict) -> dict[str, dict]:
-    """{layer name: aux dict} from the `aux` collection of one forward pass (one pair)."""
-    out = {}
-    layers = aux_tree.get("transformer", {}).get("transformer", {})
-    for name, layer in sorted(layers.items()):
-        moe = layer.get("output", {}).get("stats")
-        if moe is not None:
-            out[name] = {k: np.asarray(v) for k, v in moe[0].items()}
-    return out
+
+def moe_layer_metrics(moe: dict) -> dict[str, dict]:
+    """{layer name: routing metrics (NumPy)} from a forward pass's outputs["moe"] (one pair)."""
+    return {name: {k: np.asarray(v) for k, v in m.items()} for name, m in sorted(moe["layers"].items())}
 
 
 def same_expert_fraction(expert_index: np.ndarray, ref_idx, src_idx, num_nodes: int) -> float:
@@ -30,10 +26,11 @@ def same_expert_fraction(expert_index: np.ndarray, ref_idx, src_idx, num_nodes: 
     return float(np.mean(expert_index[ref_idx] == expert_index[num_nodes + src_idx]))
 
 
-def routing_agreement(aux_tree: dict, num_nodes: int, prior_pairs=None, gt_pairs=None) -> dict[str, Any]:
-    """Per layer: same-expert fractions over prior pairs and ground-truth pairs ((ref, src) arrays)."""
+def routing_agreement(moe: dict, num_nodes: int, prior_pairs=None, gt_pairs=None) -> dict[str, Any]:
+    """Per layer of outputs["moe"]: same-expert fractions over prior pairs and ground-truth pairs
+    ((ref, src) arrays), against the chance level sum_e load_e^2."""
     report = {}
-    for name, aux in moe_layer_aux(aux_tree).items():
+    for name, aux in moe_layer_metrics(moe).items():
         row = {"expert_load": aux["expert_load"].tolist(), "dropped_fraction": float(aux["dropped_fraction"])}
         if prior_pairs is not None:
             row["prior_pairs_same_expert"] = same_expert_fraction(aux["expert_index"], *prior_pairs, num_nodes)
@@ -56,7 +53,7 @@ def plot_expert_assignment(path, ref_nodes, src_nodes, expert_index, num_nodes: 
 
     ref_nodes, src_nodes = np.asarray(ref_nodes), np.asarray(src_nodes)
     if transform is not None:
-        src_nodes = src_nodes @ transform[:3, :3].T + transform[:3, 3]
+        src_nodes = apply_transform_np(src_nodes, transform)
     e_ref = expert_index[: ref_nodes.shape[0]]
     e_src = expert_index[num_nodes: num_nodes + src_nodes.shape[0]]
     fig, ax = plt.subplots(figsize=(6, 6), dpi=120)

@@ -1,7 +1,10 @@
-"""Training: optax optimiser, jitted (data-parallel) train step, orbax checkpoints, resume.
+"""Training: optax optimiser, jitted (data-parallel) train step, orbax checkpoints, resume, periodic
+validation with the best checkpoint kept.
 
 `train_and_evaluate(config, workdir)` is what `python -m psreg_jax.train` calls. The fine stage
 is trained on ground-truth node correspondences (sampled targets), as the reference does.
+Metrics stay on the device between log points: they are fetched every `train.log_every` steps
+(and before every checkpoint, so a non-finite step is never saved).
 """
 
 from __future__ import annotations
@@ -15,18 +18,18 @@ from typing import Any
 import flax
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
 import optax
 import orbax.checkpoint as ocp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from psreg_jax.config import bucket_rule, check_consistency, model_config, prior_config, pyramid_config
-from psreg_jax.data.pipeline import PipelineConfig, make_dataset
+from psreg_jax.batch import LoadedBatch, PairBatch
+from psreg_jax.config import Config, translate
+from psreg_jax.data.pipeline import make_dataset
 from psreg_jax.data.registry import make_source
-from psreg_jax.inference import init_variables
-from psreg_jax.losses import moe_auxiliary_losses, overlap_circle_loss, point_matching_nll
-from psreg_jax.model.geotransformer import GeoTransformer, ModelConfig
+from psreg_jax.inference import forward_pair, init_variables
+from psreg_jax.losses import registration_losses
+from psreg_jax.metrics import rotation_error_deg, translation_error
 
 
 class IncompatibleCheckpointError(ValueError):
@@ -41,82 +44,57 @@ class TrainState:
     opt_state: Any
 
 
-def lr_schedule(c: ml_collections.ConfigDict, steps_per_epoch: int) -> optax.Schedule:
+def lr_schedule(cfg: Config, steps_per_epoch: int) -> optax.Schedule:
     """exponential: lr x decay_rate every epoch (the 3DMatch reference); warmup_cosine: linear
     warm-up from warmup_init x lr, then cosine to min_lr_ratio x lr (GeoTransformer's ModelNet)."""
-    o = c.optim
+    cfg = translate(cfg)
+    o = cfg.optim
     if o.schedule == "exponential":
         return optax.exponential_decay(o.learning_rate, transition_steps=max(steps_per_epoch, 1),
                                        decay_rate=o.decay_rate, staircase=True)
-    if o.schedule == "warmup_cosine":
-        warm = min(o.warmup_steps, max(c.train.num_steps - 1, 1))
-        return optax.warmup_cosine_decay_schedule(
-            o.warmup_init * o.learning_rate, o.learning_rate, warm, max(c.train.num_steps, warm + 1),
-            end_value=o.min_lr_ratio * o.learning_rate)
-    raise ValueError(f"optim.schedule must be 'exponential' or 'warmup_cosine', got {o.schedule!r}")
+    warm = min(o.warmup_steps, max(cfg.train.num_steps - 1, 1))
+    return optax.warmup_cosine_decay_schedule(
+        o.warmup_init * o.learning_rate, o.learning_rate, warm, max(cfg.train.num_steps, warm + 1),
+        end_value=o.min_lr_ratio * o.learning_rate)
 
 
-def make_optimizer(c: ml_collections.ConfigDict, steps_per_epoch: int) -> optax.GradientTransformation:
-    o = c.optim
-    schedule = lr_schedule(c, steps_per_epoch)
+def make_optimizer(cfg: Config, steps_per_epoch: int) -> optax.GradientTransformation:
+    cfg = translate(cfg)
+    o = cfg.optim
+    schedule = lr_schedule(cfg, steps_per_epoch)
     if o.name == "adam":  # torch.optim.Adam: weight decay added to the gradient (coupled L2)
         tx = optax.chain(optax.add_decayed_weights(o.weight_decay), optax.scale_by_adam(),
                          optax.scale_by_learning_rate(schedule))
-    elif o.name == "adamw":
-        tx = optax.adamw(schedule, weight_decay=o.weight_decay)
     else:
-        raise ValueError(f"optim.name must be 'adam' or 'adamw', got {o.name!r}")
+        tx = optax.adamw(schedule, weight_decay=o.weight_decay)
     if o.grad_clip is not None:
         tx = optax.chain(optax.clip_by_global_norm(o.grad_clip), tx)
     return tx
 
 
-def pair_losses(params, constants, pair, mc: ModelConfig, lc: ml_collections.ConfigDict):
-    """Total loss and its terms for one padded pair (cloud axis [2])."""
-    node_corr = (pair["target_ref_idx"], pair["target_src_idx"], pair["target_mask"])
-    out, aux = GeoTransformer(mc).apply({"params": params, "constants": constants}, pair, node_corr,
-                                        train=True, mutable=["aux"])
-    masks = pair["masks"][-1]
-    coarse = overlap_circle_loss(out["feats_c"][0], out["feats_c"][1], masks[0], masks[1], pair["gt_ref_idx"],
-                                 pair["gt_src_idx"], pair["gt_overlaps"], pair["gt_mask"])
-    fine = point_matching_nll(out["matching_scores"], out["ref_node_corr_knn_points"],
-                              out["src_node_corr_knn_points"], out["ref_node_corr_knn_masks"],
-                              out["src_node_corr_knn_masks"], pair["transform"])
-    moe = moe_auxiliary_losses(aux.get("aux", {}))
-    total = (lc.coarse_weight * coarse + lc.fine_weight * fine + lc.balance_weight * moe["load_balancing_loss"]
-             + lc.router_z_weight * moe["router_z_loss"])
-    metrics = {"loss": total, "coarse_loss": coarse, "fine_loss": fine,
-               "balance_loss": moe["load_balancing_loss"], "router_z_loss": moe["router_z_loss"]}
-    for k, layer in enumerate(moe["layers"]):  # per PSMoE layer: token share of each expert, drops
-        metrics[f"moe{k}/dropped_fraction"] = layer["dropped_fraction"]
-        for e in range(layer["expert_load"].shape[-1]):
-            metrics[f"moe{k}/load_e{e}"] = layer["expert_load"][e]
-    return total, metrics
+def pair_losses(params, constants, pair: PairBatch, cfg: Config, train: bool = True):
+    """Total loss and its terms for one padded pair (cloud axis [2]), trained on its targets."""
+    t = pair.targets
+    node_corr = (t.target_ref_idx, t.target_src_idx, t.target_mask)
+    from psreg_jax.model.geotransformer import GeoTransformer
+
+    out = GeoTransformer(cfg.model).apply({"params": params, "constants": constants}, pair.pyramid, pair.prior,
+                                          node_corr, train=train)
+    return registration_losses(out, pair.pyramid, t, cfg.loss)
 
 
-MODEL_KEYS = ("points", "masks", "neighbors", "subsampling", "upsampling", "lengths", "point_to_node",
-              "node_masks", "node_knn_indices", "node_knn_masks", "prior_ref_idx", "prior_src_idx",
-              "prior_overlaps", "prior_mask", "anchor_masks", "transform", "target_ref_idx", "target_src_idx",
-              "target_mask", "gt_ref_idx", "gt_src_idx", "gt_overlaps", "gt_mask")
-
-
-def device_batch(batch: dict) -> dict:
-    return {k: batch[k] for k in MODEL_KEYS if k in batch}
-
-
-def make_train_step(mc: ModelConfig, c: ml_collections.ConfigDict, tx, mesh: Mesh):
-    """jit(state, batch) -> (state, metrics); batch sharded over the mesh's data axis."""
-    lc = c.loss
+def make_train_step(cfg: Config, tx, mesh: Mesh):
+    """jit(state, PairBatch) -> (state, metrics); batch sharded over the mesh's data axis."""
 
     def loss_fn(params, constants, batch):
-        totals, metrics = jax.vmap(lambda p: pair_losses(params, constants, p, mc, lc))(batch)
+        totals, metrics = jax.vmap(lambda p: pair_losses(params, constants, p, cfg))(batch)
         return jnp.mean(totals), jax.tree.map(jnp.mean, metrics)
 
     def step(state: TrainState, batch):
         (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, state.constants, batch)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        metrics = {**metrics, "grad_norm": optax.global_norm(grads)}
+        metrics = {**metrics, "grad_norm": optax.tree.norm(grads)}
         return TrainState(state.step + 1, params, state.constants, opt_state), metrics
 
     replicated = NamedSharding(mesh, PartitionSpec())
@@ -124,122 +102,280 @@ def make_train_step(mc: ModelConfig, c: ml_collections.ConfigDict, tx, mesh: Mes
     return jax.jit(step, in_shardings=(replicated, data), out_shardings=(replicated, replicated), donate_argnums=0)
 
 
-def pipeline_config(c: ml_collections.ConfigDict) -> PipelineConfig:
-    d = c.data
-    return PipelineConfig(batch_size=d.batch_size, seed=c.seed, workers=d.workers, augment=d.augment,
-                          rotation=d.rotation, noise=d.noise, max_gt_correspondences=d.max_gt_correspondences,
-                          num_targets=d.num_targets, prior=c.prior.train_source,
-                          prior_noise=(c.prior.noise_deg, c.prior.noise_trans, c.prior.noise_outlier))
+def make_eval_step(cfg: Config):
+    """jit(state, PairBatch) -> per-pair validation metrics: the loss terms (eval capacity) and the
+    transform the model predicts with its own superpoint matching."""
+
+    def one(params, constants, pair):
+        _, metrics = pair_losses(params, constants, pair, cfg, train=False)
+        out = forward_pair({"params": params, "constants": constants}, pair, cfg.model)
+        return {k: metrics[k] for k in ("loss", "coarse_loss", "fine_loss")}, out["transform"]
+
+    return jax.jit(lambda s, b: jax.vmap(lambda p: one(s.params, s.constants, p))(b))
 
 
-def _model_signature(c) -> str:
-    return json.dumps({"model": c.model.to_dict(), "pyramid": c.pyramid.to_dict()}, sort_keys=True, default=str)
+def _model_signature(cfg: Config) -> str:
+    s = cfg.surface()
+    return json.dumps({"model": s.model.to_dict(), "pyramid": s.pyramid.to_dict()}, sort_keys=True, default=str)
 
 
-def train_and_evaluate(c: ml_collections.ConfigDict, workdir: str | pathlib.Path, progress: bool = True) -> dict:
-    """Train for c.train.num_steps (resuming from the latest checkpoint in workdir)."""
-    check_consistency(c)
+def _same_model(signature: str, cfg: Config) -> bool:
+    """Whether a stored signature describes cfg's model (compared typed, so a signature written by
+    an earlier version with the old duplicate geometry names still matches)."""
+    if signature == _model_signature(cfg):
+        return True
+    from psreg_jax.config import config_from_json
+
+    try:
+        old = translate(config_from_json(signature, base=cfg.surface()))
+    except (ValueError, TypeError):
+        return False
+    return old.model.resolved() == cfg.model.resolved() and old.bucket == cfg.bucket
+
+
+def prepare_workdir(cfg: Config, workdir) -> pathlib.Path:
+    """Create the workdir, refuse one that holds another model, write config.json."""
     workdir = pathlib.Path(workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
     sig_path = workdir / "model_signature.json"
-    if sig_path.exists() and sig_path.read_text() != _model_signature(c):
+    if sig_path.exists() and not _same_model(sig_path.read_text(), cfg):
         raise IncompatibleCheckpointError(
             f"{workdir} holds a run with another model/pyramid configuration; use a new --workdir")
-    sig_path.write_text(_model_signature(c))
-    (workdir / "config.json").write_text(c.to_json_best_effort(indent=1))
+    sig_path.write_text(_model_signature(cfg))
+    (workdir / "config.json").write_text(cfg.surface().to_json_best_effort(indent=1))
+    return workdir
 
-    mc, pyr, rule = model_config(c), pyramid_config(c), bucket_rule(c)
-    source = make_source(c)
-    pc = pipeline_config(c)
+
+def data_mesh(batch_size: int) -> Mesh:
     devices = jax.devices()
-    if pc.batch_size % len(devices):
-        raise ValueError(f"data.batch_size {pc.batch_size} must be a multiple of the {len(devices)} devices")
-    mesh = Mesh(np.array(devices), ("data",))
-    dataset = make_dataset(source, pyr, rule, pc, prior_config(c), train=True)
-    it = iter(dataset)
-    steps_per_epoch = c.optim.steps_per_epoch or math.ceil(len(source) / pc.batch_size)
-    tx = make_optimizer(c, steps_per_epoch)
+    if batch_size % len(devices):
+        raise ValueError(f"data.batch_size {batch_size} must be a multiple of the {len(devices)} devices")
+    return Mesh(np.array(devices), ("data",))
 
-    first = next(it)
-    variables = init_variables(mc, first, seed=c.seed)
-    state = TrainState(jnp.zeros((), jnp.int32), variables["params"], variables.get("constants", {}),
-                       tx.init(variables["params"]))
-    manager = ocp.CheckpointManager(
-        workdir / "checkpoints",
-        options=ocp.CheckpointManagerOptions(max_to_keep=c.train.max_to_keep, save_interval_steps=1),
-    )
-    latest = manager.latest_step()
-    if latest is not None:
-        restored = manager.restore(latest, args=ocp.args.Composite(
+
+class Checkpoints:
+    """The run's orbax checkpoints (state + grain iterator state) and the best one by val loss."""
+
+    def __init__(self, workdir: pathlib.Path, max_to_keep: int):
+        opts = lambda n: ocp.CheckpointManagerOptions(max_to_keep=n, save_interval_steps=1)  # noqa: E731
+        self.workdir = workdir
+        self.manager = ocp.CheckpointManager(workdir / "checkpoints", options=opts(max_to_keep))
+        self.best = ocp.CheckpointManager(workdir / "best", options=opts(1))
+        best_json = workdir / "best.json"
+        self.best_loss = json.loads(best_json.read_text())["val_loss"] if best_json.is_file() else math.inf
+
+    def restore(self, state: TrainState):
+        """(state, iterator state, step) of the latest checkpoint, or None."""
+        latest = self.manager.latest_step()
+        if latest is None:
+            return None
+        restored = self.manager.restore(latest, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(jax.tree.map(np.asarray, state)), data=ocp.args.JsonRestore()))
-        state = restored["state"]
+        return restored["state"], restored["data"], latest
+
+    @staticmethod
+    def _args(state, iterator_state):
+        return ocp.args.Composite(state=ocp.args.StandardSave(jax.tree.map(np.asarray, state)),
+                                  data=ocp.args.JsonSave(iterator_state))
+
+    def save(self, step: int, state: TrainState, iterator_state) -> None:
+        self.manager.save(step, args=self._args(state, iterator_state), force=True)
+        self.manager.wait_until_finished()
+
+    def offer_best(self, step: int, state: TrainState, iterator_state, val_loss: float) -> bool:
+        if not val_loss < self.best_loss:
+            return False
+        self.best.save(step, args=self._args(state, iterator_state), force=True)
+        self.best.wait_until_finished()
+        self.best_loss = val_loss
+        (self.workdir / "best.json").write_text(json.dumps({"step": step, "val_loss": val_loss}))
+        return True
+
+    def close(self) -> None:
+        for m in (self.manager, self.best):
+            m.wait_until_finished()
+            m.close()
+
+
+class MetricLog:
+    """metrics.jsonl (train) / metrics_val.jsonl (validation) and TensorBoard scalars train/*, val/*."""
+
+    def __init__(self, workdir: pathlib.Path, tensorboard: bool):
+        self.workdir = workdir
+        self.writer = None
+        if tensorboard:
+            from tensorboardX import SummaryWriter
+
+            self.writer = SummaryWriter(str(workdir / "tensorboard"))
+
+    def write(self, rows: list[dict], prefix: str = "train") -> None:
+        if not rows:
+            return
+        name = "metrics.jsonl" if prefix == "train" else f"metrics_{prefix}.jsonl"
+        with open(self.workdir / name, "a") as f:
+            for row in rows:
+                f.write(json.dumps(row) + "\n")
+        if self.writer is not None:
+            for row in rows:
+                for k, v in row.items():
+                    if k != "step":
+                        self.writer.add_scalar(f"{prefix}/{k}", v, row["step"])
+            self.writer.flush()
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+class Validator:
+    """Periodic validation on the first train.eval_pairs pairs of data.val_split (preprocessed once)."""
+
+    def __init__(self, cfg: Config):
+        source = make_source(cfg, cfg.data.val_split, train=False)
+        n = min(len(source), cfg.train.eval_pairs)
+        if n == 0:
+            raise ValueError(f"data.val_split {cfg.data.val_split!r} has no pairs to validate on")
+        one = dataclass_replace(cfg, batch_size=1)
+        self.batches = list(make_dataset(source, one, train=False))[:n]
+        self.gts = [np.asarray(b.batch.targets.transform[0], np.float64) for b in self.batches]
+        self.step_fn = make_eval_step(one)
+
+    def __call__(self, state: TrainState, step: int) -> dict:
+        losses, rre, rte = [], [], []
+        for lb, gt in zip(self.batches, self.gts):
+            metrics, t = self.step_fn(state, lb.batch)
+            losses.append({k: float(v[0]) for k, v in metrics.items()})
+            t = np.asarray(t[0], np.float64)
+            rre.append(rotation_error_deg(t[:3, :3], gt[:3, :3]))
+            rte.append(translation_error(t[:3, 3], gt[:3, 3]))
+        row = {k: float(np.mean([m[k] for m in losses])) for k in losses[0]}
+        return {"step": step, **row, "rre_median": float(np.median(rre)), "rte_median": float(np.median(rte)),
+                "pairs": len(losses)}
+
+
+def dataclass_replace(cfg: Config, **data) -> Config:
+    import dataclasses
+
+    return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, **data))
+
+
+def _fetch(pending: list) -> list[dict]:
+    """Device metrics of the steps since the last fetch -> host rows (one transfer)."""
+    if not pending:
+        return []
+    host = jax.device_get([m for _, m, _ in pending])
+    return [{"step": step, **{k: float(v) for k, v in m.items()}, "lr": lr} for (step, _, lr), m in zip(pending, host)]
+
+
+def _check_finite(rows: list[dict], indices: dict, workdir: pathlib.Path) -> None:
+    for row in rows:
+        if not math.isfinite(row["loss"]):
+            bad = {"step": row["step"], "batch_index": indices[row["step"]], "metrics": row}
+            (workdir / "nan_batch.json").write_text(json.dumps(bad))
+            raise FloatingPointError(f"non-finite loss at step {row['step']} (batch {bad['batch_index']}); "
+                                     f"the last good checkpoint is kept in {workdir / 'checkpoints'}")
+
+
+def initial_state(cfg: Config, first: LoadedBatch, tx) -> TrainState:
+    variables = init_variables(cfg.model, first.batch, seed=cfg.seed)
+    return TrainState(jnp.zeros((), jnp.int32), variables["params"], variables.get("constants", {}),
+                      tx.init(variables["params"]))
+
+
+def train_and_evaluate(config, workdir: str | pathlib.Path, progress: bool = True) -> dict:
+    """Train for train.num_steps (resuming from the latest checkpoint in workdir), validating every
+    train.eval_every steps when set. `config`: a surface ConfigDict or a typed Config."""
+    cfg = translate(config)
+    workdir = prepare_workdir(cfg, workdir)
+    source = make_source(cfg)
+    mesh = data_mesh(cfg.data.batch_size)
+    dataset = make_dataset(source, cfg, train=True)
+    steps_per_epoch = cfg.optim.steps_per_epoch or math.ceil(len(source) / cfg.data.batch_size)
+    tx = make_optimizer(cfg, steps_per_epoch)
+    it = iter(dataset)
+    first = next(it)
+    state = initial_state(cfg, first, tx)
+    ckpt = Checkpoints(workdir, cfg.train.max_to_keep)
+    restored = ckpt.restore(state)
+    if restored is not None:
+        state, data_state, latest = restored
         it = iter(dataset)
-        it.set_state(restored["data"])
+        it.set_state(data_state)
         first = None
+        print(f"resumed from step {latest} ({workdir})", flush=True)
     # commit the state to the mesh up front, so step 2 sees the same input signature as step 1
     state = jax.device_put(state, NamedSharding(mesh, PartitionSpec()))
-    train_step = make_train_step(mc, c, tx, mesh)
-    schedule = lr_schedule(c, steps_per_epoch)
-    log_path = workdir / "metrics.jsonl"
-    writer = None
-    if c.train.tensorboard:
-        from tensorboardX import SummaryWriter
-
-        writer = SummaryWriter(str(workdir / "tensorboard"))
-    num_steps = c.train.num_steps
-    start = int(state.step)
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=num_steps, initial=start, desc="train", unit="step", dynamic_ncols=True)
-    history = []
-    t0 = time.perf_counter()
-    stopped_early = False
-
-    def save(step_):
-        manager.save(step_, args=ocp.args.Composite(
-            state=ocp.args.StandardSave(jax.tree.map(np.asarray, state)), data=ocp.args.JsonSave(it.get_state())),
-            force=True)
-        manager.wait_until_finished()
-
+    loop = _Loop(cfg, workdir, make_train_step(cfg, tx, mesh), lr_schedule(cfg, steps_per_epoch), ckpt,
+                 MetricLog(workdir, cfg.train.tensorboard), Validator(cfg) if cfg.train.eval_every else None)
     try:
-        for step in range(start, num_steps):
-            batch = first if first is not None else next(it)
-            first = None
-            state, metrics = train_step(state, device_batch(batch))
-            metrics = {k: float(v) for k, v in metrics.items()}
-            if not math.isfinite(metrics["loss"]):
-                bad = {"step": step + 1, "batch_index": np.asarray(batch["index"]).tolist(), "metrics": metrics}
-                (workdir / "nan_batch.json").write_text(json.dumps(bad))
-                raise FloatingPointError(f"non-finite loss at step {step + 1} (batch {bad['batch_index']}); "
-                                         f"the last good checkpoint is kept in {workdir / 'checkpoints'}")
-            row = {"step": step + 1, **metrics, "lr": float(schedule(step)),
-                   "steps_per_s": (step + 1 - start) / (time.perf_counter() - t0)}
-            history.append(row)
-            if (step + 1) % c.train.log_every == 0 or step + 1 == num_steps:
-                with open(log_path, "a") as f:
-                    f.write(json.dumps(row) + "\n")
-                if writer is not None:
-                    for k, v in row.items():
-                        if k != "step":
-                            writer.add_scalar(f"train/{k}", v, step + 1)
-                    writer.flush()
-            elapsed = time.perf_counter() - t0
-            out_of_time = c.train.max_seconds is not None and elapsed > c.train.max_seconds
-            if (step + 1) % c.train.ckpt_every == 0 or step + 1 == num_steps or out_of_time:
-                save(step + 1)
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(loss=f"{metrics['loss']:.4f}")
-            if out_of_time:
-                stopped_early = True
-                break
+        return loop.run(state, it, first, progress)
     finally:
-        if bar is not None:
-            bar.close()
-        if writer is not None:
-            writer.close()
-        manager.wait_until_finished()
-        manager.close()
-    return {"state": state, "history": history, "stopped_early": stopped_early}
+        loop.close()
+
+
+class _Loop:
+    """The step loop: run steps, fetch metrics at log points, checkpoint, validate, stop on time."""
+
+    def __init__(self, cfg: Config, workdir, train_step, schedule, ckpt: Checkpoints, log: MetricLog, validator):
+        self.cfg, self.workdir, self.train_step, self.schedule = cfg, workdir, train_step, schedule
+        self.ckpt, self.log, self.validator = ckpt, log, validator
+        self.history: list[dict] = []
+        self.validations: list[dict] = []
+
+    def _flush(self, pending: list, indices: dict, start: int, t0: float) -> None:
+        rows = _fetch(pending)
+        pending.clear()
+        _check_finite(rows, indices, self.workdir)
+        for row in rows:
+            row["steps_per_s"] = (row["step"] - start) / max(time.perf_counter() - t0, 1e-9)
+        self.history += rows
+        every = self.cfg.train.log_every
+        self.log.write([r for r in rows if r["step"] % every == 0 or r["step"] == self.cfg.train.num_steps])
+
+    def run(self, state: TrainState, it, first, progress: bool) -> dict:
+        tc = self.cfg.train
+        start, num_steps = int(state.step), tc.num_steps
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=num_steps, initial=start, desc="train", unit="step", dynamic_ncols=True)
+        pending, indices, t0, stopped_early = [], {}, time.perf_counter(), False
+        try:
+            for step in range(start + 1, num_steps + 1):
+                loaded = first if first is not None else next(it)
+                first = None
+                state, metrics = self.train_step(state, loaded.batch)
+                pending.append((step, metrics, float(self.schedule(step - 1))))
+                indices[step] = np.asarray(loaded.index).tolist()
+                out_of_time = tc.max_seconds is not None and time.perf_counter() - t0 > tc.max_seconds
+                save = step % tc.ckpt_every == 0 or step == num_steps or out_of_time
+                validate = self.validator is not None and (step % tc.eval_every == 0 or step == num_steps)
+                if step % tc.log_every == 0 or save or validate:
+                    self._flush(pending, indices, start, t0)
+                    if bar is not None:
+                        bar.set_postfix(loss=f"{self.history[-1]['loss']:.4f}")
+                if save:
+                    self.ckpt.save(step, state, it.get_state())
+                if validate:
+                    self._validate(state, step, it)
+                if bar is not None:
+                    bar.update(1)
+                if out_of_time:
+                    stopped_early = True
+                    break
+        finally:
+            if bar is not None:
+                bar.close()
+        return {"state": state, "history": self.history, "validations": self.validations,
+                "stopped_early": stopped_early}
+
+    def _validate(self, state: TrainState, step: int, it) -> None:
+        row = self.validator(state, step)
+        row["best"] = self.ckpt.offer_best(step, state, it.get_state(), row["loss"])
+        self.validations.append(row)
+        self.log.write([row], prefix="val")
+
+    def close(self) -> None:
+        self.log.close()
+        self.ckpt.close()

@@ -6,6 +6,8 @@ import pathlib
 
 import numpy as np
 
+from psreg_jax.transforms import apply_transform_np
+
 TARGET_COLOR, SOURCE_COLOR = "#1f77b4", "#ff7f0e"
 
 
@@ -16,7 +18,7 @@ def _subsample(points: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
 
 
 def _apply(t: np.ndarray, p: np.ndarray) -> np.ndarray:
-    return p @ t[:3, :3].T + t[:3, 3]
+    return apply_transform_np(p, t)
 
 
 def plot_registration(path: str | pathlib.Path, target: np.ndarray, source: np.ndarray, transform: np.ndarray,

@@ -7,13 +7,13 @@ from psreg_jax.geometry.correspondences import check_rigid_transform, node_corre
 
 def test_ground_truth_node_correspondences_match_reference(parity_inputs, parity_outputs):
     batch = batch_from_stacked(parity_inputs, 4, 1, 64)
-    n = batch["lengths"]
+    n = batch.lengths
     args = []
     for c in range(2):
-        nodes = batch["points"][3][c, : n[c, 3]]
-        fine = batch["points"][1][c, : n[c, 1]]
-        knn, mask = batch["node_knn_indices"][c, : n[c, 3]], batch["node_knn_masks"][c, : n[c, 3]]
-        args.append((nodes, patch_points(fine, knn, mask), mask, batch["node_masks"][c, : n[c, 3]]))
+        nodes = batch.points[3][c, : n[c, 3]]
+        fine = batch.points[1][c, : n[c, 1]]
+        knn, mask = batch.node_knn_indices[c, : n[c, 3]], batch.node_knn_masks[c, : n[c, 3]]
+        args.append((nodes, patch_points(fine, knn, mask), mask, batch.node_masks[c, : n[c, 3]]))
     (rn, rp, rm, rnm), (sn, sp, sm, snm) = args
     corr = node_correspondences(rn, sn, rp, sp, rm, sm, parity_inputs["transform"], 0.05, rnm, snm)
     want = parity_outputs["gt_node_corr_indices"]

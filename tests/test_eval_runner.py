@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from psreg_jax.config import load_config_file
-from psreg_jax.eval_runner import (chamfer_predator, inlier_ratio, markdown_table, rmse_under, run_evaluation,
-                                   summarize)
+from psreg_jax.eval_runner import markdown_table, run_evaluation, summarize
+from psreg_jax.metrics import chamfer_predator, inlier_ratio, per_scene_mean, rmse_under
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
@@ -50,6 +50,8 @@ def test_summaries():
     s = summarize(rows, "scans")
     assert s["rr"] == pytest.approx(2 / 3) and s["rr_per_scene_mean"] == pytest.approx(0.75)
     assert s["fmr"] == pytest.approx(2 / 3)
+    assert summarize(rows, "scans", fmr_inlier_ratio=0.3)["fmr"] == pytest.approx(1 / 3)
+    assert per_scene_mean([1, 0, 1, 1], ["a", "b", "b", "c"]) == pytest.approx((1 + 0.5 + 1) / 3)
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +76,16 @@ def test_object_evaluation_of_the_baselines(modelnet_root, tmp_path):
                          progress=False)
     summ = res["splits"]["test"]["summary"]
     assert set(summ) == {"FPFH + RANSAC", "ICP (point-to-plane, from I)"}
-    assert summ["FPFH + RANSAC"]["pairs"] == 3 and 0 <= summ["ICP (point-to-plane, from I)"]["success_rate"] <= 1
+    assert summ["FPFH + RANSAC"]["pairs"] == 3
+    # rows are scored against the dataset's own ground truth
+    from psreg_jax.config import translate
+    from psreg_jax.data.registry import make_source
+    from psreg_jax.metrics import rotation_error_deg
+
+    source = make_source(translate(c), "test", train=False)
+    icp = [r for r in res["splits"]["test"]["pairs"] if r["method_kind"] == "icp"]
+    rre = [rotation_error_deg(np.asarray(r["transform"])[:3, :3], source[r["index"]]["transform"][:3, :3]) for r in icp]
+    assert summ["ICP (point-to-plane, from I)"]["rre_median"] == pytest.approx(np.median(rre))
     saved = json.loads((tmp_path / "results.json").read_text())
     assert len(saved["splits"]["test"]["pairs"]) == 6
     assert "| FPFH + RANSAC |" in (tmp_path / "results.md").read_text()

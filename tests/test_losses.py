@@ -2,7 +2,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from psreg_jax.config import LossConfig
 from psreg_jax.losses import overlap_circle_loss, point_matching_nll
+
+LC = LossConfig()
+CIRCLE = (LC.positive_margin, LC.negative_margin, LC.positive_optimal, LC.negative_optimal, LC.log_scale,
+          LC.positive_overlap)
 
 
 def reference_circle_loss(ref, src, corr, ov, pm=0.1, nm=1.4, po=0.1, no=1.4, s=24.0, thr=0.1):
@@ -42,8 +47,14 @@ def test_circle_loss_matches_reference_and_ignores_padding():
     go[: len(ov)] = ov
     got = overlap_circle_loss(jnp.asarray(pad_r, jnp.float32), jnp.asarray(pad_s, jnp.float32),
                               jnp.arange(10) < 7, jnp.arange(9) < 5, gi[:, 0], gi[:, 1],
-                              jnp.asarray(go, jnp.float32), jnp.arange(g) < len(corr))
+                              jnp.asarray(go, jnp.float32), jnp.arange(g) < len(corr), *CIRCLE)
     np.testing.assert_allclose(float(got), want, rtol=1e-5)
+    # the margins are the config's: other values give the reference's loss with those values
+    other = reference_circle_loss(ref, src, corr, ov, pm=0.2, nm=1.2, s=16.0)
+    got = overlap_circle_loss(jnp.asarray(pad_r, jnp.float32), jnp.asarray(pad_s, jnp.float32),
+                              jnp.arange(10) < 7, jnp.arange(9) < 5, gi[:, 0], gi[:, 1],
+                              jnp.asarray(go, jnp.float32), jnp.arange(g) < len(corr), 0.2, 1.2, 0.1, 1.4, 16.0, 0.1)
+    np.testing.assert_allclose(float(got), other, rtol=1e-5)
 
 
 def test_circle_loss_gradient_is_finite_and_nonzero():
@@ -51,7 +62,7 @@ def test_circle_loss_gradient_is_finite_and_nonzero():
     ref, src = jnp.asarray(_feats(rng, 6), jnp.float32), jnp.asarray(_feats(rng, 6), jnp.float32)
     src = src.at[0].set(ref[0])  # a positive at distance 0
     args = (jnp.ones(6, bool), jnp.ones(6, bool), jnp.array([0, 1]), jnp.array([0, 1]),
-            jnp.array([0.8, 0.4]), jnp.ones(2, bool))
+            jnp.array([0.8, 0.4]), jnp.ones(2, bool), *CIRCLE)
     g = jax.grad(lambda r: overlap_circle_loss(r, src, *args))(ref)
     assert np.isfinite(np.asarray(g)).all() and float(jnp.abs(g).max()) > 0
 
@@ -62,9 +73,12 @@ def test_point_matching_nll_by_hand():
     src = jnp.array([[[5.0, 5, 5], [0.01, 0, 0]]])
     la = jnp.log(jnp.array([[[0.1, 0.6, 0.3], [0.2, 0.2, 0.6], [0.5, 0.1, 0.4]]]))
     masks = jnp.ones((1, 2), bool)
-    loss = point_matching_nll(la, ref, src, masks, masks, jnp.eye(4))
+    loss = point_matching_nll(la, ref, src, masks, masks, jnp.eye(4), 0.05)
     want = -np.mean(np.log([0.6, 0.6, 0.5]))  # (0,1), (1,dustbin), (dustbin,0)
     np.testing.assert_allclose(float(loss), want, rtol=1e-6)
     # a masked src slot is never labelled
-    loss2 = point_matching_nll(la, ref, src, masks, jnp.array([[False, True]]), jnp.eye(4))
+    loss2 = point_matching_nll(la, ref, src, masks, jnp.array([[False, True]]), jnp.eye(4), 0.05)
     np.testing.assert_allclose(float(loss2), -np.mean(np.log([0.6, 0.6])), rtol=1e-6)
+    # a radius below 0.01 m leaves (0, 1) unmatched: every valid slot goes to a dustbin
+    loss3 = point_matching_nll(la, ref, src, masks, masks, jnp.eye(4), 0.005)
+    np.testing.assert_allclose(float(loss3), -np.mean(np.log([0.3, 0.6, 0.5, 0.1])), rtol=1e-6)

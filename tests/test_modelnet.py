@@ -7,8 +7,8 @@ from scipy.spatial.transform import Rotation
 
 from psreg_jax.data.modelnet import (ModelNetProtocol, crop_rpmnet, make_pair, modelnet_pairs,
                                      read_modelnet_h5)
-from psreg_jax.data.pipeline import PipelineConfig, make_dataset
-from psreg_jax.geometry import BucketRule, PyramidConfig
+from psreg_jax.config import config_with
+from psreg_jax.data.pipeline import make_dataset
 
 
 def _sphere_shape(rng, n=2048):
@@ -106,13 +106,14 @@ def test_test_samples_are_deterministic_and_training_samples_vary(modelnet_root)
 
 
 def test_pipeline_over_modelnet_is_deterministic(modelnet_root):
-    pyr = PyramidConfig(num_stages=3, init_voxel_size=0.05, neighbor_limits=(24, 24, 24), fine_stage=0, patch_size=32)
-    cfg = PipelineConfig(batch_size=1, seed=5, num_targets=8, max_gt_correspondences=256, augment=False)
+    cfg = config_with("pyramid.num_stages=3", "pyramid.init_voxel_size=0.05", "pyramid.neighbor_limits=(24, 24, 24)",
+                      "pyramid.fine_stage=0", "pyramid.patch_size=32", "pyramid.bucket_multiple=64", "seed=5",
+                      "data.num_targets=8", "data.max_gt_correspondences=256", "data.augment=False")
     ds = modelnet_pairs(modelnet_root, "train")
-    a = next(iter(make_dataset(ds, pyr, BucketRule(64), cfg)))
-    b = next(iter(make_dataset(ds, pyr, BucketRule(64), cfg)))
-    np.testing.assert_array_equal(a["points"][0], b["points"][0])
-    assert a["lengths"][0, :, 0].tolist() == [717, 717]
+    a = next(iter(make_dataset(ds, cfg))).batch.pyramid
+    b = next(iter(make_dataset(ds, cfg))).batch.pyramid
+    np.testing.assert_array_equal(a.points[0], b.points[0])
+    assert a.lengths[0, :, 0].tolist() == [717, 717]
 
 
 def test_bad_input(tmp_path, modelnet_root):

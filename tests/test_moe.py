@@ -4,12 +4,17 @@ import numpy as np
 import pytest
 
 from psreg_jax.model.attention import AttentionOutput
+from psreg_jax.model.config import Dispatcher, MoEConfig
 from psreg_jax.model.moe import SwitchMoE, expert_capacity, load_balancing_loss, switch_route
 
 
-def _apply(moe, x, mask, prior=None, train=False, seed=0):
-    params = moe.init(jax.random.key(seed), x, mask, prior, train)
-    return moe.apply(params, x, mask, prior, train), params
+def moe(num_experts, expert_dim, dispatcher="index", **kw):
+    return SwitchMoE(MoEConfig(num_experts=num_experts, dispatcher=Dispatcher(dispatcher), **kw), expert_dim)
+
+
+def _apply(layer, x, mask, prior=None, train=False, seed=0):
+    params = layer.init(jax.random.key(seed), x, mask, prior, train)
+    return layer.apply(params, x, mask, prior, train), params
 
 
 def test_capacity_formula():
@@ -23,24 +28,27 @@ def test_capacity_overflow_drops_exactly_the_later_tokens():
     # every token prefers expert 2: the first c valid tokens in order are kept, the rest dropped
     logits = jnp.tile(jnp.array([0.0, 0.0, 5.0, 0.0]), (12, 1))
     mask = jnp.array([True] * 3 + [False] * 2 + [True] * 7)  # 10 valid tokens
-    expert, gate, probs, slot, kept = switch_route(logits, mask, capacity=4, buffer_size=6)
+    dispatcher, metrics = switch_route(logits, mask, capacity=4, buffer_size=6)
+    kept, slot = np.asarray(dispatcher.kept), np.asarray(dispatcher.slot)
     valid_order = np.flatnonzero(np.asarray(mask))
-    np.testing.assert_array_equal(np.flatnonzero(np.asarray(kept)), valid_order[:4])
-    np.testing.assert_array_equal(np.asarray(slot)[np.asarray(kept)], 2 * 6 + np.arange(4))
-    assert np.all(np.asarray(slot)[~np.asarray(kept)] == 4 * 6)
+    np.testing.assert_array_equal(np.flatnonzero(kept), valid_order[:4])
+    np.testing.assert_array_equal(slot[kept], 2 * 6 + np.arange(4))
+    assert np.all(slot[~kept] == 4 * 6)
+    assert float(metrics["dropped_fraction"]) == pytest.approx(0.6)  # 6 of the 10 valid tokens
+    np.testing.assert_array_equal(np.asarray(metrics["expert_index"]), np.where(np.asarray(mask), 2, -1))
 
 
 def test_padding_changes_neither_outputs_nor_losses():
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.normal(size=(20, 16)), jnp.float32)
     prior = jnp.asarray(rng.normal(size=(20, 16)), jnp.float32)
-    moe = SwitchMoE(num_experts=4, expert_dim=32, capacity_factor_eval=1.0)
-    (y, aux), params = _apply(moe, x, jnp.ones(20, bool), prior)
+    layer = moe(4, 32, capacity_factor_eval=1.0)
+    (y, aux), params = _apply(layer, x, jnp.ones(20, bool), prior)
     pad = 13
     xp = jnp.concatenate([x[:7], jnp.asarray(rng.normal(size=(pad, 16)), jnp.float32), x[7:]])
     pp = jnp.concatenate([prior[:7], jnp.zeros((pad, 16)), prior[7:]])
     mp = jnp.concatenate([jnp.ones(7, bool), jnp.zeros(pad, bool), jnp.ones(13, bool)])
-    yp, auxp = moe.apply(params, xp, mp, pp, False)
+    yp, auxp = layer.apply(params, xp, mp, pp, False)
     keep = np.asarray(mp)
     np.testing.assert_allclose(np.asarray(yp)[keep], np.asarray(y), atol=1e-6)
     assert np.all(np.asarray(yp)[~keep] == 0)
@@ -54,8 +62,8 @@ def test_padding_changes_neither_outputs_nor_losses():
 def test_single_expert_unlimited_capacity_is_the_dense_ffn(dispatcher):
     rng = np.random.default_rng(1)
     x = jnp.asarray(rng.normal(size=(9, 16)), jnp.float32)
-    moe = SwitchMoE(num_experts=1, expert_dim=32, capacity_factor_eval=None, dispatcher=dispatcher)
-    (y, _), params = _apply(moe, x, jnp.ones(9, bool))
+    layer = moe(1, 32, dispatcher, capacity_factor_eval=None)
+    (y, _), params = _apply(layer, x, jnp.ones(9, bool))
     p = params["params"]
     dense = jax.nn.relu(x @ p["w1"][0] + p["b1"][0]) @ p["w2"][0] + p["b2"][0]
     np.testing.assert_allclose(np.asarray(y), np.asarray(dense), atol=1e-5)
@@ -72,8 +80,8 @@ def test_einsum_and_index_dispatch_agree():
     rng = np.random.default_rng(2)
     x = jnp.asarray(rng.normal(size=(30, 8)), jnp.float32)
     mask = jnp.asarray(rng.random(30) > 0.2)
-    a = SwitchMoE(num_experts=4, expert_dim=16, capacity_factor_eval=0.8, dispatcher="index")
-    b = SwitchMoE(num_experts=4, expert_dim=16, capacity_factor_eval=0.8, dispatcher="einsum")
+    a = moe(4, 16, capacity_factor_eval=0.8, dispatcher="index")
+    b = moe(4, 16, capacity_factor_eval=0.8, dispatcher="einsum")
     (ya, _), params = _apply(a, x, mask)
     yb, _ = b.apply(params, x, mask, None, False)
     np.testing.assert_allclose(np.asarray(ya), np.asarray(yb), atol=1e-5)
@@ -94,11 +102,11 @@ def test_gradients_reach_router_and_experts():
     rng = np.random.default_rng(3)
     x = jnp.asarray(rng.normal(size=(16, 8)), jnp.float32)
     prior = jnp.asarray(rng.normal(size=(16, 8)), jnp.float32)
-    moe = SwitchMoE(num_experts=4, expert_dim=16, capacity_factor_train=2.0)
-    params = moe.init(jax.random.key(0), x, jnp.ones(16, bool), prior, True)
+    layer = moe(4, 16, capacity_factor_train=2.0)
+    params = layer.init(jax.random.key(0), x, jnp.ones(16, bool), prior, True)
 
     def loss(p):
-        y, aux = moe.apply(p, x, jnp.ones(16, bool), prior, True)
+        y, aux = layer.apply(p, x, jnp.ones(16, bool), prior, True)
         return jnp.sum(y**2) + 0.01 * aux["load_balancing_loss"]
 
     g = jax.grad(loss)(params)["params"]

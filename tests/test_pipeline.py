@@ -1,9 +1,10 @@
 import numpy as np
 
-from psreg_jax.data.pipeline import PipelineConfig, SyntheticPairs, augment, make_dataset
-from psreg_jax.geometry import BucketRule, PyramidConfig
+from psreg_jax.config import config_with
+from psreg_jax.data.pipeline import augment, make_dataset
+from psreg_jax.data.synthetic import SyntheticPairs
 
-PYR = PyramidConfig(patch_size=32)
+PYR = ("pyramid.patch_size=32", "pyramid.bucket_multiple=64")
 
 
 def _take(it, n):
@@ -12,38 +13,40 @@ def _take(it, n):
 
 def test_deterministic_and_resumable():
     src = SyntheticPairs(6, points=800)
-    cfg = PipelineConfig(batch_size=2, seed=3, prior="gt")
-    a = _take(iter(make_dataset(src, PYR, BucketRule(64), cfg)), 3)
-    b = _take(iter(make_dataset(src, PYR, BucketRule(64), cfg)), 3)
+    cfg = config_with(*PYR, "data.batch_size=2", "seed=3", "prior.train_source='gt'")
+    a = _take(iter(make_dataset(src, cfg)), 3)
+    b = _take(iter(make_dataset(src, cfg)), 3)
     for x, y in zip(a, b):
-        np.testing.assert_array_equal(x["index"], y["index"])
-        np.testing.assert_array_equal(x["points"][0], y["points"][0])
-        np.testing.assert_array_equal(x["target_ref_idx"], y["target_ref_idx"])
-    it = iter(make_dataset(src, PYR, BucketRule(64), cfg))
+        np.testing.assert_array_equal(x.index, y.index)
+        np.testing.assert_array_equal(x.batch.pyramid.points[0], y.batch.pyramid.points[0])
+        np.testing.assert_array_equal(x.batch.targets.target_ref_idx, y.batch.targets.target_ref_idx)
+    it = iter(make_dataset(src, cfg))
     _take(it, 1)
     state = it.get_state()
     expected = _take(it, 2)
-    resumed = iter(make_dataset(src, PYR, BucketRule(64), cfg))
+    resumed = iter(make_dataset(src, cfg))
     resumed.set_state(state)
     for x, y in zip(expected, _take(resumed, 2)):
-        np.testing.assert_array_equal(x["index"], y["index"])
-        np.testing.assert_array_equal(x["points"][1], y["points"][1])
-    other = _take(iter(make_dataset(src, PYR, BucketRule(64), PipelineConfig(batch_size=2, seed=4))), 1)[0]
-    assert not np.array_equal(other["points"][0], a[0]["points"][0])
+        np.testing.assert_array_equal(x.index, y.index)
+        np.testing.assert_array_equal(x.batch.pyramid.points[1], y.batch.pyramid.points[1])
+    other = _take(iter(make_dataset(src, config_with(*PYR, "data.batch_size=2", "seed=4"))), 1)[0]
+    assert not np.array_equal(other.batch.pyramid.points[0], a[0].batch.pyramid.points[0])
 
 
 def test_batch_contents():
-    cfg = PipelineConfig(batch_size=2, seed=0, prior="gt", num_targets=16)
-    batch = next(iter(make_dataset(SyntheticPairs(4, points=800), PYR, BucketRule(64), cfg)))
-    assert batch["points"][0].shape[:2] == (2, 2) and batch["transform"].shape == (2, 4, 4)
-    assert batch["target_ref_idx"].shape == (2, 16) and batch["gt_mask"].any(axis=1).all()
-    assert batch["prior_mask"].any(axis=1).all() and batch["anchor_masks"].shape[:2] == (2, 2)
+    cfg = config_with(*PYR, "data.batch_size=2", "seed=0", "prior.train_source='gt'", "data.num_targets=16")
+    loaded = next(iter(make_dataset(SyntheticPairs(4, points=800), cfg)))
+    pyr, t, prior = loaded.batch.pyramid, loaded.batch.targets, loaded.batch.prior
+    assert pyr.points[0].shape[:2] == (2, 2) and t.transform.shape == (2, 4, 4)
+    assert t.target_ref_idx.shape == (2, 16) and t.gt_mask.any(axis=1).all()
+    assert prior.mask.any(axis=1).all() and prior.anchor_masks.shape[:2] == (2, 2)
+    assert loaded.index.shape == (2,) and not loaded.prior_replaced.any()  # a gt prior is never replaced
     # ground truth consistent with the augmented clouds: gt pairs' superpoints are close after T
     for b in range(2):
-        t = batch["transform"][b]
-        m = batch["gt_mask"][b] & (batch["gt_overlaps"][b] > 0.3)
-        r = batch["points"][-1][b, 0][batch["gt_ref_idx"][b][m]]
-        s = batch["points"][-1][b, 1][batch["gt_src_idx"][b][m]] @ t[:3, :3].T + t[:3, 3]
+        tb = t.transform[b]
+        m = t.gt_mask[b] & (t.gt_overlaps[b] > 0.3)
+        r = pyr.points[-1][b, 0][t.gt_ref_idx[b][m]]
+        s = pyr.points[-1][b, 1][t.gt_src_idx[b][m]] @ tb[:3, :3].T + tb[:3, 3]
         assert np.median(np.linalg.norm(r - s, axis=1)) < 0.3
 
 

@@ -6,16 +6,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from psreg_jax.config import bucket_rule, load_config_file, model_config, prior_config, pyramid_config
+from psreg_jax.config import load_config_file, translate
 from psreg_jax.data.synthetic import fragment_pair
 from psreg_jax.geometry import build_pair_pyramid, collate_pairs
-from psreg_jax.inference import init_variables, register_batch
+from psreg_jax.inference import forward_pair, init_variables, register_batch
 from psreg_jax.model.geotransformer import GeoTransformer
 from psreg_jax.model.pce import PriorCorrespondenceEncoding
 from psreg_jax.model.transformer import GeometricTransformer
 from psreg_jax.priors import prior_arrays
 from psreg_jax.priors.sources import GroundTruthPrior, NpzPriorFile, iterative_registration
-from psreg_jax.routing import plot_expert_assignment, routing_agreement
+from psreg_jax.routing import moe_layer_metrics, plot_expert_assignment, routing_agreement
 
 from conftest import REPO
 
@@ -23,8 +23,7 @@ CONFIGS = REPO / "configs"
 
 
 def small(name="test"):
-    c = load_config_file(CONFIGS / f"{name}.py")
-    return c
+    return load_config_file(CONFIGS / f"{name}.py")
 
 
 @pytest.fixture(scope="module")
@@ -37,11 +36,11 @@ def pair_and_gt():
 def setup(pair_and_gt):
     """The tiny PSReg config, one pair with its ground-truth prior, and random variables."""
     ref, src, t = pair_and_gt
-    c = small()
-    mc = model_config(c)
-    pair = build_pair_pyramid(ref, src, pyramid_config(c))
-    prior = prior_arrays(pair, t, prior_config(c))
-    batch = collate_pairs([pair], bucket_rule(c), priors=[prior])
+    c = translate(small())
+    mc = c.model
+    pair = build_pair_pyramid(ref, src, c.pyramid)
+    prior = prior_arrays(pair, t, c.prior)
+    batch = collate_pairs([pair], c.bucket, priors=[prior])
     return c, mc, pair, prior, batch, init_variables(mc, batch)
 
 
@@ -77,24 +76,26 @@ def _ablation(name, pair_and_gt):
     tiny = small("test")
     c.pyramid = tiny.pyramid
     for k in ("init_dim", "group_norm", "backbone_output_dim", "transformer_hidden_dim",
-              "transformer_output_dim", "num_correspondences", "attention_block_rows",
-              "num_points_in_patch", "num_experts"):
+              "transformer_output_dim", "num_correspondences", "attention_block_rows", "num_experts"):
         c.model[k] = tiny.model[k]
-    mc = model_config(c)
-    pair = build_pair_pyramid(ref, src, pyramid_config(c))
-    prior = prior_arrays(pair, GroundTruthPrior()(ref, src, transform=t), prior_config(c))
-    batch = collate_pairs([pair], bucket_rule(c), priors=[prior])
-    return mc, batch
+    c = translate(c)
+    pair = build_pair_pyramid(ref, src, c.pyramid)
+    prior = prior_arrays(pair, GroundTruthPrior()(ref, src, transform=t), c.prior)
+    batch = collate_pairs([pair], c.bucket, priors=[prior])
+    return c.model, batch
 
 
 @pytest.mark.parametrize("name", ["peal_3dmatch", "psreg_vanilla_smoe", "psreg_bc", "psreg_oc"])
 def test_ablation_configs_build(name, pair_and_gt):
     mc, batch = _ablation(name, pair_and_gt)
-    single = jax.tree.map(lambda x: np.asarray(x)[0], batch)
-    shapes = jax.eval_shape(lambda: GeoTransformer(mc).init(jax.random.key(0), single))
-    assert ("pce" in shapes["params"]["transformer"]) == (mc.moe == "prior")
+    single = batch.pair(0)
+    shapes = jax.eval_shape(lambda: GeoTransformer(mc).init(jax.random.key(0), single.pyramid, single.prior))
+    assert ("pce" in shapes["params"]["transformer"]) == (mc.moe.router.value == "prior")
     moe = [k for k, v in shapes["params"]["transformer"]["transformer"].items() if "moe" in v.get("output", {})]
-    assert moe == ([] if mc.moe == "none" else ["layers_0", "layers_2", "layers_4"])
+    assert moe == ([] if not mc.moe.enabled else ["layers_0", "layers_2", "layers_4"])
+    expected = {"peal_3dmatch": "none", "psreg_vanilla_smoe": "vanilla", "psreg_bc": "prior", "psreg_oc": "prior"}
+    assert mc.moe.router.value == expected[name] and mc.one_way_attention
+    assert mc.moe.coding == ("binary" if name == "psreg_bc" else "ordered")
 
 
 # psreg_oc is the test config run by every test here, peal_3dmatch runs in the one-way test
@@ -103,25 +104,23 @@ def test_ablation_configs_build(name, pair_and_gt):
 def test_ablation_configs_run(name, pair_and_gt):
     mc, batch = _ablation(name, pair_and_gt)
     variables = init_variables(mc, batch)
-    single = jax.tree.map(lambda x: np.asarray(x)[0], batch)
-    out, aux = jax.jit(lambda v, b: GeoTransformer(mc).apply(v, b, mutable=["aux"]))(variables, single)
+    out = jax.jit(lambda v, b: forward_pair(v, b, mc))(variables, batch.pair(0))
     assert np.isfinite(np.asarray(out["transform"])).all()
-    assert len(jax.tree.leaves(aux["aux"])) > 0
+    assert sorted(out["moe"]["layers"]) == ["layers_0", "layers_2", "layers_4"]
+    assert float(out["moe"]["load_balancing_loss"]) >= 3.0 - 1e-4  # >= 1 per layer, 1 only when uniform
 
 
 def test_gradients_reach_router_experts_and_pce(setup):
     _, mc, _, prior, batch, _ = setup
-    pts, mask = batch["points"][-1][0], batch["masks"][-1][0]
+    pts, mask = batch.pyramid.points[-1][0], batch.pyramid.masks[-1][0]
     feats = jax.random.normal(jax.random.key(1), pts.shape[:2] + (mc.coarse_dim,))
-    tr = GeometricTransformer(mc.coarse_dim, mc.transformer_hidden_dim, mc.transformer_output_dim,
-                              mc.num_heads, mc.blocks, moe="prior", moe_args=mc.moe_args, block_rows=32)
-    pri = {k: batch[k][0] for k in ("prior_ref_idx", "prior_src_idx", "prior_overlaps", "prior_mask")}
-    params = tr.init(jax.random.key(0), pts, feats, mask, pri, None, True)["params"]
+    tr = GeometricTransformer(mc)
+    pri = jax.tree.map(lambda x: x[0], batch.prior)
+    params = tr.init(jax.random.key(0), pts, feats, mask, pri, True)["params"]
 
     def loss(p):
-        out, aux = tr.apply({"params": p}, pts, feats, mask, pri, None, True, mutable=["aux"])
-        lb = sum(a["load_balancing_loss"] for a in jax.tree.leaves(
-            aux["aux"], is_leaf=lambda x: isinstance(x, dict) and "load_balancing_loss" in x))
+        out, metrics = tr.apply({"params": p}, pts, feats, mask, pri, True)
+        lb = sum(m["load_balancing_loss"] for m in metrics.values())
         return jnp.sum(out**2 * jnp.arange(out.shape[-1])) + 0.01 * lb
 
     g = jax.jit(jax.grad(loss))(params)
@@ -139,18 +138,20 @@ def test_one_way_attention_is_a_no_op_when_everything_is_an_anchor(pair_and_gt):
     tiny = small("test")
     c.pyramid = tiny.pyramid
     for k in ("init_dim", "group_norm", "backbone_output_dim", "transformer_hidden_dim",
-              "transformer_output_dim", "num_correspondences", "attention_block_rows", "num_points_in_patch"):
+              "transformer_output_dim", "num_correspondences", "attention_block_rows"):
         c.model[k] = tiny.model[k]
-    mc = model_config(c)
-    pair = build_pair_pyramid(ref, src, pyramid_config(c))
-    prior = prior_arrays(pair, t, prior_config(c))
-    batch = jax.tree.map(lambda x: np.asarray(x)[0], collate_pairs([pair], bucket_rule(c), priors=[prior]))
-    variables = init_variables(mc, jax.tree.map(lambda x: x[None], batch))
-    apply = jax.jit(lambda v, b, cfg=mc: GeoTransformer(cfg).apply(v, b)["feats_c"])
-    all_anchor = dict(batch, anchor_masks=np.ones_like(batch["anchor_masks"]))
-    off = jax.jit(lambda v, b: GeoTransformer(mc.replace(one_way_attention=False)).apply(v, b)["feats_c"])
+    c = translate(c)
+    mc = c.model
+    pair = build_pair_pyramid(ref, src, c.pyramid)
+    prior = prior_arrays(pair, t, c.prior)
+    full = collate_pairs([pair], c.bucket, priors=[prior])
+    batch = full.pair(0)
+    variables = init_variables(mc, full)
+    apply = jax.jit(lambda v, b, cfg=mc: forward_pair(v, b, cfg)["feats_c"])
+    all_anchor = batch.replace(prior=batch.prior.replace(anchor_masks=np.ones_like(batch.prior.anchor_masks)))
+    off = jax.jit(lambda v, b: forward_pair(v, b, mc.replace(one_way_attention=False))["feats_c"])
     np.testing.assert_allclose(np.asarray(apply(variables, all_anchor)), np.asarray(off(variables, batch)), atol=1e-6)
-    assert 0 < batch["anchor_masks"].sum() < batch["node_masks"].sum()
+    assert 0 < batch.prior.anchor_masks.sum() < batch.pyramid.node_masks.sum()
     assert not np.allclose(np.asarray(apply(variables, batch)), np.asarray(off(variables, batch)), atol=1e-4)
 
 
@@ -163,43 +164,43 @@ def test_iterative_inference_with_a_perfect_prior_is_a_fixed_point(setup, pair_a
     shift = np.array([0.4, 0.2, -0.6])
     t = np.eye(4)
     t[:3, 3] = shift
-    pair = build_pair_pyramid(ref, ref - shift, pyramid_config(c))
-    sizes = [p.shape[2] for p in setup[4]["points"]]
-    passes = iterative_registration(variables, mc, pair, t, prior_config(c), bucket_rule(c), iterations=4,
-                                    sizes=sizes)
+    pair = build_pair_pyramid(ref, ref - shift, c.pyramid)
+    sizes = [p.shape[2] for p in setup[4].pyramid.points]
+    passes = iterative_registration(variables, mc, pair, t, c.prior, c.bucket, iterations=4, sizes=sizes)
     assert all(p["valid"] for p in passes)
     np.testing.assert_allclose(passes[0]["transform"], t, atol=5e-3)
-    first = prior_arrays(pair, t, prior_config(c))
-    again = prior_arrays(pair, passes[0]["transform"], prior_config(c))
+    first = prior_arrays(pair, t, c.prior)
+    again = prior_arrays(pair, passes[0]["transform"], c.prior)
     np.testing.assert_array_equal(first["prior_ref_idx"], again["prior_ref_idx"])
     np.testing.assert_array_equal(first["prior_src_idx"], again["prior_src_idx"])
     for p in passes[1:]:
         np.testing.assert_allclose(p["transform"], passes[0]["transform"], atol=1e-6)
+        np.testing.assert_allclose(p["prior_transform"], passes[0]["transform"], atol=1e-6)  # the previous estimate
+    assert passes[-1]["corr_valid"].any() and passes[-1]["ref_corr_points"].shape[-1] == 3  # the full outputs
 
 
 def test_a_prior_without_correspondences_is_valid_and_finite(setup):
     c, mc, pair, _, batch0, variables = setup
     far = np.eye(4)
     far[:3, 3] = [100.0, 0, 0]
-    prior = prior_arrays(pair, far, prior_config(c))
+    prior = prior_arrays(pair, far, c.prior)
     assert prior["prior_count"] == 0 and not prior["prior_mask"].any()
-    batch = collate_pairs([pair], bucket_rule(c), priors=[prior])
+    batch = collate_pairs([pair], c.bucket, priors=[prior])
     out = register_batch(variables, batch, mc)
-    assert all(np.isfinite(v).all() for v in out.values() if np.issubdtype(v.dtype, np.floating))
+    assert all(np.isfinite(v).all() for v in jax.tree.leaves(out) if np.issubdtype(v.dtype, np.floating))
 
 
 def test_prior_errors(tmp_path, pair_and_gt):
     ref, src, _ = pair_and_gt
-    c = small()
-    pair = build_pair_pyramid(ref, src, pyramid_config(c))
+    c = translate(small())
+    pair = build_pair_pyramid(ref, src, c.pyramid)
     with pytest.raises(ValueError, match="not rigid"):
-        prior_arrays(pair, np.diag([1.0, 1.0, 2.0, 1.0]), prior_config(c))
+        prior_arrays(pair, np.diag([1.0, 1.0, 2.0, 1.0]), c.prior)
     with pytest.raises(ValueError, match="non-finite"):
-        prior_arrays(pair, np.full((4, 4), np.nan), prior_config(c))
-    mc = model_config(c)
-    batch = collate_pairs([pair], bucket_rule(c))
-    with pytest.raises(ValueError, match="needs prior correspondences"):
-        register_batch(None, batch, mc)
+        prior_arrays(pair, np.full((4, 4), np.nan), c.prior)
+    batch = collate_pairs([pair], c.bucket)
+    with pytest.raises(ValueError, match="needs a prior"):
+        register_batch(None, batch, c.model)
     (tmp_path / "kitchen").mkdir()
     np.savez(tmp_path / "kitchen" / "0_3.npz", estimated_transform=np.eye(4), ref_corr_points=np.zeros((2, 3)))
     source = NpzPriorFile(tmp_path)
@@ -214,16 +215,20 @@ def test_prior_errors(tmp_path, pair_and_gt):
 def test_routing_diagnostic_and_picture(tmp_path, setup, pair_and_gt):
     t = pair_and_gt[2]
     c, mc, pair, prior, batch, variables = setup
-    single = jax.tree.map(lambda x: np.asarray(x)[0], batch)
-    _, aux = jax.jit(lambda v, b: GeoTransformer(mc).apply(v, b, mutable=["aux"]))(variables, single)
-    n = single["points"][-1].shape[1]
+    single = batch.pair(0)
+    moe = jax.jit(lambda v, b: forward_pair(v, b, mc)["moe"])(variables, single)
+    n = single.pyramid.points[-1].shape[1]
     m = prior["prior_mask"]
-    report = routing_agreement(aux["aux"], n, prior_pairs=(prior["prior_ref_idx"][m], prior["prior_src_idx"][m]))
+    report = routing_agreement(moe, n, prior_pairs=(prior["prior_ref_idx"][m], prior["prior_src_idx"][m]))
     assert set(report) == {"layers_0", "layers_2", "layers_4"}
-    for row in report.values():
-        assert 0.0 <= row["prior_pairs_same_expert"] <= 1.0
-        assert abs(sum(row["expert_load"]) - 1.0) < 1e-5
-    idx = np.asarray(aux["aux"]["transformer"]["transformer"]["layers_0"]["output"]["stats"][0]["expert_index"])
+    idx = moe_layer_metrics(moe)["layers_0"]["expert_index"]
+    for name, row in report.items():
+        e = moe_layer_metrics(moe)[name]["expert_index"]
+        same = np.mean(e[prior["prior_ref_idx"][m]] == e[n + prior["prior_src_idx"][m]])
+        assert row["prior_pairs_same_expert"] == pytest.approx(same)  # recomputed by hand
+        load = np.bincount(e[e >= 0], minlength=mc.moe.num_experts) / np.sum(e >= 0)
+        np.testing.assert_allclose(row["expert_load"], load, atol=1e-6)
+        assert row["chance_same_expert"] == pytest.approx(np.sum(load**2))
     path = tmp_path / "experts.png"
     plot_expert_assignment(path, pair.ref.points[-1], pair.src.points[-1], idx, n, transform=t)
     assert path.stat().st_size > 5000 and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -240,6 +245,11 @@ def test_training_safeguard_replaces_a_useless_prior(setup, pair_and_gt):
     assert replaced and np.allclose(chosen, t)
     chosen, replaced = training_prior(pair, t, np.eye(4))
     assert not replaced and np.allclose(chosen, t)
+    # the threshold is the config's: with more required matches than the pair has, even T_gt is replaced
+    from psreg_jax.priors import PriorConfig
+
+    chosen, replaced = training_prior(pair, t, np.eye(4), PriorConfig(safeguard_min_points=10**6))
+    assert replaced and np.allclose(chosen, np.eye(4))
 
 
 def test_fpfh_ransac_prior_recovers_a_clean_motion(pair_and_gt):
@@ -261,15 +271,26 @@ def test_fpfh_ransac_prior_recovers_a_clean_motion(pair_and_gt):
 
 
 @pytest.mark.slow
-def test_model_prior_runs_the_baseline_model(setup, pair_and_gt):
+def test_model_prior_feeds_the_prior_guided_model(setup, pair_and_gt, tmp_path):
+    """prior.eval_source = 'model': the PSReg registrar loads the prior model's export, and its first
+    pass runs under exactly the transform that model estimates on its own."""
+    import dataclasses
+
+    from psreg_jax.api import Registrar
+    from psreg_jax.checkpoints import export_params
+    from psreg_jax.model.config import MoEConfig
     from psreg_jax.priors.sources import ModelPrior
 
-    c, mc, _, _, _, _ = setup
-    base = mc.replace(moe="none", one_way_attention=False)
+    c, mc, _, _, _, variables = setup
     with pytest.raises(ValueError, match="must not itself need a prior"):
-        ModelPrior(None, mc, pyramid_config(c), bucket_rule(c))
+        ModelPrior(Registrar(variables, c))
+    base = dataclasses.replace(c, model=mc.replace(moe=MoEConfig(), one_way_attention=False))
     ref, src, _ = pair_and_gt
-    pair = build_pair_pyramid(ref, src, pyramid_config(c))
-    variables = init_variables(base, collate_pairs([pair], bucket_rule(c)))
-    est = ModelPrior(variables, base, pyramid_config(c), bucket_rule(c))(ref, src)
-    assert est.shape == (4, 4) and np.isfinite(est).all()
+    pair = build_pair_pyramid(ref, src, c.pyramid)
+    export_params(tmp_path / "prior.psreg", init_variables(base.model, collate_pairs([pair], c.bucket), seed=3), base)
+    expected = ModelPrior.load(tmp_path / "prior.psreg")(ref, src)
+    guided = dataclasses.replace(c, prior=dataclasses.replace(c.prior, eval_source="model",
+                                                              model_checkpoint=str(tmp_path / "prior.psreg")))
+    result = Registrar(variables, guided).register_arrays(ref, src, iterations=1)
+    np.testing.assert_allclose(result.prior_transform, expected, atol=1e-6)
+    assert not np.allclose(expected, np.eye(4), atol=1e-3)  # a real estimate, not the identity fallback

@@ -112,18 +112,19 @@ def test_partition_patches_are_nearest_assigned_points():
 
 def _check_padded_against_unpadded(pair, batch):
     cfg = pair.config
+    batch = batch.pyramid
     for c, cloud in enumerate((pair.ref, pair.src)):
         n = cloud.lengths
-        sizes = [batch["points"][s].shape[1] for s in range(cfg.num_stages)]
+        sizes = [batch.points[s].shape[1] for s in range(cfg.num_stages)]
         for s in range(cfg.num_stages):
-            np.testing.assert_array_equal(batch["points"][s][c, : n[s]], cloud.points[s])
-            assert not batch["points"][s][c, n[s]:].any()
-            np.testing.assert_array_equal(batch["masks"][s][c], np.arange(sizes[s]) < n[s])
+            np.testing.assert_array_equal(batch.points[s][c, : n[s]], cloud.points[s])
+            assert not batch.points[s][c, n[s]:].any()
+            np.testing.assert_array_equal(batch.masks[s][c], np.arange(sizes[s]) < n[s])
             tables = [("neighbors", s, s, s)]
             if s + 1 < cfg.num_stages:
                 tables += [("subsampling", s, s + 1, s), ("upsampling", s, s, s + 1)]
             for name, i, q, sup in tables:
-                padded, raw = batch[name][i][c], getattr(cloud, name)[i]
+                padded, raw = getattr(batch, name)[i][c], getattr(cloud, name)[i]
                 real = raw < n[sup]
                 np.testing.assert_array_equal(padded[: n[q]][real], raw[real])
                 assert np.all(padded[: n[q]][~real] == sizes[sup])  # shadow stays the shadow
@@ -131,14 +132,14 @@ def _check_padded_against_unpadded(pair, batch):
                 assert padded.max() <= sizes[sup] and np.all(padded[padded < sizes[sup]] < n[sup])
         f, k = cfg.fine_stage, cfg.num_stages - 1
         part = cloud.partition
-        np.testing.assert_array_equal(batch["point_to_node"][c, : n[f]], part.point_to_node)
-        assert np.all(batch["point_to_node"][c, n[f]:] == sizes[k])
-        knn = batch["node_knn_indices"][c]
+        np.testing.assert_array_equal(batch.point_to_node[c, : n[f]], part.point_to_node)
+        assert np.all(batch.point_to_node[c, n[f]:] == sizes[k])
+        knn = batch.node_knn_indices[c]
         np.testing.assert_array_equal(knn[: n[k]][part.node_knn_masks], part.node_knn_indices[part.node_knn_masks])
-        assert np.all(knn[~batch["node_knn_masks"][c]] == sizes[f])
-        np.testing.assert_array_equal(batch["node_masks"][c, : n[k]], part.node_masks)
-        assert not batch["node_masks"][c, n[k]:].any()
-        np.testing.assert_array_equal(batch["lengths"][c], n)
+        assert np.all(knn[~batch.node_knn_masks[c]] == sizes[f])
+        np.testing.assert_array_equal(batch.node_masks[c, : n[k]], part.node_masks)
+        assert not batch.node_masks[c, n[k]:].any()
+        np.testing.assert_array_equal(batch.lengths[c], n)
 
 
 @pytest.fixture(scope="module")
@@ -161,15 +162,15 @@ def test_bucket_rule_shapes_and_collate(small_pair):
     cfg = PyramidConfig()
     p1 = build_pair_pyramid(ref, src, cfg)
     p2 = build_pair_pyramid(src[:900], ref[:1100], cfg)
-    batch = collate_pairs([p1, p2], BucketRule(64))
-    sizes = [batch["points"][s].shape[2] for s in range(4)]
+    full = collate_pairs([p1, p2], BucketRule(64))
+    batch = full.pyramid
+    sizes = [batch.points[s].shape[2] for s in range(4)]
     assert all(sz % 64 == 0 for sz in sizes)
-    assert batch["neighbors"][0].shape == (2, 2, sizes[0], 38)
-    assert batch["upsampling"][0].shape == (2, 2, sizes[0], 1)
-    assert batch["node_knn_indices"].shape == (2, 2, sizes[3], 64)
+    assert batch.neighbors[0].shape == (2, 2, sizes[0], 38)
+    assert batch.upsampling[0].shape == (2, 2, sizes[0], 1)
+    assert batch.node_knn_indices.shape == (2, 2, sizes[3], 64)
     for b, pair in enumerate((p1, p2)):
-        _check_padded_against_unpadded(pair, {k: (v[b] if not isinstance(v, list) else [x[b] for x in v])
-                                              for k, v in batch.items()})
+        _check_padded_against_unpadded(pair, full.pair(b))
 
 
 def test_bucket_rule_ladder():

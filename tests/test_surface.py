@@ -12,7 +12,7 @@ import pytest
 import psreg_jax
 from psreg_jax.api import Registrar
 from psreg_jax.checkpoints import CheckpointError, export_params, import_params
-from psreg_jax.config import load_config_file, model_config
+from psreg_jax.config import load_config_file, translate
 from psreg_jax.data.synthetic import fragment_pair
 from psreg_jax.inference import registration_fn
 
@@ -32,15 +32,15 @@ def tiny(tmp_path_factory):
 
 
 def _real_init(c):
-    from psreg_jax.config import bucket_rule, prior_config, pyramid_config
     from psreg_jax.geometry import build_pair_pyramid, collate_pairs
     from psreg_jax.inference import init_variables
     from psreg_jax.priors.encode import prior_arrays
 
+    cfg = translate(c)
     ref, src, _ = fragment_pair(1200, seed=0)
-    pair = build_pair_pyramid(ref, src, pyramid_config(c))
-    batch = collate_pairs([pair], bucket_rule(c), priors=[prior_arrays(pair, np.eye(4), prior_config(c))])
-    return init_variables(model_config(c), batch, seed=1)
+    pair = build_pair_pyramid(ref, src, cfg.pyramid)
+    priors = [prior_arrays(pair, np.eye(4), cfg.prior)] if cfg.model.needs_prior else None
+    return init_variables(cfg.model, collate_pairs([pair], cfg.bucket, priors=priors), seed=1)
 
 
 @pytest.fixture(scope="module")
@@ -63,10 +63,14 @@ def test_api_register_arrays_and_cache(tiny):
     path, variables, c = tiny
     ref, src, _ = fragment_pair(1500, seed=5)
     a = psreg_jax.register(src, ref, params=variables, config=c, iterations=1)
-    assert a.transform.shape == (4, 4) and np.allclose(a.transform[3], [0, 0, 0, 1])
-    assert np.allclose(a.transform[:3, :3] @ a.transform[:3, :3].T, np.eye(3), atol=1e-4)
-    assert 0.0 <= a.inlier_ratio <= 1.0 and set(a.timings) >= {"preprocess", "model", "total"}
-    fn = registration_fn(model_config(c))
+    # the reported inlier ratio is that of the returned correspondences (target side first) under
+    # the returned transform, at the model's acceptance radius
+    moved = a.source_points @ a.transform[:3, :3].T + a.transform[:3, 3]
+    radius = translate(c).model.acceptance_radius
+    assert len(a.scores) > 0
+    assert a.inlier_ratio == pytest.approx(np.mean(np.linalg.norm(moved - a.target_points, axis=1) < radius))
+    assert a.iterations == 1 and set(a.timings) >= {"preprocess", "prior", "model", "total"}
+    fn = registration_fn(translate(c).model)
     n = fn._cache_size()
     b = psreg_jax.register(src, ref, params=variables, config=c, iterations=1)
     assert fn._cache_size() == n  # same bucket: no recompilation
@@ -146,11 +150,15 @@ def test_cli_bad_input(case, pair_files, tmp_path):
     assert set(tmp_path.rglob("*")) == before  # no partial output left behind
 
 
-def test_cli_help_explains_options():
-    res = _cli("--help")
-    assert res.returncode == 0
-    for opt in ("--checkpoint", "--prior", "--iterations", "--out", "--plot", "--save-aligned", "--debug"):
-        assert opt in res.stdout
+@pytest.mark.parametrize("args, message", [
+    (["a.ply", "b.ply", "--no-such-flag"], "unrecognized arguments: --no-such-flag"),
+    (["only-one-file.ply"], "the following arguments are required: target"),
+    (["a.ply", "b.ply", "--iterations", "zero"], "argument --iterations: invalid int value: 'zero'"),
+])
+def test_cli_usage_errors_are_one_line(args, message):
+    res = _cli(*args)
+    assert res.returncode == 2 and message in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and "usage:" not in res.stderr
 
 
 def test_register_submodule_import_keeps_the_function(pair_files, tiny):

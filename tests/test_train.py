@@ -41,10 +41,21 @@ def test_resume_after_sigkill_gives_identical_losses(tmp_path):
         assert resumed[step] == pytest.approx(reference[step], rel=1e-6, abs=1e-7)
 
 
-def test_unknown_config_key_is_named(tmp_path):
-    proc = subprocess.run(CMD + [f"--workdir={tmp_path}", "--config.model.num_expertz=3"],
-                          capture_output=True, text=True, timeout=300)
-    assert proc.returncode != 0 and "num_expertz" in proc.stderr
+@pytest.mark.parametrize("args, message", [
+    (["--config.model.num_expertz=3"], "unknown config key model.num_expertz (did you mean model.num_experts?)"),
+    (["--config.model.num_experts=-1"], "model.num_experts = -1: must be >= 1"),
+    (["--config.optim.name=sgd"], "optim.name = 'sgd': must be one of 'adam', 'adamw'"),
+    (["--config.train.num_steps=many"], "train.num_steps = 'many': expects int"),
+    (["--config=/no/such/config.py"], "config file not found: /no/such/config.py"),
+])
+def test_bad_config_is_one_line_and_exit_2(tmp_path, args, message):
+    config = [] if args[0].startswith("--config=") else [CMD[3]]  # CMD[3] = --config=configs/test.py
+    proc = subprocess.run(CMD[:3] + config + [f"--workdir={tmp_path}", *args], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.startswith("train: error: ") and message in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
+    assert not (tmp_path / "checkpoints").exists()
 
 
 def test_incompatible_workdir_is_refused(tmp_path):
@@ -58,21 +69,19 @@ DEVICE_SCRIPT = """
 import json, sys
 import jax, numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
-from psreg_jax.config import load_config_file, model_config, pyramid_config, bucket_rule, prior_config
+from psreg_jax.config import apply_overrides, load_config_file, translate
 from psreg_jax.data.pipeline import make_dataset
-from psreg_jax.inference import init_variables
-from psreg_jax.trainer import TrainState, device_batch, make_optimizer, make_source, make_train_step, pipeline_config
-c = load_config_file(sys.argv[1]); c.data.batch_size = 4
-mc = model_config(c)
-batch = next(iter(make_dataset(make_source(c), pyramid_config(c), bucket_rule(c), pipeline_config(c), prior_config(c))))
-v = jax.tree.map(np.array, init_variables(mc, batch))  # host copies: each run donates its own state
-tx = make_optimizer(c, 10)
+from psreg_jax.data.registry import make_source
+from psreg_jax.trainer import TrainState, initial_state, make_optimizer, make_train_step
+cfg = translate(apply_overrides(load_config_file(sys.argv[1]), ["data.batch_size=4"]))
+loaded = next(iter(make_dataset(make_source(cfg), cfg)))
+tx = make_optimizer(cfg, 10)
+host = jax.tree.map(np.array, initial_state(cfg, loaded, tx))  # host copies: each run donates its own state
 losses = []
 for devices in (jax.devices()[:1], jax.devices()):
     mesh = Mesh(np.array(devices), ("data",))
-    state = jax.device_put(TrainState(np.zeros((), np.int32), v["params"], v["constants"], tx.init(v["params"])),
-                           NamedSharding(mesh, PartitionSpec()))
-    _, metrics = make_train_step(mc, c, tx, mesh)(state, device_batch(batch))
+    state = jax.device_put(host, NamedSharding(mesh, PartitionSpec()))
+    _, metrics = make_train_step(cfg, tx, mesh)(state, loaded.batch)
     losses.append(float(metrics["loss"]))
 print(json.dumps({"devices": len(jax.devices()), "losses": losses}))
 """
@@ -90,38 +99,45 @@ def test_four_host_devices_give_the_single_device_loss():
     assert one == pytest.approx(four, rel=1e-5)
 
 
-def test_nan_loss_stops_with_step_and_batch_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
-    import math
-
-    import psreg_jax.trainer as trainer
-
-    real = trainer.make_train_step
-
-    def poisoned(*args, **kwargs):
-        step_fn = real(*args, **kwargs)
-
-        def wrapped(state, batch):
-            new_state, metrics = step_fn(state, batch)
-            if int(new_state.step) == 3:
-                metrics = {**metrics, "loss": math.nan}
-            return new_state, metrics
-
-        return wrapped
-
-    monkeypatch.setattr(trainer, "make_train_step", poisoned)
+def test_a_diverging_step_stops_with_step_and_batch_and_keeps_the_last_good_checkpoint(tmp_path):
+    """A real non-finite step: at lr 1e30 the first update blows the weights up, so step 2's loss is
+    not finite. Metrics stay on the device between log points; the check runs before every save."""
     c = load_config_file(REPO / "configs" / "test.py")
-    c.train.num_steps = 4
-    with pytest.raises(FloatingPointError, match="non-finite loss at step 3"):
+    c.train.num_steps, c.train.ckpt_every, c.train.log_every = 4, 1, 3
+    c.optim.learning_rate = 1e30
+    with pytest.raises(FloatingPointError, match="non-finite loss at step 2"):
         train_and_evaluate(c, tmp_path, progress=False)
     bad = json.loads((tmp_path / "nan_batch.json").read_text())
-    assert bad["step"] == 3 and isinstance(bad["batch_index"], list)
-    assert (tmp_path / "checkpoints" / "2").is_dir() and not (tmp_path / "checkpoints" / "3").exists()
-    # logging: JSON lines, TensorBoard events (with the expert-load scalars) and the resolved config
+    assert bad["step"] == 2 and isinstance(bad["batch_index"], list) and len(bad["batch_index"]) == 1
+    assert (tmp_path / "checkpoints" / "1").is_dir() and not (tmp_path / "checkpoints" / "2").exists()
+
+
+def test_logging_validation_best_checkpoint_and_the_resumed_message(tmp_path, capsys):
+    from psreg_jax.checkpoints import restore_workdir
+
+    c = load_config_file(REPO / "configs" / "test.py")
+    c.train.num_steps, c.train.log_every, c.train.ckpt_every = 3, 2, 3
+    c.train.eval_every, c.train.eval_pairs = 1, 2
+    out = train_and_evaluate(c, tmp_path, progress=False)
+    assert "resumed" not in capsys.readouterr().out
+    # metrics.jsonl every log_every steps and at the end; all steps in the history
     rows = [json.loads(l) for l in open(tmp_path / "metrics.jsonl")]
-    assert [r["step"] for r in rows] == [1, 2] and {"lr", "grad_norm", "moe0/dropped_fraction"} <= set(rows[0])
+    assert [r["step"] for r in rows] == [2, 3] and [r["step"] for r in out["history"]] == [1, 2, 3]
+    assert {"lr", "grad_norm", "moe/layers_0/dropped_fraction"} <= set(rows[0])
+    assert rows[1]["loss"] == out["history"][2]["loss"]
     events = b"".join(p.read_bytes() for p in (tmp_path / "tensorboard").glob("events.out.tfevents.*"))
-    assert b"train/loss" in events and b"train/moe0/load_e0" in events
+    assert b"train/loss" in events and b"train/moe/layers_0/load_e0" in events and b"val/loss" in events
     assert json.loads((tmp_path / "config.json").read_text())["name"] == "test"
+    # validation every step; the best checkpoint is the lowest validation loss so far
+    val = [json.loads(l) for l in open(tmp_path / "metrics_val.jsonl")]
+    assert [v["step"] for v in val] == [1, 2, 3] and all(v["pairs"] == 2 for v in val)
+    best_step = min(val, key=lambda v: v["loss"])["step"]
+    assert json.loads((tmp_path / "best.json").read_text())["step"] == best_step
+    assert restore_workdir(tmp_path, best=True)[2] == best_step
+    # a second run on the finished workdir says that it resumed
+    c.train.num_steps = 4
+    train_and_evaluate(c, tmp_path, progress=False)
+    assert f"resumed from step 3 ({tmp_path.absolute()})" in capsys.readouterr().out
 
 
 def test_learning_rate_schedules():
@@ -139,3 +155,17 @@ def test_learning_rate_schedules():
     assert float(s(50)) == pytest.approx(0.55e-4)  # linear warm-up from 0.1 lr
     assert float(s(550)) == pytest.approx(1e-5 + 0.5 * 9e-5, rel=1e-4)  # cosine half-way
     assert float(s(1000)) == pytest.approx(1e-5)
+
+
+def test_a_workdir_written_before_the_typed_configs_still_resumes(tmp_path):
+    """model_signature.json of a demo run written by the earlier version (duplicate geometry names,
+    explicit radius/sigma): the same network, so the workdir is accepted; another model's is not."""
+    from psreg_jax.config import translate
+    from psreg_jax.trainer import prepare_workdir
+
+    old = (REPO / "tests" / "data" / "model_signature_before_typed_configs_demo.json").read_text()
+    (tmp_path / "model_signature.json").write_text(old)
+    prepare_workdir(translate(load_config_file(REPO / "configs" / "demo.py")), tmp_path)
+    (tmp_path / "model_signature.json").write_text(old)
+    with pytest.raises(IncompatibleCheckpointError):
+        prepare_workdir(translate(load_config_file(REPO / "configs" / "test.py")), tmp_path)

@@ -19,6 +19,8 @@ from typing import Any, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from psreg_jax.transforms import apply_transform_np
+
 ASYMMETRIC_EXCLUDED = (5, 6, 9, 10, 15, 19, 34, 37)  # bottle bowl cone cup flower_pot lamp tent vase
 
 
@@ -134,7 +136,7 @@ def make_pair(raw: np.ndarray, protocol: ModelNetProtocol, rng: np.random.Genera
         r = (Rotation.from_euler("x", ang[0]).as_matrix() @ Rotation.from_euler("y", ang[1]).as_matrix()
              @ Rotation.from_euler("z", ang[2]).as_matrix())
         t = rng.uniform(-protocol.translation, protocol.translation, 3)
-        src = src @ r.T + t
+        src = apply_transform_np(src, _rigid(r, t))
         gt = np.linalg.inv(_rigid(r, t))  # source -> reference
     else:
         raw = raw - raw.mean(0)

@@ -33,6 +33,7 @@ from scipy.spatial.transform import Rotation
 from psreg_jax.data.modelnet import ModelNetProtocol, ShapePairs, read_modelnet_h5
 from psreg_jax.data.pcd import read_pcd
 from psreg_jax.geometry.grid import grid_subsample
+from psreg_jax.transforms import apply_transform_np
 
 log = logging.getLogger(__name__)
 
@@ -173,7 +174,7 @@ def build_scans(pcl_root: pathlib.Path, out: pathlib.Path, progress=None) -> dic
         for k, mask in enumerate(cut_sectors(cloud, centre)):
             pose = _random_pose(np.random.default_rng(1000 * si + k))
             frag = cloud[mask]
-            np.save(folder / f"cloud_bin_{k}.npy", (frag @ pose[:3, :3].T + pose[:3, 3]).astype(np.float32))
+            np.save(folder / f"cloud_bin_{k}.npy", apply_transform_np(frag, pose).astype(np.float32))
             frags.append(frag), poses.append(pose)
         for i in range(len(frags)):
             tree = cKDTree(frags[i])

@@ -73,12 +73,8 @@ def lzf_decompress(data: bytes, out_len: int) -> bytes:
     return out.tobytes()
 
 
-def read_pcd(path: str | pathlib.Path) -> PCDCloud:
-    """Read a .pcd file into named field arrays."""
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"PCD file not found: {path}")
-    raw = path.read_bytes()
+def _read_header(raw: bytes, path) -> tuple[dict, int]:
+    """{KEY: [values]} of the header lines and the offset of the data after the DATA line."""
     header, pos = {}, 0
     while True:
         end = raw.find(b"\n", pos)
@@ -91,7 +87,42 @@ def read_pcd(path: str | pathlib.Path) -> PCDCloud:
         key, _, value = line.partition(" ")
         header[key.upper()] = value.split()
         if key.upper() == "DATA":
-            break
+            return header, pos
+
+
+def _decode_body(body: bytes, mode: str, names, dtypes, counts, points: int, path) -> dict[str, np.ndarray]:
+    fields: dict[str, np.ndarray] = {}
+    if mode == "ascii":
+        table = np.loadtxt(body.decode("ascii").splitlines(), dtype=np.float64, ndmin=2)
+        col = 0
+        for name, dt, c in zip(names, dtypes, counts):
+            fields[name] = table[:, col:col + c].astype(dt).squeeze(-1) if c == 1 else table[:, col:col + c].astype(dt)
+            col += c
+    elif mode == "binary":
+        rec = np.dtype([(f"f{i}", dt, (c,)) for i, (dt, c) in enumerate(zip(dtypes, counts))])
+        arr = np.frombuffer(body, rec, count=points)
+        for i, (name, c) in enumerate(zip(names, counts)):
+            fields[name] = arr[f"f{i}"][:, 0] if c == 1 else arr[f"f{i}"]
+    elif mode == "binary_compressed":
+        csize, usize = np.frombuffer(body[:8], "<u4")
+        buf = lzf_decompress(body[8:8 + int(csize)], int(usize))
+        off = 0
+        for name, dt, c in zip(names, dtypes, counts):
+            a = np.frombuffer(buf, dt, count=c * points, offset=off).reshape(points, c)
+            fields[name] = a[:, 0] if c == 1 else a
+            off += dt.itemsize * c * points
+    else:
+        raise PCDError(f"{path}: unsupported DATA mode {mode!r}")
+    return fields
+
+
+def read_pcd(path: str | pathlib.Path) -> PCDCloud:
+    """Read a .pcd file into named field arrays."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"PCD file not found: {path}")
+    raw = path.read_bytes()
+    header, pos = _read_header(raw, path)
     try:
         names = header["FIELDS"]
         sizes = [int(s) for s in header["SIZE"]]
@@ -105,31 +136,8 @@ def read_pcd(path: str | pathlib.Path) -> PCDCloud:
         raise PCDError(f"{path}: malformed header ({e!r})") from None
     if not {"x", "y", "z"} <= set(names):
         raise PCDError(f"{path}: no x/y/z fields (fields: {names})")
-    body = raw[pos:]
-    fields: dict[str, np.ndarray] = {}
     try:
-        if mode == "ascii":
-            table = np.loadtxt(body.decode("ascii").splitlines(), dtype=np.float64, ndmin=2)
-            col = 0
-            for name, dt, c in zip(names, dtypes, counts):
-                fields[name] = table[:, col:col + c].astype(dt).squeeze(-1) if c == 1 else table[:, col:col + c].astype(dt)
-                col += c
-        elif mode == "binary":
-            rec = np.dtype([(f"f{i}", dt, (c,)) for i, (dt, c) in enumerate(zip(dtypes, counts))])
-            arr = np.frombuffer(body, rec, count=points)
-            for i, (name, c) in enumerate(zip(names, counts)):
-                fields[name] = arr[f"f{i}"][:, 0] if c == 1 else arr[f"f{i}"]
-        elif mode == "binary_compressed":
-            csize, usize = np.frombuffer(body[:8], "<u4")
-            buf = lzf_decompress(body[8:8 + int(csize)], int(usize))
-            off = 0
-            for name, dt, c in zip(names, dtypes, counts):
-                nbytes = dt.itemsize * c * points
-                a = np.frombuffer(buf, dt, count=c * points, offset=off).reshape(points, c)
-                fields[name] = a[:, 0] if c == 1 else a
-                off += nbytes
-        else:
-            raise PCDError(f"{path}: unsupported DATA mode {mode!r}")
+        fields = _decode_body(raw[pos:], mode, names, dtypes, counts, points, path)
     except PCDError:
         raise
     except ValueError as e:

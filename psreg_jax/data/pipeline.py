@@ -5,54 +5,24 @@ the element's position), so a pipeline is deterministic for a seed and its itera
 (`get_state`/`set_state`) resumes on exactly the next example.
 
 A source is any random-access object (`len`, `[i]`) returning dicts with ref_points, src_points
-[N, 3] and transform [4, 4] (src -> ref), e.g. `ThreeDMatchPairs` or `SyntheticPairs`.
+[N, 3] and transform [4, 4] (src -> ref), e.g. `ThreeDMatchPairs` or `data.synthetic.SyntheticPairs`.
+It yields `psreg_jax.batch.LoadedBatch`: a `PairBatch` with pyramid, prior and targets.
 """
 
 from __future__ import annotations
 
-import dataclasses
-from typing import Any, Sequence
+from typing import Sequence
 
 import grain
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from psreg_jax.data.synthetic import fragment_pair
-from psreg_jax.geometry import BucketRule, PyramidConfig, build_pair_pyramid, collate_pairs
+from psreg_jax.batch import LoadedBatch, TrainTargets
+from psreg_jax.config import Config
+from psreg_jax.geometry import BucketRule, build_pair_pyramid, collate_pairs
 from psreg_jax.geometry.correspondences import node_correspondences, patch_points, sample_node_targets
-from psreg_jax.priors.encode import PriorConfig, prior_arrays, training_prior
-
-
-@dataclasses.dataclass(frozen=True)
-class PipelineConfig:
-    batch_size: int = 1
-    seed: int = 0
-    shuffle: bool = True
-    num_epochs: int | None = None  # None = repeat forever
-    workers: int = 0  # grain multiprocessing workers for preprocessing (0 = in process)
-    augment: bool = True
-    rotation: float = 1.0  # GeoTransformer's augmentation_rotation (1 = full range)
-    noise: float = 0.005  # uniform noise of this total width on every coordinate
-    matching_radius: float = 0.05  # ground-truth node correspondences
-    max_gt_correspondences: int = 4096
-    num_targets: int = 128  # fine-stage training pairs (overlap > target_overlap)
-    target_overlap: float = 0.1
-    prior: str = "none"  # none | gt | noisy_gt: prior correspondences and anchors from this source
-    prior_noise: tuple[float, float, float] = (15.0, 0.1, 0.3)  # noisy_gt: degrees, translation, outlier p
-
-
-class SyntheticPairs:
-    """Generated room-corner pairs (tests, demos, benchmarks); pair i is fixed by its seed."""
-
-    def __init__(self, num_pairs: int, points: int = 1500, seed: int = 0, overlap: float = 0.5):
-        self.num_pairs, self.points, self.seed, self.overlap = num_pairs, points, seed, overlap
-
-    def __len__(self):
-        return self.num_pairs
-
-    def __getitem__(self, i):
-        ref, src, t = fragment_pair(self.points, seed=self.seed * 100003 + int(i), overlap=self.overlap)
-        return {"ref_points": ref, "src_points": src, "transform": t, "index": int(i)}
+from psreg_jax.geometry.pyramid import stack_trees
+from psreg_jax.priors.encode import prior_arrays, training_prior
 
 
 def load_sample(source, index: int, rng: np.random.Generator | None) -> dict:
@@ -98,58 +68,67 @@ def noisy_prior(t: np.ndarray, rng: np.random.Generator, max_deg: float, max_tra
     return delta @ t
 
 
-def preprocess(sample: dict, rng: np.random.Generator, pyramid: PyramidConfig, cfg: PipelineConfig,
-               prior_cfg: PriorConfig) -> dict:
+def sample_prior(pair, t: np.ndarray, rng: np.random.Generator, cfg: Config) -> tuple[dict | None, bool]:
+    """The training prior of a pair (prior.train_source) as prior arrays, and whether PEAL's
+    safeguard replaced it by the ground truth."""
+    source = cfg.prior.train_source
+    if source == "none":
+        return None, False
+    if source == "gt":
+        prior_t, replaced = training_prior(pair, t, t, cfg.prior)
+    else:  # noisy_gt: imperfect or wrong on purpose, so no safeguard
+        prior_t, replaced = noisy_prior(t, rng, cfg.prior.noise_deg, cfg.prior.noise_trans,
+                                        cfg.prior.noise_outlier), False
+    return prior_arrays(pair, prior_t, cfg.prior), replaced
+
+
+def preprocess(sample: dict, rng: np.random.Generator, cfg: Config) -> dict:
     """Pyramid, ground-truth node correspondences (padded), fine targets and the prior."""
-    pair = build_pair_pyramid(sample["ref_points"], sample["src_points"], pyramid)
-    f = pyramid.fine_stage
+    d = cfg.data
+    pair = build_pair_pyramid(sample["ref_points"], sample["src_points"], cfg.pyramid)
+    f = cfg.pyramid.fine_stage
     parts = (pair.ref.partition, pair.src.partition)
     patches = [patch_points(c.points[f], p.node_knn_indices, p.node_knn_masks) for c, p in zip((pair.ref, pair.src), parts)]
     t = np.asarray(sample["transform"], np.float64)
     corr = node_correspondences(pair.ref.points[-1], pair.src.points[-1], patches[0], patches[1],
-                                parts[0].node_knn_masks, parts[1].node_knn_masks, t, cfg.matching_radius,
+                                parts[0].node_knn_masks, parts[1].node_knn_masks, t, d.matching_radius,
                                 parts[0].node_masks, parts[1].node_masks)
-    g = cfg.max_gt_correspondences
+    g = d.max_gt_correspondences
     n = min(corr.ref_idx.shape[0], g)
     gt = {"gt_ref_idx": np.zeros(g, np.int32), "gt_src_idx": np.zeros(g, np.int32),
           "gt_overlaps": np.zeros(g, np.float32), "gt_mask": np.arange(g) < n}
     gt["gt_ref_idx"][:n], gt["gt_src_idx"][:n], gt["gt_overlaps"][:n] = corr.ref_idx[:n], corr.src_idx[:n], corr.overlaps[:n]
-    ref_t, src_t, valid_t = sample_node_targets(corr, rng, cfg.num_targets, cfg.target_overlap)
-    prior = None
-    if cfg.prior == "gt":
-        prior_t, _ = training_prior(pair, t, t)
-        prior = prior_arrays(pair, prior_t, prior_cfg)
-    elif cfg.prior == "noisy_gt":
-        prior = prior_arrays(pair, noisy_prior(t, rng, *cfg.prior_noise), prior_cfg)
-    elif cfg.prior != "none":
-        raise ValueError(f"pipeline prior must be 'none', 'gt' or 'noisy_gt', got {cfg.prior!r}")
-    return {"pair": pair, "prior": prior, "transform": t.astype(np.float32), "index": int(sample.get("index", -1)),
-            "target_ref_idx": ref_t, "target_src_idx": src_t, "target_mask": valid_t, **gt}
+    ref_t, src_t, valid_t = sample_node_targets(corr, rng, d.num_targets, d.target_overlap)
+    prior, replaced = sample_prior(pair, t, rng, cfg)
+    targets = TrainTargets(transform=t.astype(np.float32), target_ref_idx=ref_t, target_src_idx=src_t,
+                           target_mask=valid_t, **gt)
+    return {"pair": pair, "prior": prior, "targets": targets, "index": int(sample.get("index", -1)),
+            "prior_replaced": replaced}
 
 
-def collate(elements: Sequence[dict], rule: BucketRule) -> dict[str, Any]:
+def collate(elements: Sequence[dict], rule: BucketRule) -> LoadedBatch:
     """B preprocessed pairs -> one padded batch (common bucket), leading [B] axis everywhere."""
     priors = [e["prior"] for e in elements]
     batch = collate_pairs([e["pair"] for e in elements], rule, priors=None if priors[0] is None else priors)
-    for key in ("transform", "index", "target_ref_idx", "target_src_idx", "target_mask",
-                "gt_ref_idx", "gt_src_idx", "gt_overlaps", "gt_mask"):
-        batch[key] = np.stack([np.asarray(e[key]) for e in elements])
-    return batch
+    batch = batch.replace(targets=stack_trees([e["targets"] for e in elements]))
+    return LoadedBatch(batch, np.array([e["index"] for e in elements]),
+                       np.array([e["prior_replaced"] for e in elements]))
 
 
-def make_dataset(source, pyramid: PyramidConfig, rule: BucketRule, cfg: PipelineConfig,
-                 prior_cfg: PriorConfig = PriorConfig(), train: bool = True) -> grain.IterDataset:
-    """The full pipeline as a grain IterDataset of padded batches."""
+def make_dataset(source, cfg: Config, train: bool = True, shuffle: bool = True,
+                 num_epochs: int | None = None) -> grain.IterDataset:
+    """The full pipeline as a grain IterDataset of `LoadedBatch`es (num_epochs None = forever)."""
+    d = cfg.data
     ds = grain.MapDataset.range(len(source)).seed(cfg.seed)
-    if train and cfg.shuffle:
+    if train and shuffle:
         ds = ds.shuffle()
-    ds = ds.repeat(cfg.num_epochs) if train else ds
+    ds = ds.repeat(num_epochs) if train else ds
     ds = ds.random_map(lambda i, rng: load_sample(source, int(i), rng if train else None))
-    if train and cfg.augment:
-        ds = ds.random_map(lambda s, rng: augment(s, rng, cfg.rotation, cfg.noise))
-    ds = ds.random_map(lambda s, rng: preprocess(s, rng, pyramid, cfg, prior_cfg))
-    ds = ds.batch(cfg.batch_size, drop_remainder=train, batch_fn=lambda els: collate(els, rule))
+    if train and d.augment:
+        ds = ds.random_map(lambda s, rng: augment(s, rng, d.rotation, d.noise))
+    ds = ds.random_map(lambda s, rng: preprocess(s, rng, cfg))
+    ds = ds.batch(d.batch_size, drop_remainder=train, batch_fn=lambda els: collate(els, cfg.bucket))
     it = ds.to_iter_dataset()
-    if cfg.workers > 0:
-        it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=cfg.workers))
+    if d.workers > 0:
+        it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=d.workers))
     return it

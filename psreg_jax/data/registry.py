@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import pathlib
 
-import ml_collections
-
-DATASETS = ("3dmatch", "modelnet", "packaged_objects", "packaged_scans", "synthetic")
+from psreg_jax.config import DATASETS, Config
 
 
-def _packaged_root(c: ml_collections.ConfigDict, part: str) -> pathlib.Path:
+def _packaged_root(c: Config, part: str) -> pathlib.Path:
     if c.data.root:
         return pathlib.Path(c.data.root)
     from psreg_jax.data.fetch import default_cache_dir
@@ -17,20 +15,22 @@ def _packaged_root(c: ml_collections.ConfigDict, part: str) -> pathlib.Path:
     return default_cache_dir() / part
 
 
-def protocol(c: ml_collections.ConfigDict):
+def protocol(c: Config):
     from psreg_jax.data.modelnet import ModelNetProtocol
 
     return ModelNetProtocol(name=c.data.protocol, p_keep=tuple(c.data.p_keep), num_points=c.data.num_points,
                             rotation_deg=c.data.rotation_deg)
 
 
-def make_source(c: ml_collections.ConfigDict, split: str | None = None, train: bool = True):
+def make_source(c: Config, split: str | None = None, train: bool = True):
     """The random-access pair source of `c.data` for `split` (default: c.data.train_split)."""
     d = c.data
     split = split or d.train_split
     if d.dataset == "synthetic":
         seed = c.seed if train else c.seed + 1
-        return SyntheticPairsFactory(d.synthetic_pairs, d.synthetic_points, seed)
+        from psreg_jax.data.synthetic import SyntheticPairs
+
+        return SyntheticPairs(d.synthetic_pairs, d.synthetic_points, seed=seed)
     if d.dataset in ("3dmatch", "packaged_scans"):
         from psreg_jax.data.threedmatch import ThreeDMatchPairs
 
@@ -53,9 +53,3 @@ def make_source(c: ml_collections.ConfigDict, split: str | None = None, train: b
 
         return packaged_objects(_packaged_root(c, "objects"), split, protocol(c), deterministic=not train)
     raise ValueError(f"data.dataset must be one of {DATASETS}, got {d.dataset!r}")
-
-
-def SyntheticPairsFactory(n, points, seed):
-    from psreg_jax.data.pipeline import SyntheticPairs
-
-    return SyntheticPairs(n, points, seed=seed)

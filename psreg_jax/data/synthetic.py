@@ -95,3 +95,17 @@ def fragment_pair(
     transform[:3, :3] = rotation
     transform[:3, 3] = translation
     return ref.astype(np.float64), src.astype(np.float64), transform
+
+
+class SyntheticPairs:
+    """Generated room-corner pairs (tests, demos, benchmarks); pair i is fixed by its seed."""
+
+    def __init__(self, num_pairs: int, points: int = 1500, seed: int = 0, overlap: float = 0.5):
+        self.num_pairs, self.points, self.seed, self.overlap = num_pairs, points, seed, overlap
+
+    def __len__(self):
+        return self.num_pairs
+
+    def __getitem__(self, i):
+        ref, src, t = fragment_pair(self.points, seed=self.seed * 100003 + int(i), overlap=self.overlap)
+        return {"ref_points": ref, "src_points": src, "transform": t, "index": int(i)}

@@ -20,6 +20,71 @@ def _cell_keys(cells: np.ndarray, dims: np.ndarray) -> np.ndarray:
     return keys
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _cell_candidates(cx, cy, cz, dims, sorted_keys, order):
+    """Support indices in the 27 cells around cell (cx, cy, cz), sorted by index."""
+    los = np.empty(27, dtype=np.int64)
+    his = np.empty(27, dtype=np.int64)
+    n_ranges = 0
+    total = 0
+    for dx in range(-1, 2):
+        x = cx + dx
+        if x < 0 or x >= dims[0]:
+            continue
+        for dy in range(-1, 2):
+            y = cy + dy
+            if y < 0 or y >= dims[1]:
+                continue
+            for dz in range(-1, 2):
+                z = cz + dz
+                if z < 0 or z >= dims[2]:
+                    continue
+                key = (x * dims[1] + y) * dims[2] + z
+                lo = np.searchsorted(sorted_keys, key, side="left")
+                hi = np.searchsorted(sorted_keys, key, side="right")
+                if hi > lo:
+                    los[n_ranges] = lo
+                    his[n_ranges] = hi
+                    n_ranges += 1
+                    total += hi - lo
+    cand = np.empty(total, dtype=np.int64)
+    t = 0
+    for r in range(n_ranges):
+        for j in range(los[r], his[r]):
+            cand[t] = order[j]
+            t += 1
+    cand.sort()  # ties in distance are then broken by support index
+    return cand
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _nearest_in_radius(qx, qy, qz, px, py, pz, r2, dist, sel):
+    """Count of candidates within the radius; their positions in `sel`, nearest first (stable)."""
+    n_in = 0
+    for t in range(px.shape[0]):
+        ex = px[t] - qx
+        ey = py[t] - qy
+        ez = pz[t] - qz
+        d = ex * ex + ey * ey + ez * ez
+        # branch-free append: the in-radius test is unpredictable
+        dist[n_in] = d
+        sel[n_in] = t
+        n_in += d < r2
+    # insertion sort of the (few) in-radius candidates; candidates are in index order and
+    # the sort is stable, so equal distances stay ordered by support index
+    for a in range(1, n_in):
+        d = dist[a]
+        v = sel[a]
+        b = a - 1
+        while b >= 0 and dist[b] > d:
+            dist[b + 1] = dist[b]
+            sel[b + 1] = sel[b]
+            b -= 1
+        dist[b + 1] = d
+        sel[b + 1] = v
+    return n_in
+
+
 @numba.njit(parallel=True, cache=True, nogil=True)
 def _knn_in_radius(queries, q_order, q_cell_start, q_cell_xyz, supports, order, sorted_keys, dims,
                    r2, limit, shadow):
@@ -29,41 +94,10 @@ def _knn_in_radius(queries, q_order, q_cell_start, q_cell_xyz, supports, order, 
     out = np.full((m, limit), shadow, dtype=np.int32)
     num_cells = q_cell_start.shape[0] - 1
     for c in numba.prange(num_cells):
-        cx, cy, cz = q_cell_xyz[c, 0], q_cell_xyz[c, 1], q_cell_xyz[c, 2]
-        # candidate ranges in the sorted supports
-        los = np.empty(27, dtype=np.int64)
-        his = np.empty(27, dtype=np.int64)
-        n_ranges = 0
-        total = 0
-        for dx in range(-1, 2):
-            x = cx + dx
-            if x < 0 or x >= dims[0]:
-                continue
-            for dy in range(-1, 2):
-                y = cy + dy
-                if y < 0 or y >= dims[1]:
-                    continue
-                for dz in range(-1, 2):
-                    z = cz + dz
-                    if z < 0 or z >= dims[2]:
-                        continue
-                    key = (x * dims[1] + y) * dims[2] + z
-                    lo = np.searchsorted(sorted_keys, key, side="left")
-                    hi = np.searchsorted(sorted_keys, key, side="right")
-                    if hi > lo:
-                        los[n_ranges] = lo
-                        his[n_ranges] = hi
-                        n_ranges += 1
-                        total += hi - lo
+        cand = _cell_candidates(q_cell_xyz[c, 0], q_cell_xyz[c, 1], q_cell_xyz[c, 2], dims, sorted_keys, order)
+        total = cand.shape[0]
         if total == 0:
             continue
-        cand = np.empty(total, dtype=np.int64)
-        t = 0
-        for r in range(n_ranges):
-            for j in range(los[r], his[r]):
-                cand[t] = order[j]
-                t += 1
-        cand.sort()  # ties in distance are then broken by support index
         px = np.empty(total, dtype=np.float32)
         py = np.empty(total, dtype=np.float32)
         pz = np.empty(total, dtype=np.float32)
@@ -75,29 +109,7 @@ def _knn_in_radius(queries, q_order, q_cell_start, q_cell_xyz, supports, order, 
         sel = np.empty(total, dtype=np.int64)
         for qq in range(q_cell_start[c], q_cell_start[c + 1]):
             qi = q_order[qq]
-            qx, qy, qz = queries[qi, 0], queries[qi, 1], queries[qi, 2]
-            n_in = 0
-            for t in range(total):
-                ex = px[t] - qx
-                ey = py[t] - qy
-                ez = pz[t] - qz
-                d = ex * ex + ey * ey + ez * ez
-                # branch-free append: the in-radius test is unpredictable
-                dist[n_in] = d
-                sel[n_in] = t
-                n_in += d < r2
-            # insertion sort of the (few) in-radius candidates; candidates are in index order and
-            # the sort is stable, so equal distances stay ordered by support index
-            for a in range(1, n_in):
-                d = dist[a]
-                v = sel[a]
-                b = a - 1
-                while b >= 0 and dist[b] > d:
-                    dist[b + 1] = dist[b]
-                    sel[b + 1] = sel[b]
-                    b -= 1
-                dist[b + 1] = d
-                sel[b + 1] = v
+            n_in = _nearest_in_radius(queries[qi, 0], queries[qi, 1], queries[qi, 2], px, py, pz, r2, dist, sel)
             for k in range(min(n_in, limit)):
                 out[qi, k] = cand[sel[k]]
     return out

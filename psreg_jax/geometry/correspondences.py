@@ -13,6 +13,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from psreg_jax.transforms import apply_transform_np  # noqa: F401 (re-exported)
+
 
 class NodeCorrespondences(NamedTuple):
     """ref_idx [C], src_idx [C] (row-major order over (ref node, src node)), overlaps [C]."""
@@ -20,10 +22,6 @@ class NodeCorrespondences(NamedTuple):
     ref_idx: np.ndarray
     src_idx: np.ndarray
     overlaps: np.ndarray
-
-
-def apply_transform_np(points: np.ndarray, transform: np.ndarray) -> np.ndarray:
-    return points @ transform[:3, :3].T + transform[:3, 3]
 
 
 def check_rigid_transform(transform, name: str = "transform", tol: float = 1e-4) -> np.ndarray:

@@ -1,7 +1,8 @@
 """The per-stage arrays of a registration pair, and their padding to static bucket sizes.
 
-Layout of a padded pair (what the jitted model consumes); the leading cloud axis is
-[ref, src] and a batch adds a leading B axis in front of it. S stages, N_s the stage-s bucket:
+Layout of a padded pair (`psreg_jax.batch.PyramidArrays`, what the jitted model consumes); the
+leading cloud axis is [ref, src] and a batch adds a leading B axis in front of it. S stages, N_s
+the stage-s bucket:
 
   points[s]       [2, N_s, 3] float32   padded rows are zeros
   masks[s]        [2, N_s] bool         True for real points
@@ -31,9 +32,10 @@ from psreg_jax.geometry.grid import grid_subsample
 from psreg_jax.geometry._grid_search import RadiusGrid
 from psreg_jax.geometry.neighbors import radius_neighbors
 from psreg_jax.geometry.partition import Partition, point_to_node_partition
-from psreg_jax.geometry.validation import check_cloud, check_positive
+from psreg_jax import checks
+from psreg_jax.batch import PairBatch, PriorArrays, PyramidArrays
+from psreg_jax.geometry.validation import check_cloud
 
-PairBatch = dict[str, Any]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,23 +64,19 @@ class PyramidConfig:
     min_coarse_points: int = 4
 
     def __post_init__(self):
-        check_positive(self.init_voxel_size, "init_voxel_size")
-        if self.init_radius is not None:
-            check_positive(self.init_radius, "init_radius")
-        if self.num_stages < 1:
-            raise ValueError(f"num_stages must be >= 1, got {self.num_stages}")
+        w = "pyramid."
+        checks.integer_at_least(w + "num_stages", self.num_stages, 1)
+        checks.positive(w + "init_voxel_size", self.init_voxel_size)
+        checks.positive(w + "init_radius", self.init_radius, optional=True)
         if len(self.neighbor_limits) != self.num_stages:
-            raise ValueError(
-                f"neighbor_limits has {len(self.neighbor_limits)} entries for {self.num_stages} stages"
-            )
-        if any(int(k) < 1 for k in self.neighbor_limits):
-            raise ValueError(f"neighbor_limits must all be >= 1, got {self.neighbor_limits}")
-        if self.upsampling_width is not None and self.upsampling_width < 1:
-            raise ValueError(f"upsampling_width must be >= 1 or None, got {self.upsampling_width}")
-        if not 0 <= self.fine_stage < self.num_stages:
-            raise ValueError(f"fine_stage {self.fine_stage} is not a stage of {self.num_stages}")
-        if self.patch_size < 1:
-            raise ValueError(f"patch_size must be >= 1, got {self.patch_size}")
+            checks.fail(w + "neighbor_limits", self.neighbor_limits, f"needs one entry per stage ({self.num_stages})")
+        for k in self.neighbor_limits:
+            checks.integer_at_least(w + "neighbor_limits", k, 1)
+        if self.upsampling_width is not None:
+            checks.integer_at_least(w + "upsampling_width", self.upsampling_width, 1)
+        checks.number(w + "fine_stage", self.fine_stage, lo=0, hi=self.num_stages - 1, integer=True)
+        checks.integer_at_least(w + "patch_size", self.patch_size, 1)
+        checks.integer_at_least(w + "min_coarse_points", self.min_coarse_points, 1)
 
     @property
     def radius(self) -> float:
@@ -186,10 +184,13 @@ class BucketRule:
     multiple: int | tuple[int, ...] = 128
     growth: float | None = None
 
+    def __post_init__(self):
+        for m in self.multiple if isinstance(self.multiple, tuple) else (self.multiple,):
+            checks.integer_at_least("pyramid.bucket_multiple", m, 1)
+        checks.number("pyramid.bucket_growth", self.growth, lo=1.0, lo_open=True, optional=True)
+
     def stage_multiple(self, stage: int) -> int:
         m = self.multiple[stage] if isinstance(self.multiple, tuple) else self.multiple
-        if m < 1:
-            raise ValueError(f"bucket multiple must be >= 1, got {m}")
         return int(m)
 
     def size(self, count: int, stage: int = 0) -> int:
@@ -197,8 +198,6 @@ class BucketRule:
         count = max(int(count), 1)
         if self.growth is None:
             return m * math.ceil(count / m)
-        if self.growth <= 1.0:
-            raise ValueError(f"bucket growth must be > 1, got {self.growth}")
         k = 0
         while m * math.ceil(self.growth**k) < count:
             k += 1
@@ -225,47 +224,44 @@ def _remap_shadow(table: np.ndarray, shadow: int, new_shadow: int, rows: int) ->
     return _pad_rows(table, rows, new_shadow)
 
 
-def _pad_cloud(cloud: CloudPyramid, sizes: Sequence[int], config: PyramidConfig) -> dict[str, Any]:
+def _pad_cloud(cloud: CloudPyramid, sizes: Sequence[int], config: PyramidConfig) -> PyramidArrays:
     num_stages = config.num_stages
     n = cloud.lengths
     for s in range(num_stages):
         if n[s] > sizes[s]:
             raise ValueError(f"stage {s} has {n[s]} points, more than its padded size {sizes[s]}")
-    out: dict[str, Any] = {
-        "points": [_pad_rows(cloud.points[s], sizes[s], 0.0) for s in range(num_stages)],
-        "masks": [np.arange(sizes[s]) < n[s] for s in range(num_stages)],
-        "neighbors": [
-            _remap_shadow(cloud.neighbors[s], n[s], sizes[s], sizes[s]) for s in range(num_stages)
-        ],
-        "subsampling": [
-            _remap_shadow(cloud.subsampling[s], n[s], sizes[s], sizes[s + 1])
-            for s in range(num_stages - 1)
-        ],
-        "upsampling": [
-            _remap_shadow(cloud.upsampling[s], n[s + 1], sizes[s + 1], sizes[s])
-            for s in range(num_stages - 1)
-        ],
-        "lengths": np.asarray(n, dtype=np.int32),
-    }
     f, c = config.fine_stage, num_stages - 1
     part = cloud.partition
-    out["point_to_node"] = _pad_rows(part.point_to_node, sizes[f], sizes[c])
-    out["node_masks"] = _pad_rows(part.node_masks, sizes[c], False)
-    out["node_knn_indices"] = _remap_shadow(part.node_knn_indices, n[f], sizes[f], sizes[c])
-    out["node_knn_masks"] = _pad_rows(part.node_knn_masks, sizes[c], False)
-    return out
+    return PyramidArrays(
+        points=tuple(_pad_rows(cloud.points[s], sizes[s], 0.0) for s in range(num_stages)),
+        masks=tuple(np.arange(sizes[s]) < n[s] for s in range(num_stages)),
+        neighbors=tuple(_remap_shadow(cloud.neighbors[s], n[s], sizes[s], sizes[s]) for s in range(num_stages)),
+        subsampling=tuple(_remap_shadow(cloud.subsampling[s], n[s], sizes[s], sizes[s + 1])
+                          for s in range(num_stages - 1)),
+        upsampling=tuple(_remap_shadow(cloud.upsampling[s], n[s + 1], sizes[s + 1], sizes[s])
+                         for s in range(num_stages - 1)),
+        lengths=np.asarray(n, dtype=np.int32),
+        point_to_node=_pad_rows(part.point_to_node, sizes[f], sizes[c]),
+        node_masks=_pad_rows(part.node_masks, sizes[c], False),
+        node_knn_indices=_remap_shadow(part.node_knn_indices, n[f], sizes[f], sizes[c]),
+        node_knn_masks=_pad_rows(part.node_knn_masks, sizes[c], False),
+    )
 
 
-def _stack(trees: Sequence[Any]) -> Any:
-    first = trees[0]
-    if isinstance(first, dict):
-        return {k: _stack([t[k] for t in trees]) for k in first}
-    if isinstance(first, list):
-        return [_stack([t[i] for t in trees]) for i in range(len(first))]
-    return np.stack(trees, axis=0)
+def stack_trees(trees: Sequence[Any]) -> Any:
+    """Stack equal-structured pytrees of arrays along a new leading axis."""
+    import jax
+
+    return jax.tree.map(lambda *xs: np.stack(xs, axis=0), *trees)
 
 
-PRIOR_KEYS = ("prior_ref_idx", "prior_src_idx", "prior_overlaps", "prior_mask")
+def pad_prior(prior: dict, num_nodes: int) -> PriorArrays:
+    """A `psreg_jax.priors.prior_arrays` dict -> PriorArrays with anchors padded to `num_nodes`."""
+    return PriorArrays(
+        ref_idx=np.asarray(prior["prior_ref_idx"]), src_idx=np.asarray(prior["prior_src_idx"]),
+        overlaps=np.asarray(prior["prior_overlaps"]), mask=np.asarray(prior["prior_mask"]),
+        anchor_masks=np.stack([_pad_rows(np.asarray(a), num_nodes, False) for a in prior["anchors"]]),
+    )
 
 
 def pad_pair(
@@ -274,17 +270,13 @@ def pad_pair(
 ) -> PairBatch:
     """Pad one pair to bucket sizes (or explicit per-stage `sizes`); arrays get a [2] cloud axis.
 
-    prior: optional `psreg_jax.priors.prior_arrays` output; adds prior_* [Cp] and
-    anchor_masks [2, N_c] (padded nodes are never anchors).
+    prior: optional `psreg_jax.priors.prior_arrays` output, padded into `PairBatch.prior`.
     """
     sizes = list(sizes) if sizes is not None else pair_bucket_sizes([pair], rule)
     if len(sizes) != pair.config.num_stages:
         raise ValueError(f"got {len(sizes)} padded sizes for {pair.config.num_stages} stages")
-    out = _stack([_pad_cloud(pair.ref, sizes, pair.config), _pad_cloud(pair.src, sizes, pair.config)])
-    if prior is not None:
-        out.update({k: np.asarray(prior[k]) for k in PRIOR_KEYS})
-        out["anchor_masks"] = np.stack([_pad_rows(a, sizes[-1], False) for a in prior["anchors"]])
-    return out
+    pyramid = stack_trees([_pad_cloud(pair.ref, sizes, pair.config), _pad_cloud(pair.src, sizes, pair.config)])
+    return PairBatch(pyramid=pyramid, prior=None if prior is None else pad_prior(prior, sizes[-1]))
 
 
 def collate_pairs(
@@ -301,4 +293,6 @@ def collate_pairs(
     priors = list(priors) if priors is not None else [None] * len(pairs)
     if len(priors) != len(pairs):
         raise ValueError(f"got {len(priors)} priors for {len(pairs)} pairs")
-    return _stack([pad_pair(p, sizes=sizes, prior=q) for p, q in zip(pairs, priors)])
+    if len({q is None for q in priors}) > 1:
+        raise ValueError("either every pair of a batch has a prior or none has")
+    return stack_trees([pad_pair(p, sizes=sizes, prior=q) for p, q in zip(pairs, priors)])

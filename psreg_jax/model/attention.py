@@ -13,6 +13,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from psreg_jax.model.config import ModelConfig
 from psreg_jax.model.layers import Linear, LinearWeights, layer_norm
 from psreg_jax.model.moe import SwitchMoE
 
@@ -123,36 +124,36 @@ class _AttentionBlock(nn.Module):
 class MoEOutput(nn.Module):
     """PSMoE in place of the FFN: x + SwitchMoE(x; prior) -> LayerNorm, over both clouds' tokens."""
 
-    d_model: int
-    moe: dict
+    config: ModelConfig
 
     @nn.compact
     def __call__(self, x, mask, prior=None, train: bool = False):
         b, n, d = x.shape
-        y, aux = SwitchMoE(**self.moe, name="moe")(
+        y, metrics = SwitchMoE(self.config.moe, self.config.expert_dim, name="moe")(
             x.reshape(b * n, d), mask.reshape(b * n),
             None if prior is None else prior.reshape(b * n, d), train,
         )
-        self.sow("aux", "stats", aux)
-        return layer_norm("norm")(x + y.reshape(b, n, d))
+        return layer_norm("norm")(x + y.reshape(b, n, d)), metrics
 
 
 class SelfLayer(nn.Module):
-    """RPE self-attention block + FFN (or PSMoE), on both clouds at once (shared weights)."""
+    """RPE self-attention block + FFN (or PSMoE), on both clouds at once (shared weights).
 
-    d_model: int
-    num_heads: int
-    block_rows: int = 128
-    moe: dict | None = None  # SwitchMoE fields; None = the dense FFN
+    Returns (x, metrics): the PSMoE's routing metrics, None for the dense FFN."""
+
+    config: ModelConfig
+    use_moe: bool = False
 
     @nn.compact
     def __call__(self, x, mask, rows_embedding, prior=None, train: bool = False):
-        x = _AttentionBlock(self.d_model, self.num_heads, True, self.block_rows, name="attention")(
+        cfg = self.config
+        d = cfg.transformer_hidden_dim
+        x = _AttentionBlock(d, cfg.num_heads, True, cfg.attention_block_rows, name="attention")(
             x, x, mask, rows_embedding
         )
-        if self.moe is None:
-            return AttentionOutput(self.d_model, name="output")(x)
-        return MoEOutput(self.d_model, self.moe, name="output")(x, mask, prior, train)
+        if not self.use_moe:
+            return AttentionOutput(d, name="output")(x), None
+        return MoEOutput(cfg, name="output")(x, mask, prior, train)
 
 
 class CrossLayer(nn.Module):

@@ -115,10 +115,11 @@ class ConvBlock(nn.Module):
     radius: float
     sigma: float
     group_norm: int
+    kernel_size: int = 15
 
     @nn.compact
     def __call__(self, q_points, s_points, s_feats, neighbors, q_mask):
-        x = KPConv(self.out_channels, self.radius, self.sigma, name="KPConv")(
+        x = KPConv(self.out_channels, self.radius, self.sigma, self.kernel_size, name="KPConv")(
             q_points, s_points, s_feats, neighbors
         )
         self.sow("intermediates", "out:KPConv", x)
@@ -132,6 +133,7 @@ class ResidualBlock(nn.Module):
     radius: float
     sigma: float
     group_norm: int
+    kernel_size: int = 15
     strided: bool = False
 
     @nn.compact
@@ -143,7 +145,7 @@ class ResidualBlock(nn.Module):
             x = UnaryBlock(mid, self.group_norm, name="unary1")(s_feats, s_mask)
         else:
             x = s_feats
-        x = KPConv(mid, self.radius, self.sigma, name="KPConv")(q_points, s_points, x, neighbors)
+        x = KPConv(mid, self.radius, self.sigma, self.kernel_size, name="KPConv")(q_points, s_points, x, neighbors)
         x = leaky_relu(GroupNorm(self.group_norm, name="norm_conv")(x, q_mask))
         x = UnaryBlock(self.out_channels, self.group_norm, activation=False, name="unary2")(x, q_mask)
         shortcut = max_pool(s_feats, neighbors) if self.strided else s_feats

@@ -18,6 +18,8 @@ import dataclasses
 import numpy as np
 from scipy.spatial import cKDTree
 
+from psreg_jax import checks
+
 from psreg_jax.geometry.correspondences import (
     apply_transform_np,
     check_rigid_transform,
@@ -26,13 +28,48 @@ from psreg_jax.geometry.correspondences import (
 )
 
 
+TRAIN_SOURCES = ("none", "gt", "noisy_gt")
+EVAL_SOURCES = ("none", "identity", "gt", "file", "model", "fpfh")
+
+
 @dataclasses.dataclass(frozen=True)
 class PriorConfig:
+    """Where priors come from and how a prior transform becomes model inputs (surface: prior.*)."""
+
     matching_radius: float = 0.05  # as the ground-truth node correspondences
     tau_o: float = 0.0  # keep prior pairs with overlap > tau_o (paper: 0 is best)
     max_correspondences: int = 2048
-    anchor_radius: float = 0.0375
+    anchor_radius: float = 0.0375  # PEAL: fine points with a partner this close are putative overlap
     min_anchor_points: int = 100
+    train_source: str = "none"  # none | gt | noisy_gt (a prior that training pairs carry)
+    # noisy_gt: the ground truth moved by a rotation U[0, noise_deg] and translation U[0, noise_trans]
+    # about random axes, replaced by a random motion with probability noise_outlier (priors that are
+    # imperfect or wrong, like a first model's or FPFH's)
+    noise_deg: float = 15.0
+    noise_trans: float = 0.1
+    noise_outlier: float = 0.3
+    eval_source: str = "none"  # none | identity | gt | file | model | fpfh
+    file_root: str = ""  # folder of <scene>/<i>_<j>.npz with estimated_transform
+    model_checkpoint: str = ""  # a psreg-jax export of the prior model (source = model)
+    iterations: int = 1  # passes at evaluation; PEAL/PSReg: 7 (the prior + 6 updates)
+    safeguard_min_points: int = 50  # training: fewer prior point matches -> use the ground truth
+    safeguard_radius: float = 0.0375
+
+    def __post_init__(self):
+        w = "prior."
+        checks.positive(w + "matching_radius", self.matching_radius)
+        checks.number(w + "tau_o", self.tau_o, lo=0.0, hi=1.0)
+        checks.integer_at_least(w + "max_correspondences", self.max_correspondences, 1)
+        checks.positive(w + "anchor_radius", self.anchor_radius)
+        checks.integer_at_least(w + "min_anchor_points", self.min_anchor_points, 1)
+        checks.choice(w + "train_source", self.train_source, TRAIN_SOURCES)
+        checks.number(w + "noise_deg", self.noise_deg, lo=0.0, hi=180.0)
+        checks.number(w + "noise_trans", self.noise_trans, lo=0.0)
+        checks.fraction(w + "noise_outlier", self.noise_outlier)
+        checks.choice(w + "eval_source", self.eval_source, EVAL_SOURCES)
+        checks.integer_at_least(w + "iterations", self.iterations, 1)
+        checks.integer_at_least(w + "safeguard_min_points", self.safeguard_min_points, 0)
+        checks.positive(w + "safeguard_radius", self.safeguard_radius)
 
 
 def prior_arrays(pair, prior_transform, config: PriorConfig = PriorConfig()) -> dict:
@@ -95,17 +132,19 @@ def anchor_superpoints(fine, parts, transform, config: PriorConfig) -> list[np.n
     return anchors
 
 
-def count_prior_point_correspondences(fine, transform, radius: float = 0.0375) -> int:
+def count_prior_point_correspondences(fine, transform, radius: float) -> int:
     """Fine ref points with a src partner within `radius` under T_p (PEAL's training safeguard
     replaces T_p by the ground truth when this is below 50)."""
     return int(putative_overlap_points(fine, check_rigid_transform(transform), radius)[0].size)
 
 
-def training_prior(pair, prior_transform, gt_transform, min_points: int = 50, radius: float = 0.0375):
-    """PEAL's training safeguard: a prior with fewer than `min_points` fine point correspondences
-    within `radius` is replaced by the ground truth. Returns (transform, replaced)."""
+def training_prior(pair, prior_transform, gt_transform, config: PriorConfig = PriorConfig()):
+    """PEAL's training safeguard: a prior with fewer than `config.safeguard_min_points` fine point
+    correspondences within `config.safeguard_radius` is replaced by the ground truth.
+    Returns (transform, replaced)."""
     f = pair.config.fine_stage
     fine = [pair.ref.points[f], pair.src.points[f]]
-    if count_prior_point_correspondences(fine, prior_transform, radius) < min_points:
+    count = count_prior_point_correspondences(fine, prior_transform, config.safeguard_radius)
+    if count < config.safeguard_min_points:
         return check_rigid_transform(gt_transform, "ground-truth transform"), True
     return check_rigid_transform(prior_transform, "prior transform"), False

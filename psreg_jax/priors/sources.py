@@ -2,10 +2,11 @@
 
 * GroundTruthPrior      training: the pair's ground truth (info["transform"]).
 * NpzPriorFile(root)    GeoTransformer/PEAL dumps: <root>/<scene>/<i>_<j>.npz, key estimated_transform.
-* ModelPrior(...)       a psreg-jax model without prior (GeoTransformer / baseline config).
+* ModelPrior(registrar) a psreg-jax model without prior (GeoTransformer / baseline config).
 * FPFHRansacPrior(...)  the classical pipeline: Open3D FPFH features + RANSAC.
 * IdentityPrior         T_p = I (clouds assumed roughly aligned).
-`iterative_registration` runs N passes of a prior-guided model, each taking the previous estimate.
+`make_prior_source(name, config)` builds any of them from a typed config; `iterative_registration`
+runs N passes of a prior-guided model, each taking the previous estimate.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import pathlib
 from typing import Any, Callable
 
+import jax
 import numpy as np
 
 from psreg_jax.geometry.correspondences import check_rigid_transform
@@ -28,6 +30,16 @@ class GroundTruthPrior:
 class IdentityPrior:
     def __call__(self, ref, src, **_):
         return np.eye(4)
+
+
+class FixedPrior:
+    """One given transform for every pair."""
+
+    def __init__(self, transform):
+        self.transform = check_rigid_transform(np.asarray(transform, np.float64), "prior transform")
+
+    def __call__(self, ref, src, **_):
+        return self.transform
 
 
 class NpzPriorFile:
@@ -61,79 +73,96 @@ class FPFHRansacPrior:
                  seed: int = 0):
         self.voxel_size, self.max_iterations, self.confidence, self.seed = voxel_size, max_iterations, confidence, seed
 
-    def features(self, points):
-        import open3d as o3d
-
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
-        pcd = pcd.voxel_down_sample(self.voxel_size)
-        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * self.voxel_size, max_nn=30))
-        fpfh = o3d.pipelines.registration.compute_fpfh_feature(
-            pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * self.voxel_size, max_nn=100))
-        return pcd, fpfh
-
     def __call__(self, ref, src, **_):
-        import open3d as o3d
+        from psreg_jax.baselines import fpfh_ransac
 
-        reg = o3d.pipelines.registration
-        o3d.utility.random.seed(self.seed)
-        ref_pcd, ref_f = self.features(ref)
-        src_pcd, src_f = self.features(src)
-        dist = 1.5 * self.voxel_size
-        result = reg.registration_ransac_based_on_feature_matching(
-            src_pcd, ref_pcd, src_f, ref_f, True, dist,
-            reg.TransformationEstimationPointToPoint(False), 3,
-            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(dist)],
-            reg.RANSACConvergenceCriteria(self.max_iterations, self.confidence),
-        )
-        return np.asarray(result.transformation)
+        return fpfh_ransac(ref, src, self.voxel_size, self.max_iterations, self.confidence, self.seed)
 
 
 class ModelPrior:
-    """A trained psreg-jax model without prior (e.g. the GeoTransformer config) as the prior."""
+    """A trained psreg-jax model without prior (e.g. the GeoTransformer config) as the prior.
 
-    def __init__(self, variables, config, pyramid_config, bucket_rule):
-        if config.moe == "prior" or config.one_way_attention:
+    registrar: a `psreg_jax.api.Registrar` (or anything with `.config` and `.register_arrays`)."""
+
+    def __init__(self, registrar):
+        if registrar.config.model.needs_prior:
             raise ValueError("the prior model must not itself need a prior (moe='prior'/one_way_attention)")
-        self.variables, self.config = variables, config
-        self.pyramid_config, self.bucket_rule = pyramid_config, bucket_rule
+        self.registrar = registrar
+
+    @classmethod
+    def load(cls, checkpoint) -> "ModelPrior":
+        from psreg_jax.api import Registrar
+
+        return cls(Registrar.load(checkpoint))
 
     def __call__(self, ref, src, **_):
-        from psreg_jax.geometry import build_pair_pyramid, collate_pairs
-        from psreg_jax.inference import register_batch
+        return self.registrar.register_arrays(ref, src).transform.astype(np.float64)
 
-        pair = build_pair_pyramid(ref, src, self.pyramid_config)
-        out = register_batch(self.variables, collate_pairs([pair], self.bucket_rule), self.config)
-        return out["transform"][0].astype(np.float64)
+
+def make_prior_source(name, config=None) -> Callable:
+    """A prior source by name ('none'/'identity', 'gt', 'file', 'fpfh', 'model'), a [4, 4] array or a
+    callable; `config` (a typed `Config`) supplies prior.file_root, prior.model_checkpoint and the
+    FPFH settings."""
+    if callable(name):
+        return name
+    if isinstance(name, (np.ndarray, list, tuple)):
+        return FixedPrior(name)
+    if name in ("none", "identity"):
+        return IdentityPrior()
+    if name == "gt":
+        return GroundTruthPrior()
+    if name == "fpfh":
+        e = getattr(config, "eval", None)
+        return FPFHRansacPrior(0.05) if e is None else FPFHRansacPrior(e.fpfh_voxel, e.ransac_iterations,
+                                                                        e.ransac_confidence)
+    if name == "file":
+        if config is None or not config.prior.file_root:
+            raise ValueError("prior 'file' needs prior.file_root (a folder of <scene>/<i>_<j>.npz)")
+        return NpzPriorFile(config.prior.file_root)
+    if name == "model":
+        if config is None or not config.prior.model_checkpoint:
+            raise ValueError("this config takes its prior from a prior model (prior.eval_source = 'model'): "
+                             "set prior.model_checkpoint to an export of it, or pass prior='fpfh', "
+                             "'identity' or a [4, 4] array")
+        return ModelPrior.load(config.prior.model_checkpoint)
+    raise ValueError(f"prior must be 'fpfh', 'identity', 'none', 'gt', 'file', 'model', a [4, 4] array or a "
+                     f"callable, got {name!r}")
 
 
 def iterative_registration(variables, config, pair, prior_transform, prior_config, bucket_rule,
                            iterations: int, sizes=None) -> list[dict[str, Any]]:
     """`iterations` passes of a prior-guided model on one PairPyramid, each using the previous
     estimate as the prior (PEAL/PSReg: the first prior, then 6 updates). A pass that returns an
-    invalid estimate keeps the previous prior. Returns every pass's outputs (last = final)."""
+    invalid estimate keeps the previous prior.
+
+    The pyramid is padded, validated and put on the device once; each pass computes only the new
+    prior arrays (NumPy) and swaps them into the batch. Every pass reports its transform, valid,
+    prior_transform and prior_count; the last pass also carries all `RegistrationOutputs` fields.
+    """
     from psreg_jax.geometry import collate_pairs
-    from psreg_jax.inference import register_batch
+    from psreg_jax.geometry.pyramid import pad_prior, stack_trees
+    from psreg_jax.inference import registration_fn
     from psreg_jax.priors.encode import prior_arrays
 
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
     prior = check_rigid_transform(prior_transform, "prior transform")
+    arrays = prior_arrays(pair, prior, prior_config)
+    batch = collate_pairs([pair], bucket_rule, sizes=sizes, priors=[arrays]).validate(config)
+    num_nodes = batch.pyramid.points[-1].shape[2]
+    pyramid = jax.device_put(batch.pyramid)
+    fn = registration_fn(config)
     passes = []
-    for _ in range(iterations):
-        arrays = prior_arrays(pair, prior, prior_config)
-        out = register_batch(variables, collate_pairs([pair], bucket_rule, sizes=sizes, priors=[arrays]), config)
-        out = {k: v[0] for k, v in out.items()}
-        out["prior_transform"] = prior
-        out["prior_count"] = arrays["prior_count"]
-        passes.append(out)
-        if out["valid"]:
-            prior = out["transform"].astype(np.float64)
+    for it in range(iterations):
+        if it:
+            arrays = prior_arrays(pair, prior, prior_config)
+        on_device = batch.replace(pyramid=pyramid, prior=jax.device_put(stack_trees([pad_prior(arrays, num_nodes)])))
+        out = fn(variables, on_device)
+        row = {"transform": np.asarray(out.transform[0]), "valid": bool(out.valid[0]), "prior_transform": prior,
+               "prior_count": arrays["prior_count"]}
+        if it == iterations - 1:
+            row = {**{k: np.asarray(v[0]) for k, v in vars(out).items()}, **row}
+        passes.append(row)
+        if row["valid"]:
+            prior = row["transform"].astype(np.float64)
     return passes
-
-
-def make_prior_source(name: str, **kwargs) -> Callable:
-    sources = {"gt": GroundTruthPrior, "identity": IdentityPrior, "file": NpzPriorFile,
-               "fpfh": FPFHRansacPrior, "model": ModelPrior}
-    if name not in sources:
-        raise ValueError(f"unknown prior source {name!r}; expected one of {sorted(sources)}")
-    return sources[name](**kwargs)

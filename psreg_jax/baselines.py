@@ -1,0 +1,77 @@
+"""The classical registration baselines (Open3D), used by the evaluator and the `fpfh` prior.
+
+* fpfh_ransac: FPFH features + RANSAC feature matching (the papers' "RANSAC-50k" setting).
+* ransac_on_correspondences: RANSAC over given correspondences (the model's, top-N).
+* icp_point_to_plane: point-to-plane ICP from the identity.
+Every function maps src onto ref and returns a [4, 4] float64 transform.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _cloud(points):
+    import open3d as o3d
+
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+
+
+def _ransac_options(distance: float, iterations: int, confidence: float):
+    from open3d.pipelines import registration as reg
+
+    checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(distance)]
+    return reg.TransformationEstimationPointToPoint(False), 3, checkers, \
+        reg.RANSACConvergenceCriteria(iterations, confidence)
+
+
+def fpfh_features(points, voxel_size: float):
+    """Voxel-downsampled cloud and its FPFH features (normals within 2 voxels, features 5)."""
+    import open3d as o3d
+
+    pcd = _cloud(points).voxel_down_sample(voxel_size)
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel_size, max_nn=30))
+    fpfh = o3d.pipelines.registration.compute_fpfh_feature(
+        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel_size, max_nn=100))
+    return pcd, fpfh
+
+
+def fpfh_ransac(ref, src, voxel_size: float = 0.05, iterations: int = 50000, confidence: float = 0.999,
+                seed: int = 0) -> np.ndarray:
+    """Open3D FPFH + RANSAC feature matching, distance 1.5 voxels."""
+    import open3d as o3d
+
+    o3d.utility.random.seed(seed)
+    ref_pcd, ref_f = fpfh_features(ref, voxel_size)
+    src_pcd, src_f = fpfh_features(src, voxel_size)
+    dist = 1.5 * voxel_size
+    result = o3d.pipelines.registration.registration_ransac_based_on_feature_matching(
+        src_pcd, ref_pcd, src_f, ref_f, True, dist, *_ransac_options(dist, iterations, confidence))
+    return np.asarray(result.transformation)
+
+
+def ransac_on_correspondences(ref_c, src_c, distance: float, iterations: int = 50000, confidence: float = 0.999,
+                              seed: int = 0) -> np.ndarray:
+    """Open3D RANSAC over given correspondences ref_c[i] <-> src_c[i]; identity with fewer than 3."""
+    import open3d as o3d
+
+    if len(ref_c) < 3:
+        return np.eye(4)
+    o3d.utility.random.seed(seed)
+    idx = np.repeat(np.arange(len(ref_c), dtype=np.int32)[:, None], 2, axis=1)
+    res = o3d.pipelines.registration.registration_ransac_based_on_correspondence(
+        _cloud(src_c), _cloud(ref_c), o3d.utility.Vector2iVector(idx), distance,
+        *_ransac_options(distance, iterations, confidence))
+    return np.asarray(res.transformation)
+
+
+def icp_point_to_plane(ref, src, distance: float, voxel: float, max_iterations: int = 100) -> np.ndarray:
+    """Point-to-plane ICP from the identity (ref normals within 2 voxels)."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    ref_pc = _cloud(ref)
+    ref_pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
+    res = reg.registration_icp(_cloud(src), ref_pc, distance, np.eye(4), reg.TransformationEstimationPointToPlane(),
+                               reg.ICPConvergenceCriteria(max_iteration=max_iterations))
+    return np.asarray(res.transformation)

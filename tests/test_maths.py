@@ -1,0 +1,143 @@
+"""The maths on their own: Sinkhorn marginals, Procrustes, the tabulated embedding, the KPConv shadow
+row, LGR. Each property is checked on small generated inputs (hypothesis where it ranges)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from psreg_jax.model.embedding import make_row_embedding
+from psreg_jax.model.kpconv import kpconv
+from psreg_jax.model.registration import local_to_global_registration, weighted_procrustes
+from psreg_jax.model.sinkhorn import log_optimal_transport
+
+
+# ---------------------------------------------------------------- Sinkhorn
+
+
+_sinkhorn = jax.jit(lambda s, r, c: log_optimal_transport(s, r, c, 1.0, 200))
+
+
+@settings(max_examples=15, deadline=None)
+@given(m=st.integers(1, 6), n=st.integers(1, 6), seed=st.integers(0, 10**6))
+def test_sinkhorn_marginals_with_padding(m, n, seed):
+    """Valid rows and columns carry mass 1 each, the dustbin row n and the dustbin column m
+    (SuperGlue's marginals scaled by m + n); padded slots carry none."""
+    rng = np.random.default_rng(seed)
+    k = 6
+    scores = jnp.asarray(rng.normal(size=(1, k, k)) * 2, jnp.float32)
+    rows, cols = jnp.arange(k)[None] < m, jnp.arange(k)[None] < n
+    p = np.exp(np.asarray(_sinkhorn(scores, rows, cols), np.float64))[0]
+    np.testing.assert_allclose(p[:m].sum(1), 1.0, atol=1e-4)  # valid rows (converged)
+    np.testing.assert_allclose(p[:, :n].sum(0), 1.0, atol=1e-5)  # valid columns (exact after the last step)
+    assert p[-1].sum() == pytest.approx(n, abs=1e-4) and p[:, -1].sum() == pytest.approx(m, abs=1e-3)
+    assert np.all(p[m:k] == 0.0) and np.all(p[:, n:k] == 0.0)  # padding is inert
+
+
+def test_sinkhorn_prefers_the_high_scores():
+    scores = jnp.asarray(np.eye(4) * 10.0, jnp.float32)[None]
+    ones = jnp.ones((1, 4), bool)
+    p = np.exp(np.asarray(log_optimal_transport(scores, ones, ones, 1.0, 100)))[0]
+    assert np.all(np.argmax(p[:4, :4], axis=1) == np.arange(4)) and np.diag(p)[:4].min() > 0.9
+
+
+# ---------------------------------------------------------------- Procrustes and LGR
+
+
+def _motion(rng):
+    t = np.eye(4)
+    t[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+    t[:3, 3] = rng.uniform(-2, 2, 3)
+    return t
+
+
+_procrustes = jax.jit(weighted_procrustes)
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10**6), outliers=st.integers(0, 20))
+def test_weighted_procrustes_recovers_a_known_motion(seed, outliers):
+    """Exact correspondences with positive weights give T exactly; zero-weight outliers change nothing."""
+    rng = np.random.default_rng(seed)
+    t = _motion(rng)
+    src = rng.normal(size=(30, 3))
+    ref = src @ t[:3, :3].T + t[:3, 3]
+    w = rng.uniform(0.1, 1.0, 30)
+    src = np.concatenate([src, rng.normal(size=(outliers, 3)) * 5])
+    ref = np.concatenate([ref, rng.normal(size=(outliers, 3)) * 5])
+    w = np.concatenate([w, np.zeros(outliers)])
+    est = np.asarray(_procrustes(jnp.asarray(src, jnp.float32), jnp.asarray(ref, jnp.float32),
+                                 jnp.asarray(w, jnp.float32)))
+    np.testing.assert_allclose(est, t, atol=2e-4)
+
+
+def test_weighted_procrustes_returns_a_rotation_for_a_reflection():
+    """Mirror-image correspondences: the fit is still a proper rotation (det +1), not the reflection."""
+    src = np.random.default_rng(0).normal(size=(20, 3)).astype(np.float32)
+    ref = src * np.array([1, 1, -1], np.float32)
+    est = np.asarray(weighted_procrustes(jnp.asarray(src), jnp.asarray(ref), jnp.ones(20)))
+    assert np.linalg.det(est[:3, :3]) == pytest.approx(1.0, abs=1e-5)
+
+
+def test_lgr_picks_the_hypothesis_with_most_inliers():
+    """Three patches: two agree on T, one on another motion; LGR returns T and counts its inliers."""
+    rng = np.random.default_rng(1)
+    t, other = _motion(rng), _motion(rng)
+    src = rng.normal(size=(3, 8, 3))
+    ref = np.stack([src[0] @ t[:3, :3].T + t[:3, 3], src[1] @ t[:3, :3].T + t[:3, 3],
+                    src[2] @ other[:3, :3].T + other[:3, 3]])
+    f = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    est, ok, overflow = local_to_global_registration(
+        f(ref), f(src), jnp.ones((3, 8)), jnp.ones((3, 8), bool), acceptance_radius=0.1,
+        correspondence_threshold=3, num_refinement_steps=5, max_correspondences=None)
+    assert bool(ok) and not bool(overflow)
+    np.testing.assert_allclose(np.asarray(est), t, atol=1e-3)
+
+
+# ---------------------------------------------------------------- embedding
+
+
+def test_tabulated_embedding_matches_the_exact_one():
+    """The table mode interpolates the sinusoid + linear map between 8192 samples; it must agree with
+    the exact embedding far below the parity tolerance (2e-3)."""
+    rng = np.random.default_rng(0)
+    pts = jnp.asarray(rng.uniform(0, 3, (2, 40, 3)), jnp.float32)
+    mask = jnp.arange(40)[None].repeat(2, 0) < jnp.array([[40], [33]])
+    d = 32
+    proj_d = (jnp.asarray(rng.normal(size=(d, d)) / np.sqrt(d), jnp.float32), jnp.zeros(d))
+    proj_a = (jnp.asarray(rng.normal(size=(d, d)) / np.sqrt(d), jnp.float32), jnp.zeros(d))
+    kw = dict(hidden_dim=d, sigma_d=0.2, sigma_a=15.0, angle_k=3)
+    exact = make_row_embedding(pts, mask, proj_d, proj_a, mode="exact", **kw)(jnp.arange(40))
+    table = make_row_embedding(pts, mask, proj_d, proj_a, mode="table", table_size=8192, **kw)(jnp.arange(40))
+    valid = np.asarray(mask)[:, :, None, None] & np.asarray(mask)[:, None, :, None]
+    err = np.abs(np.asarray(exact) - np.asarray(table)) * valid
+    assert err.max() < 5e-4
+    coarse = make_row_embedding(pts, mask, proj_d, proj_a, mode="table", table_size=64, **kw)(jnp.arange(40))
+    assert (np.abs(np.asarray(exact) - np.asarray(coarse)) * valid).max() > 10 * err.max()  # the table matters
+
+
+# ---------------------------------------------------------------- KPConv
+
+
+def test_kpconv_shadow_neighbours_are_inert():
+    """Extra neighbour columns that point at the shadow index change neither the output nor the
+    neighbour-count normalisation; a real neighbour in their place does."""
+    rng = np.random.default_rng(0)
+    n, m, h, c, o, k = 30, 12, 5, 4, 6, 15
+    s_pts = jnp.asarray(rng.uniform(0, 0.2, (2, n, 3)), jnp.float32)
+    q_pts = s_pts[:, :m]
+    feats = jnp.asarray(rng.uniform(0.1, 1.0, (2, n, c)), jnp.float32)
+    nbrs = rng.integers(0, n, (2, m, h)).astype(np.int32)
+    kernel = jnp.asarray(rng.normal(size=(k, 3)) * 0.03, jnp.float32)
+    w = jnp.asarray(rng.normal(size=(k, c, o)), jnp.float32)
+    base = kpconv(q_pts, s_pts, feats, jnp.asarray(nbrs), kernel, w, 0.05)
+    padded = np.concatenate([nbrs, np.full((2, m, 3), n, np.int32)], axis=-1)
+    np.testing.assert_allclose(np.asarray(kpconv(q_pts, s_pts, feats, jnp.asarray(padded), kernel, w, 0.05)),
+                               np.asarray(base), atol=1e-6)
+    real = padded.copy()
+    real[..., h] = (nbrs[..., 0] + 1) % n
+    assert not np.allclose(np.asarray(kpconv(q_pts, s_pts, feats, jnp.asarray(real), kernel, w, 0.05)),
+                           np.asarray(base), atol=1e-4)
