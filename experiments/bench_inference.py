@@ -9,8 +9,9 @@ forward, and the peak RSS of a fresh process that ran it. `--superpoint-scan` ad
 transformer's temporary memory against the number of superpoints (it grows linearly: the
 N x N x D geometric embedding is never materialised, rows are processed in blocks).
 
-Reference (official code, torch 2.13 CPU, 2 threads, this machine, random weights):
-5k 2.07 s; 20k 6.9 s (backbone 2.4 s, transformer 3.6 s); 40k 25.6 s, peak RSS 4.4 GB.
+Reference: the official code on these very pairs (shared/spec/peer_timings.md; torch 2.13 CPU,
+2 threads, random weights): 5k 0.99 s; 20k 6.26-6.79 s (backbone 2.1-2.3 s, transformer 3.7-4.0 s);
+40k 21.5 s, peak RSS 4.95 GB.
 """
 
 from __future__ import annotations
@@ -23,7 +24,9 @@ import subprocess
 import sys
 import time
 
-REFERENCE_S = {5000: 2.07, 20000: 6.9, 40000: 25.6}
+# official GeoTransformer forward on these very pairs, torch CPU 2 threads (shared/spec/peer_timings.md,
+# median; 20k: the mean of its two rounds)
+REFERENCE_S = {5000: 0.986, 20000: 6.525, 40000: 21.488}
 
 
 def measure(points: int, repeats: int) -> dict:

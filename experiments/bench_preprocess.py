@@ -4,8 +4,8 @@
 
 Synthetic 3DMatch-like fragment pairs (2.5 cm voxels) with ~N points per cloud; 3DMatch pyramid
 config (4 stages, 0.025 m, radius 2.5 voxels, limits [38, 36, 36, 38], patches of 64).
-Reference (official GeoTransformer collate, this 2-core machine): 90 ms at 5k, 471 ms at 20k,
-818 ms at 40k.
+Reference: the official GeoTransformer collate on these very pairs (shared/spec/peer_timings.md):
+70.8 ms at 5k, 248-261 ms at 20k, 788 ms at 40k.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import time
 from psreg_jax.data.synthetic import fragment_pair
 from psreg_jax.geometry import BucketRule, PyramidConfig, build_pair_pyramid, pad_pair
 
-REFERENCE_MS = {5000: 90.0, 20000: 471.0, 40000: 818.0}
+REFERENCE_MS = {5000: 70.8, 20000: 254.5, 40000: 788.0}
 
 
 def bench(points: int, repeats: int, config: PyramidConfig, rule: BucketRule) -> dict:

@@ -205,6 +205,9 @@ class Config:
 
     name: str = "geotransformer_3dmatch"
     seed: int = 7351
+    # persistent XLA compilation cache of train / evaluate / demo: "auto" ($PSREG_COMPILE_CACHE, else
+    # JAX_COMPILATION_CACHE_DIR, else <psreg cache>/xla), "off", or a folder (psreg_jax/compile_cache.py)
+    compile_cache: str = "auto"
     pyramid: PyramidConfig = PyramidConfig()
     bucket: BucketRule = BucketRule(128)
     model: ModelConfig = ModelConfig()
@@ -273,7 +276,7 @@ def _section(obj, skip=(), rename=None) -> ml_collections.ConfigDict:
 def to_surface(cfg: Config) -> ml_collections.ConfigDict:
     """The ml-collections view of a typed config (what config files edit and exports store)."""
     c = ml_collections.ConfigDict()
-    c.name, c.seed = cfg.name, cfg.seed
+    c.name, c.seed, c.compile_cache = cfg.name, cfg.seed, cfg.compile_cache
     c.pyramid = _section(cfg.pyramid)
     m = cfg.bucket.multiple
     c.pyramid.bucket_multiple = m if isinstance(m, tuple) else (m,)  # one value for all stages, or one per stage
@@ -346,7 +349,7 @@ def translate(c: ml_collections.ConfigDict) -> Config:
     if isinstance(c, Config):
         return c
     d = c.to_dict() if isinstance(c, ml_collections.ConfigDict) else dict(c)
-    _unknown("config", d, ("name", "seed", "pyramid", "model", *SECTIONS))
+    _unknown("config", d, ("name", "seed", "compile_cache", "pyramid", "model", *SECTIONS))
     pyr_values = dict(d.get("pyramid", {}))
     bucket_values = {k: pyr_values.pop(k) for k in BUCKET_KEYS if k in pyr_values}
     model_values = dict(d.get("model", {}))
@@ -367,7 +370,8 @@ def translate(c: ml_collections.ConfigDict) -> Config:
     sections = {name: _build(cls, name, dict(d.get(name, {}))) for name, cls in SECTIONS.items()}
     name = _convert(Config, "name", d.get("name", Config.name), "name")
     seed = _convert(Config, "seed", d.get("seed", Config.seed), "seed")
-    return Config(name=name, seed=seed, pyramid=geometry, bucket=bucket, model=model, **sections)
+    cache = _convert(Config, "compile_cache", d.get("compile_cache", Config.compile_cache), "compile_cache")
+    return Config(name=name, seed=seed, compile_cache=cache, pyramid=geometry, bucket=bucket, model=model, **sections)
 
 
 def psreg_config() -> ml_collections.ConfigDict:

@@ -51,6 +51,9 @@ def demo(args, overrides) -> int:
             c.train.max_seconds = 60.0 * args.train_minutes
 
     _, cfg = load_config(args.config, overrides, edit)  # a bad config fails before any download
+    from psreg_jax.compile_cache import enable_compile_cache
+
+    enable_compile_cache(cfg.compile_cache)
     paths = fetch(args.cache_dir, only="objects")
     cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, root=str(paths["objects"])))
     workdir = pathlib.Path(args.workdir)

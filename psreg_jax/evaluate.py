@@ -77,7 +77,10 @@ def evaluate_model(args, overrides) -> int:
     from psreg_jax.cli import load_config
     from psreg_jax.eval_runner import markdown_table, run_evaluation
 
+    from psreg_jax.compile_cache import enable_compile_cache
+
     _, cfg = load_config(args.config, [*(args.override or []), *overrides])
+    enable_compile_cache(cfg.compile_cache)
     methods = tuple(args.methods.split(",")) if args.methods else None
     registrar = None
     if methods is None or "model" in methods:

@@ -46,6 +46,9 @@ def build_parser():
     p.add_argument("--plot", help="write a before/after picture (PNG)")
     p.add_argument("--save-aligned", help="write the source moved by the estimate (.ply .pcd .npy .xyz)")
     p.add_argument("--plot-experts", help="write the expert assignment of the superpoints in the first PSMoE layer (PNG)")
+    p.add_argument("--compile-cache", default="auto", metavar="DIR|off",
+                   help="persistent XLA compilation cache, so a second run of the same size skips compiling "
+                        "(default auto: $PSREG_COMPILE_CACHE, else ~/.cache/psreg_jax/xla)")
     p.add_argument("--debug", action="store_true", help="show the full traceback on errors")
     return p
 
@@ -175,7 +178,9 @@ def run(args) -> int:
     source, target, centre, scale = _model_inputs(args, source_full, target_full)
     prior = _prior(args.prior)
     from psreg_jax.api import Registrar  # imports jax: after the cheap checks
+    from psreg_jax.compile_cache import enable_compile_cache
 
+    enable_compile_cache(args.compile_cache)
     reg = Registrar.load(args.checkpoint)
     source, target = _voxelize_and_warn(args, reg, source, target)
     if args.normalize and isinstance(prior, np.ndarray):  # a given prior is in input units

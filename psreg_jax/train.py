@@ -20,10 +20,12 @@ def main(argv=None) -> int:
     def run() -> int:
         from absl import logging
 
+        from psreg_jax.compile_cache import enable_compile_cache
         from psreg_jax.trainer import train_and_evaluate
 
         logging.set_verbosity(logging.WARNING)  # orbax logs every file operation at INFO
         _, cfg = load_config(args.config, overrides)
+        enable_compile_cache(cfg.compile_cache)
         train_and_evaluate(cfg, args.workdir)
         return 0
 

@@ -286,6 +286,7 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, progress: bool = Tru
     """Train for train.num_steps (resuming from the latest checkpoint in workdir), validating every
     train.eval_every steps when set. `config`: a surface ConfigDict or a typed Config."""
     cfg = translate(config)
+    t_start = time.perf_counter()
     workdir = prepare_workdir(cfg, workdir)
     source = make_source(cfg)
     mesh = data_mesh(cfg.data.batch_size)
@@ -307,6 +308,7 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, progress: bool = Tru
     state = jax.device_put(state, NamedSharding(mesh, PartitionSpec()))
     loop = _Loop(cfg, workdir, make_train_step(cfg, tx, mesh), lr_schedule(cfg, steps_per_epoch), ckpt,
                  MetricLog(workdir, cfg.train.tensorboard), Validator(cfg) if cfg.train.eval_every else None)
+    loop.t_start = t_start
     try:
         return loop.run(state, it, first, progress)
     finally:
@@ -321,6 +323,15 @@ class _Loop:
         self.ckpt, self.log, self.validator = ckpt, log, validator
         self.history: list[dict] = []
         self.validations: list[dict] = []
+        self.t_start = time.perf_counter()
+
+    def _first_step_done(self, metrics) -> None:
+        """Say how long the run took to its first step, and whether it compiled or loaded."""
+        from psreg_jax.compile_cache import CacheStats
+
+        jax.block_until_ready(metrics)
+        print(f"first step {time.perf_counter() - self.t_start:.1f} s after start (compile cache: "
+              f"{CacheStats.hits} hits, {CacheStats.misses} misses)", flush=True)
 
     def _flush(self, pending: list, indices: dict, start: int, t0: float) -> None:
         rows = _fetch(pending)
@@ -346,6 +357,8 @@ class _Loop:
                 loaded = first if first is not None else next(it)
                 first = None
                 state, metrics = self.train_step(state, loaded.batch)
+                if step == start + 1:
+                    self._first_step_done(metrics)
                 pending.append((step, metrics, float(self.schedule(step - 1))))
                 indices[step] = np.asarray(loaded.index).tolist()
                 out_of_time = tc.max_seconds is not None and time.perf_counter() - t0 > tc.max_seconds

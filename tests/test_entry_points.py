@@ -99,3 +99,35 @@ def test_values_are_checked_at_load(override, message):
 def test_a_psmoe_config_without_a_prior_source_is_refused():
     with pytest.raises(ConfigError, match="model.moe = 'prior' needs a prior source"):
         translate(apply_overrides(base_config(), ["model.moe='prior'"]))
+
+
+def test_compile_cache_setting(monkeypatch, tmp_path):
+    from psreg_jax.compile_cache import resolve_cache_dir
+
+    monkeypatch.delenv("PSREG_COMPILE_CACHE", raising=False)
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "jax"))
+    assert resolve_cache_dir("auto") == tmp_path / "jax"  # JAX's own setting is respected
+    monkeypatch.setenv("PSREG_COMPILE_CACHE", str(tmp_path / "ours"))
+    assert resolve_cache_dir("auto") == tmp_path / "ours"  # ours first
+    monkeypatch.setenv("PSREG_COMPILE_CACHE", "off")
+    assert resolve_cache_dir("auto") is None
+    monkeypatch.delenv("PSREG_COMPILE_CACHE")
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
+    monkeypatch.setenv("PSREG_CACHE", str(tmp_path / "cache"))
+    assert resolve_cache_dir("auto") == tmp_path / "cache" / "xla"
+    assert resolve_cache_dir("off") is None and resolve_cache_dir("") is None
+    assert resolve_cache_dir(str(tmp_path / "x")) == tmp_path / "x"
+    assert translate(apply_overrides(base_config(), ["compile_cache='off'"])).compile_cache == "off"
+
+
+def test_compile_cache_off_switch():
+    import jax
+
+    from psreg_jax.compile_cache import enable_compile_cache
+
+    before = (jax.config.jax_enable_compilation_cache, jax.config.jax_compilation_cache_dir)
+    try:
+        assert enable_compile_cache("off") is None and not jax.config.jax_enable_compilation_cache
+    finally:
+        jax.config.update("jax_enable_compilation_cache", before[0])
+        jax.config.update("jax_compilation_cache_dir", before[1])

@@ -169,3 +169,21 @@ def test_a_workdir_written_before_the_typed_configs_still_resumes(tmp_path):
     (tmp_path / "model_signature.json").write_text(old)
     with pytest.raises(IncompatibleCheckpointError):
         prepare_workdir(translate(load_config_file(REPO / "configs" / "test.py")), tmp_path)
+
+
+@pytest.mark.slow
+def test_a_restarted_run_loads_its_programs_from_the_compile_cache(tmp_path):
+    """Two processes on one workdir and one cache folder: the first compiles (misses, no hits), the
+    second, resuming, finds its programs on disk (hits)."""
+    env = dict(os.environ, PSREG_COMPILE_CACHE=str(tmp_path / "xla"))
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    first = subprocess.run(CMD + [f"--workdir={tmp_path / 'run'}", "--config.train.num_steps=1"], env=env,
+                           capture_output=True, text=True, timeout=900)
+    assert first.returncode == 0, first.stderr[-2000:]
+    assert "(compile cache: 0 hits" in first.stdout and any((tmp_path / "xla").iterdir())
+    second = subprocess.run(CMD + [f"--workdir={tmp_path / 'run'}", "--config.train.num_steps=2"], env=env,
+                            capture_output=True, text=True, timeout=900)
+    assert second.returncode == 0, second.stderr[-2000:]
+    assert "resumed from step 1" in second.stdout
+    line = next(l for l in second.stdout.splitlines() if l.startswith("first step"))
+    assert int(line.split("compile cache: ")[1].split(" hits")[0]) > 0, line

@@ -1,0 +1,198 @@
+"""Training-step benchmark: one full step (forward, losses, backward, Adam) of a config on given pairs.
+
+    python experiments/bench_train.py [--config CFG ...] [--sizes 5000 20000] [--pair NPZ] [--json]
+        [--repeats 5] [--epoch-shapes]
+
+Rows: for each config (default: configs/geotransformer_3dmatch.py and configs/3dmatch.py on the
+benchmark pairs `fragment_pair(n, seed=n)`, the pairs of shared/spec/peer_timings.md; configs/demo.py
+on a packaged object and configs/packaged_scans.py on a packaged scan pair when the packaged data
+is fetched), the step's median after compile (`step_ms`), with the input pipeline (preprocessing +
+collate of the pair, then the step: `step_with_pipeline_ms`), steps/s, compile s, peak RSS, and
+with --epoch-shapes the distinct padded shapes the config's bucket rule gives over one epoch of its
+dataset (packaged data) or over a 3DMatch-like size spread (15k-30k points, synthetic).
+`--pair NPZ` (arrays ref, src [N, 3] float32, transform [4, 4] src -> ref) times that pair instead.
+Each row runs in a fresh process, so peak RSS and compile time belong to it alone.
+The official figures quoted beside ours are peer_timings.md's (same pairs, same machine).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+# shared/spec/peer_timings.md: official GeoTransformer training step (median of its 2-3 runs), ms
+OFFICIAL_STEP_MS = {("geotransformer_3dmatch", 5000): 1318, ("geotransformer_3dmatch", 20000): 12245}
+
+
+def _pair_sample(spec: dict):
+    import numpy as np
+
+    if spec["kind"] == "npz":
+        with np.load(spec["path"]) as z:
+            return {"ref_points": z["ref"].astype(np.float64), "src_points": z["src"].astype(np.float64),
+                    "transform": z["transform"].astype(np.float64), "index": 0}
+    if spec["kind"] == "fragment":
+        from psreg_jax.data.synthetic import fragment_pair
+
+        ref, src, t = fragment_pair(spec["points"], seed=spec["points"])
+        return {"ref_points": ref, "src_points": src, "transform": t, "index": 0}
+    from psreg_jax.data.registry import make_source
+
+    return spec["source"][0]
+
+
+def _epoch_shapes(cfg, source) -> dict:
+    """Distinct padded shapes (per-stage bucket sizes) over the pairs of `source` and the padding."""
+    from psreg_jax.geometry import build_pair_pyramid
+    from psreg_jax.geometry.pyramid import pair_bucket_sizes
+
+    shapes, real, padded = set(), 0, 0
+    for i in range(len(source)):
+        s = source[i]
+        pair = build_pair_pyramid(s["ref_points"], s["src_points"], cfg.pyramid)
+        sizes = tuple(pair_bucket_sizes([pair], cfg.bucket))
+        shapes.add(sizes)
+        real += max(pair.ref.lengths[0], pair.src.lengths[0])
+        padded += sizes[0]
+    return {"epoch_shapes": len(shapes), "epoch_pairs": len(source),
+            "padding_overhead": round(padded / max(real, 1) - 1.0, 3)}
+
+
+class _SizeSpread:
+    """12 synthetic 3DMatch-like pairs of 15k-30k points per fragment (for --epoch-shapes)."""
+
+    def __init__(self):
+        self.sizes = [15000 + 1364 * k for k in range(12)]
+
+    def __len__(self):
+        return len(self.sizes)
+
+    def __getitem__(self, i):
+        from psreg_jax.data.synthetic import fragment_pair
+
+        ref, src, t = fragment_pair(self.sizes[i], seed=i)
+        return {"ref_points": ref, "src_points": src, "transform": t}
+
+
+def measure(config_path: str, spec: dict, repeats: int, epoch_shapes: bool) -> dict:
+    import jax
+    import numpy as np
+
+    from psreg_jax.config import apply_overrides, load_config_file, translate
+    from psreg_jax.data.pipeline import collate, preprocess
+    from psreg_jax.trainer import data_mesh, initial_state, make_optimizer, make_train_step
+
+    cfg = translate(apply_overrides(load_config_file(config_path), ["data.batch_size=1"]))
+    source = None
+    if spec["kind"] == "dataset":
+        from psreg_jax.data.registry import make_source
+
+        source = make_source(cfg, cfg.data.train_split, train=False)
+        spec = {**spec, "source": source}
+    sample = _pair_sample(spec)
+    rng = np.random.default_rng(0)
+    loaded = collate([preprocess(sample, rng, cfg)], cfg.bucket)
+    tx = make_optimizer(cfg, 1000)
+    state = initial_state(cfg, loaded, tx)
+    step = make_train_step(cfg, tx, data_mesh(1))
+    t0 = time.perf_counter()
+    compiled = step.lower(state, loaded.batch).compile()
+    compile_s = time.perf_counter() - t0
+    times, with_pipeline = [], []
+    for k in range(repeats + 2):  # two warm-up steps, as the official timing
+        t0 = time.perf_counter()
+        state, metrics = compiled(state, loaded.batch)
+        jax.block_until_ready(metrics)
+        if k >= 2:
+            times.append(time.perf_counter() - t0)
+    for _ in range(max(repeats // 2, 1)):
+        t0 = time.perf_counter()
+        batch = collate([preprocess(sample, rng, cfg)], cfg.bucket)
+        state, metrics = compiled(state, batch.batch)
+        jax.block_until_ready(metrics)
+        with_pipeline.append(time.perf_counter() - t0)
+    median = statistics.median(times)
+    points = int(max(len(sample["ref_points"]), len(sample["src_points"])))
+    row = {"config": cfg.name, "points": points, "pair": spec.get("label", spec["kind"]),
+           "step_ms": round(median * 1e3, 1), "step_min_ms": round(min(times) * 1e3, 1),
+           "step_with_pipeline_ms": round(statistics.median(with_pipeline) * 1e3, 1),
+           "steps_per_s": round(1.0 / median, 3), "compile_s": round(compile_s, 1),
+           "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+           "loss": float(metrics["loss"]), "official_step_ms": OFFICIAL_STEP_MS.get((cfg.name, spec.get("points")))}
+    if epoch_shapes:
+        row.update(_epoch_shapes(cfg, source if source is not None else _SizeSpread()))
+    return row
+
+
+def default_rows(sizes) -> list[tuple[str, dict]]:
+    rows = []
+    for name in ("geotransformer_3dmatch", "3dmatch"):
+        rows += [(str(REPO / "configs" / f"{name}.py"), {"kind": "fragment", "points": n, "label": f"fragment_pair({n})"})
+                 for n in sizes]
+    from psreg_jax.data.fetch import default_cache_dir
+
+    cache = default_cache_dir()
+    if (cache / "objects").is_dir():
+        rows.append((str(REPO / "configs" / "demo.py"), {"kind": "dataset", "label": "packaged object 0"}))
+    if (cache / "scans" / "metadata").is_dir():
+        rows.append((str(REPO / "configs" / "packaged_scans.py"), {"kind": "dataset", "label": "packaged scan pair 0"}))
+    return rows
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", nargs="+", help="config files (default: see the module docstring)")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[5000], help="fragment_pair sizes")
+    parser.add_argument("--pair", help="an .npz pair (ref, src, transform) instead of the benchmark pairs")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--epoch-shapes", action="store_true", help="also count compiled shapes over an epoch")
+    parser.add_argument("--json", action="store_true", help="print one JSON list of rows")
+    parser.add_argument("--_one", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args._one:
+        cfg_path, spec = json.loads(args._one)
+        print(json.dumps(measure(cfg_path, spec, args.repeats, args.epoch_shapes)))
+        return
+    if args.pair:
+        specs = [{"kind": "npz", "path": args.pair, "label": pathlib.Path(args.pair).name}]
+    else:
+        specs = [{"kind": "fragment", "points": n, "label": f"fragment_pair({n})"} for n in args.sizes]
+    jobs = [(c, s) for c in args.config for s in specs] if args.config else default_rows(args.sizes)
+    if args.pair and not args.config:
+        jobs = [(str(REPO / "configs" / "geotransformer_3dmatch.py"), specs[0])]
+    rows = []
+    for cfg_path, spec in jobs:  # a fresh process per row
+        cmd = [sys.executable, __file__, "--_one", json.dumps([cfg_path, spec]), "--repeats", str(args.repeats)]
+        proc = subprocess.run(cmd + (["--epoch-shapes"] if args.epoch_shapes else []), capture_output=True, text=True)
+        if proc.returncode:  # a row that cannot run here (e.g. out of memory) says why and the rest go on
+            last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+            rows.append({"config": pathlib.Path(cfg_path).stem, "pair": spec["label"], "points": spec.get("points"),
+                         "step_ms": None, "error": last[:300]})
+            continue
+        rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    if args.json:
+        print(json.dumps(rows))
+        return
+    print(f"{'config':>24} {'pair':>22} {'points':>7} {'step ms':>8} {'+pipeline':>10} {'compile s':>9} "
+          f"{'RSS MB':>7} {'official ms':>11} {'ratio':>6}" + ("  shapes/epoch  padding" if args.epoch_shapes else ""))
+    for r in rows:
+        if r.get("error"):
+            print(f"{r['config']:>24} {r['pair']:>22}  failed: {r['error']}")
+            continue
+        off = r["official_step_ms"]
+        ratio = f"{off / r['step_ms']:.2f}x" if off else "-"
+        extra = f"  {r['epoch_shapes']:>5} of {r['epoch_pairs']:<4} {100 * r['padding_overhead']:>6.1f} %" \
+            if args.epoch_shapes else ""
+        print(f"{r['config']:>24} {r['pair']:>22} {r['points']:>7} {r['step_ms']:>8.0f} {r['step_with_pipeline_ms']:>10.0f} "
+              f"{r['compile_s']:>9.1f} {r['peak_rss_mb']:>7.0f} {off or '-':>11} {ratio:>6}{extra}")
+
+
+if __name__ == "__main__":
+    main()

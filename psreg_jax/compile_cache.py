@@ -1,0 +1,77 @@
+"""The persistent XLA compilation cache, on by default for train, evaluate and register.
+
+A restarted run (or a second `register` call in a new process) loads its compiled programs from
+disk instead of recompiling (tens of seconds per shape on a CPU). Where it lives:
+
+  setting "auto" (default): $PSREG_COMPILE_CACHE if set, else JAX's own JAX_COMPILATION_CACHE_DIR
+                            if set, else <psreg cache>/xla (~/.cache/psreg_jax/xla or $PSREG_CACHE/xla)
+  "off" or "":              no persistent cache
+  any other string:         that folder
+
+`CacheStats` counts hits and misses of this process (jax.monitoring events), so a run can say
+whether it compiled or loaded.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+_HITS = "/jax/compilation_cache/cache_hits"
+_MISSES = "/jax/compilation_cache/cache_misses"
+
+
+class CacheStats:
+    """Persistent-cache hits / misses seen by this process since it started counting."""
+
+    hits = 0
+    misses = 0
+    _listening = False
+
+    @classmethod
+    def listen(cls) -> None:
+        if cls._listening:
+            return
+        import jax.monitoring
+
+        def on_event(name, **_):
+            if name == _HITS:
+                cls.hits += 1
+            elif name == _MISSES:
+                cls.misses += 1
+
+        jax.monitoring.register_event_listener(on_event)
+        cls._listening = True
+
+
+def resolve_cache_dir(setting: str | None = "auto") -> pathlib.Path | None:
+    if setting is None or setting.strip().lower() in ("", "off", "none", "false"):
+        return None
+    if setting != "auto":
+        return pathlib.Path(setting).expanduser()
+    env = os.environ.get("PSREG_COMPILE_CACHE")
+    if env is not None and env != "auto":
+        return resolve_cache_dir(env)
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return pathlib.Path(os.environ["JAX_COMPILATION_CACHE_DIR"])
+    from psreg_jax.data.fetch import default_cache_dir
+
+    return default_cache_dir() / "xla"
+
+
+def enable_compile_cache(setting: str | None = "auto") -> pathlib.Path | None:
+    """Point JAX's persistent compilation cache at the resolved folder (None: turn it off).
+    Entries are kept for any program that took more than 0.5 s to compile."""
+    import jax
+
+    CacheStats.listen()
+    path = resolve_cache_dir(setting)
+    if path is None:
+        jax.config.update("jax_enable_compilation_cache", False)
+        return None
+    path.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_enable_compilation_cache", True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return path
