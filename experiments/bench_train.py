@@ -11,6 +11,8 @@ collate of the pair, then the step: `step_with_pipeline_ms`), steps/s, compile s
 with --epoch-shapes the distinct padded shapes the config's bucket rule gives over one epoch of its
 dataset (packaged data) or over a 3DMatch-like size spread (15k-30k points, synthetic).
 `--pair NPZ` (arrays ref, src [N, 3] float32, transform [4, 4] src -> ref) times that pair instead.
+Single given pairs (fragment_pair, --pair) are padded by the bucket multiple, not a config's ladder
+(`pyramid.bucket_shapes`, fitted to a dataset); --epoch-shapes counts with the config's own rule.
 Each row runs in a fresh process, so peak RSS and compile time belong to it alone.
 The official figures quoted beside ours are peer_timings.md's (same pairs, same machine).
 """
@@ -43,8 +45,6 @@ def _pair_sample(spec: dict):
 
         ref, src, t = fragment_pair(spec["points"], seed=spec["points"])
         return {"ref_points": ref, "src_points": src, "transform": t, "index": 0}
-    from psreg_jax.data.registry import make_source
-
     return spec["source"][0]
 
 
@@ -89,7 +89,11 @@ def measure(config_path: str, spec: dict, repeats: int, epoch_shapes: bool) -> d
     from psreg_jax.data.pipeline import collate, preprocess
     from psreg_jax.trainer import data_mesh, initial_state, make_optimizer, make_train_step
 
-    cfg = translate(apply_overrides(load_config_file(config_path), ["data.batch_size=1"]))
+    surface = apply_overrides(load_config_file(config_path), ["data.batch_size=1"])
+    epoch_cfg = translate(surface)
+    if spec["kind"] in ("fragment", "npz"):  # one given pair: padded tightly, not to a dataset's ladder
+        surface = apply_overrides(surface, ["pyramid.bucket_shapes=()"])
+    cfg = translate(surface)
     source = None
     if spec["kind"] == "dataset":
         from psreg_jax.data.registry import make_source
@@ -127,7 +131,7 @@ def measure(config_path: str, spec: dict, repeats: int, epoch_shapes: bool) -> d
            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
            "loss": float(metrics["loss"]), "official_step_ms": OFFICIAL_STEP_MS.get((cfg.name, spec.get("points")))}
     if epoch_shapes:
-        row.update(_epoch_shapes(cfg, source if source is not None else _SizeSpread()))
+        row.update(_epoch_shapes(epoch_cfg, source if source is not None else _SizeSpread()))
     return row
 
 

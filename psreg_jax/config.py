@@ -239,7 +239,7 @@ MOE_KEYS = {"moe": "router", "coding": "coding", "num_experts": "num_experts", "
 # model.<alias> -> PyramidConfig field it must agree with
 GEOMETRY_ALIASES = {"num_stages": "num_stages", "fine_stage": "fine_stage", "init_radius": "radius",
                     "num_points_in_patch": "patch_size"}
-BUCKET_KEYS = {"bucket_multiple": "multiple", "bucket_growth": "growth"}
+BUCKET_KEYS = {"bucket_multiple": "multiple", "bucket_growth": "growth", "bucket_shapes": "shapes"}
 SECTIONS = {"prior": PriorConfig, "data": DataConfig, "optim": OptimConfig, "train": TrainConfig,
             "eval": EvalConfig, "loss": LossConfig}
 
@@ -281,6 +281,7 @@ def to_surface(cfg: Config) -> ml_collections.ConfigDict:
     m = cfg.bucket.multiple
     c.pyramid.bucket_multiple = m if isinstance(m, tuple) else (m,)  # one value for all stages, or one per stage
     c.pyramid.bucket_growth = _to_surface_value(BucketRule, "growth", cfg.bucket.growth)
+    c.pyramid.bucket_shapes = tuple(tuple(shape) for shape in cfg.bucket.shapes)  # () = no ladder
     c.model = _section(cfg.model, skip=("geometry", "moe"))
     inverse = {v: k for k, v in MOE_KEYS.items()}
     for key, value in _section(cfg.model.moe, skip=("router_init_std",), rename=inverse).items():
@@ -359,8 +360,14 @@ def translate(c: ml_collections.ConfigDict) -> Config:
     if len(multiple) not in (1, geometry.num_stages):
         checks.fail("pyramid.bucket_multiple", multiple, f"needs one value or one per stage ({geometry.num_stages})")
     growth = bucket_values.get("bucket_growth")
+    shapes = bucket_values.get("bucket_shapes") or ()
+    if not isinstance(shapes, (tuple, list)) or not all(isinstance(x, (tuple, list)) for x in shapes):
+        checks.fail("pyramid.bucket_shapes", shapes, "must be a tuple of shapes, each a tuple of per-stage sizes")
+    shapes = tuple(tuple(x) for x in shapes)
+    if any(len(x) != geometry.num_stages for x in shapes):
+        checks.fail("pyramid.bucket_shapes", shapes, f"every shape needs one size per stage ({geometry.num_stages})")
     bucket = BucketRule(multiple[0] if len(multiple) == 1 else multiple,
-                        None if growth is None else float(growth))
+                        None if growth is None else float(growth), shapes)
     moe = _build(MoEConfig, "model", {k: model_values.pop(k) for k in MOE_KEYS if k in model_values}, MOE_KEYS)
     for alias in GEOMETRY_ALIASES:
         model_values.pop(alias, None)

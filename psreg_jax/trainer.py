@@ -166,6 +166,7 @@ class Checkpoints:
 
     def restore(self, state: TrainState):
         """(state, iterator state, step) of the latest checkpoint, or None."""
+        self.manager.wait_until_finished()
         latest = self.manager.latest_step()
         if latest is None:
             return None
@@ -175,12 +176,14 @@ class Checkpoints:
 
     @staticmethod
     def _args(state, iterator_state):
-        return ocp.args.Composite(state=ocp.args.StandardSave(jax.tree.map(np.asarray, state)),
+        # host copies (np.array, not a view): the step donates the device buffers it is given
+        return ocp.args.Composite(state=ocp.args.StandardSave(jax.tree.map(np.array, state)),
                                   data=ocp.args.JsonSave(iterator_state))
 
     def save(self, step: int, state: TrainState, iterator_state) -> None:
+        """Asynchronous: returns once the state is copied to the host; orbax writes it in the
+        background (atomically: a killed write leaves the previous checkpoint the latest)."""
         self.manager.save(step, args=self._args(state, iterator_state), force=True)
-        self.manager.wait_until_finished()
 
     def offer_best(self, step: int, state: TrainState, iterator_state, val_loss: float) -> bool:
         if not val_loss < self.best_loss:

@@ -177,11 +177,12 @@ def test_a_restarted_run_loads_its_programs_from_the_compile_cache(tmp_path):
     second, resuming, finds its programs on disk (hits)."""
     env = dict(os.environ, PSREG_COMPILE_CACHE=str(tmp_path / "xla"))
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
-    first = subprocess.run(CMD + [f"--workdir={tmp_path / 'run'}", "--config.train.num_steps=1"], env=env,
+    small = CMD + ["--config.model.blocks=('self','cross')"]  # a cold compile here, keep it short
+    first = subprocess.run(small + [f"--workdir={tmp_path / 'run'}", "--config.train.num_steps=1"], env=env,
                            capture_output=True, text=True, timeout=900)
     assert first.returncode == 0, first.stderr[-2000:]
     assert "(compile cache: 0 hits" in first.stdout and any((tmp_path / "xla").iterdir())
-    second = subprocess.run(CMD + [f"--workdir={tmp_path / 'run'}", "--config.train.num_steps=2"], env=env,
+    second = subprocess.run(small + [f"--workdir={tmp_path / 'run'}", "--config.train.num_steps=2"], env=env,
                             capture_output=True, text=True, timeout=900)
     assert second.returncode == 0, second.stderr[-2000:]
     assert "resumed from step 1" in second.stdout

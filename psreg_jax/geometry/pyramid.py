@@ -174,20 +174,31 @@ def build_pair_pyramid(ref_points, src_points, config: PyramidConfig = PyramidCo
 
 @dataclasses.dataclass(frozen=True)
 class BucketRule:
-    """Rounds a point count up to a bucket so a jitted consumer compiles once per bucket.
+    """Rounds point counts up to a bucket so a jitted consumer compiles once per bucket.
 
     multiple: bucket granularity, one value for all stages or one per stage.
     growth: None -> the next multiple of `multiple`; a ratio > 1 -> a geometric ladder
       multiple * ceil(growth**k) (k = 0, 1, ...), so few distinct shapes cover a wide range.
+    shapes: a ladder of whole-pyramid shapes (one padded size per stage, cheapest first, e.g. from
+      `psreg_jax.geometry.buckets`): a pair takes the first shape that holds every stage, so an
+      epoch compiles at most len(shapes) programs; a pair larger than all of them falls back to
+      multiple / growth (one more compile).
     """
 
     multiple: int | tuple[int, ...] = 128
     growth: float | None = None
+    shapes: tuple[tuple[int, ...], ...] = ()
 
     def __post_init__(self):
         for m in self.multiple if isinstance(self.multiple, tuple) else (self.multiple,):
             checks.integer_at_least("pyramid.bucket_multiple", m, 1)
         checks.number("pyramid.bucket_growth", self.growth, lo=1.0, lo_open=True, optional=True)
+        lengths = {len(shape) for shape in self.shapes}
+        if len(lengths) > 1:
+            checks.fail("pyramid.bucket_shapes", self.shapes, "every shape needs one size per stage")
+        for shape in self.shapes:
+            for size in shape:
+                checks.integer_at_least("pyramid.bucket_shapes", size, 1)
 
     def stage_multiple(self, stage: int) -> int:
         m = self.multiple[stage] if isinstance(self.multiple, tuple) else self.multiple
@@ -203,14 +214,21 @@ class BucketRule:
             k += 1
         return m * math.ceil(self.growth**k)
 
+    def sizes(self, counts: Sequence[int]) -> list[int]:
+        """Per-stage counts -> per-stage padded sizes (the first ladder shape that holds them)."""
+        for shape in self.shapes:
+            if len(shape) != len(counts):
+                raise ValueError(f"pyramid.bucket_shapes has {len(shape)} sizes per shape, the pyramid "
+                                 f"{len(counts)} stages")
+            if all(c <= s for c, s in zip(counts, shape)):
+                return list(shape)
+        return [self.size(c, s) for s, c in enumerate(counts)]
+
 
 def pair_bucket_sizes(pairs: Sequence[PairPyramid], rule: BucketRule = BucketRule()) -> list[int]:
     """Per-stage padded sizes covering every cloud of `pairs`."""
     num_stages = pairs[0].config.num_stages
-    return [
-        rule.size(max(max(p.ref.lengths[s], p.src.lengths[s]) for p in pairs), s)
-        for s in range(num_stages)
-    ]
+    return rule.sizes([max(max(p.ref.lengths[s], p.src.lengths[s]) for p in pairs) for s in range(num_stages)])
 
 
 def _pad_rows(a: np.ndarray, rows: int, fill) -> np.ndarray:

@@ -45,7 +45,8 @@ def blocked_rows(fn: Callable, num_rows: int, block: int):
 
 
 class RPEMultiHeadAttention(nn.Module):
-    """score_ij = (q_i . k_j + q_i . W_p r_ij) / sqrt(c), over row blocks.
+    """score_ij = (q_i . k_j + q_i . W_p r_ij) / sqrt(c), all rows at once when the embedding was
+    built whole (RowEmbedding.full), else over row blocks.
 
     The positional term is contracted as (W_p^T q_i) . r_ij + q_i . b_p, so W_p r_ij (an
     N x N x D tensor per layer) is never formed.
@@ -68,13 +69,20 @@ class RPEMultiHeadAttention(nn.Module):
         q_bias = jnp.einsum("bnhc,hc->bhn", q, bp)  # [2, H, N]
         scale = 1.0 / math.sqrt(c)
 
-        def rows_fn(rows):
-            r = rows_embedding(rows)  # [2, R, N, D]
-            s_e = jnp.einsum("brhc,bmhc->bhrm", q[:, rows], k)
-            s_p = jnp.einsum("brhd,brmd->bhrm", q_tilde[:, rows], r) + q_bias[:, :, rows, None]
+        def scores_attend(q_rows, q_tilde_rows, q_bias_rows, r):
+            s_e = jnp.einsum("brhc,bmhc->bhrm", q_rows, k)
+            s_p = jnp.einsum("brhd,brmd->bhrm", q_tilde_rows, r) + q_bias_rows[..., None]
             return _softmax_attend((s_e + s_p) * scale, key_mask, v)
 
-        return blocked_rows(rows_fn, x.shape[1], self.block_rows)
+        n = x.shape[1]
+        if getattr(rows_embedding, "full", None) is not None:  # built once for all blocks: all rows at once
+            return scores_attend(q, q_tilde, q_bias, rows_embedding.full)
+
+        def rows_fn(rows):
+            return scores_attend(q[:, rows], q_tilde[:, rows], q_bias[:, :, rows], rows_embedding(rows))
+
+        # rows recomputed per block; checkpointed, so the backward keeps no [blocks, R, N, D] residuals
+        return blocked_rows(jax.checkpoint(rows_fn) if n > self.block_rows else rows_fn, n, self.block_rows)
 
 
 class MultiHeadAttention(nn.Module):

@@ -86,6 +86,10 @@ class ModelConfig:
     embedding_mode: str = "table"
     embedding_table_size: int = 8192
     attention_block_rows: int = 128
+    # the structure embedding r [2, N, N, D] is built once per forward and shared by the self
+    # blocks while it takes at most this many MiB; larger clouds recompute it per row block
+    # (attention_block_rows) under jax.checkpoint, so memory stays O(rows x N x D) in training too
+    embedding_memory_mb: float = 1024.0
     moe: MoEConfig = MoEConfig()
     one_way_attention: bool = False  # PEAL: non-anchor superpoints attend to anchors before cross blocks
     # matching
@@ -113,6 +117,7 @@ class ModelConfig:
         for name in ("sigma_d", "sigma_a", "acceptance_radius"):
             checks.positive(w + name, getattr(self, name))
         checks.positive(w + "init_sigma", self.init_sigma, optional=True)
+        checks.number(w + "embedding_memory_mb", self.embedding_memory_mb, lo=0)
         checks.fraction(w + "confidence_threshold", self.confidence_threshold)
         checks.choice(w + "reduction_a", self.reduction_a, ("max", "mean"))
         checks.choice(w + "embedding_mode", self.embedding_mode, ("table", "exact"))

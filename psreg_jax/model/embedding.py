@@ -8,12 +8,14 @@ For superpoints p_i of one cloud (N of them, cloud axis [2] in front):
 Both branches are a fixed smooth function of one scalar followed by a linear map, so
 `mode="table"` evaluates them on a dense grid once per forward and linearly interpolates
 (error ~1e-6, far inside the parity tolerance) instead of N*N*(k+1) sinusoids and D x D matmuls;
-`mode="exact"` computes them as the reference does. Rows are produced in blocks, so nothing of
-size N*N*D needs to exist at once.
+`mode="exact"` computes them as the reference does. The self blocks share one embedding built
+once per forward (as the reference does) unless it exceeds model.embedding_memory_mb; then rows are
+produced in blocks, so nothing of size N*N*D needs to exist at once (RowEmbedding).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Callable
 
@@ -136,6 +138,21 @@ def make_row_embedding(
         return d_fn(d) + r_a
 
     return rows_fn
+
+
+@dataclasses.dataclass(frozen=True)
+class RowEmbedding:
+    """Rows r [2, R, N, D] of the structure embedding of both clouds.
+
+    `full` [2, N, N, D] is the whole embedding when it was built once for all self blocks (it fit
+    model.embedding_memory_mb); otherwise None and each block computes its rows with `rows_fn`.
+    """
+
+    rows_fn: Callable
+    full: jax.Array | None = None
+
+    def __call__(self, rows):
+        return self.rows_fn(rows) if self.full is None else self.full[:, rows]
 
 
 def structure_indices(points, mask, sigma_d: float, sigma_a: float, angle_k: int):

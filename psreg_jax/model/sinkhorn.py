@@ -1,6 +1,7 @@
 """Log-domain Sinkhorn with a learnable dustbin (SuperGlue / GeoTransformer style), in float32.
 
 scores [P, M, N] with row/col masks -> log-assignment [P, M+1, N+1] (dustbin row and column last).
+`remat` (default) recomputes iterations in the backward pass instead of storing them.
 Invalid rows/cols are filled with -1e12; marginals are 1/(m+n) per valid slot, n/(m+n) and
 m/(m+n) for the dustbins (m, n the valid counts of each patch).
 """
@@ -13,7 +14,7 @@ import jax.numpy as jnp
 INF = 1e12
 
 
-def log_optimal_transport(scores, row_masks, col_masks, alpha, num_iterations: int = 100):
+def log_optimal_transport(scores, row_masks, col_masks, alpha, num_iterations: int = 100, remat: bool = True):
     p, m, n = scores.shape
     scores = scores.astype(jnp.float32)
     alpha = jnp.asarray(alpha, jnp.float32)
@@ -41,6 +42,9 @@ def log_optimal_transport(scores, row_masks, col_masks, alpha, num_iterations: i
         u = log_mu - jax.nn.logsumexp(z + v[:, None, :], axis=2)
         v = log_nu - jax.nn.logsumexp(z + u[:, :, None], axis=1)
         return u, v
+
+    if remat:  # the backward recomputes each iteration: reverse mode keeps (u, v) per iteration, not
+        body = jax.checkpoint(body)  # the [iterations, P, M+1, N+1] softmax residuals; same gradients
 
     u, v = jax.lax.fori_loop(0, num_iterations, body, (jnp.zeros_like(log_mu), jnp.zeros_like(log_nu)))
     return z + u[:, :, None] + v[:, None, :] - norm[:, None, None]

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from psreg_jax.batch import PriorArrays
 from psreg_jax.model.attention import CrossLayer, SelfLayer
 from psreg_jax.model.config import ModelConfig, Router
-from psreg_jax.model.embedding import make_row_embedding
+from psreg_jax.model.embedding import RowEmbedding, make_row_embedding
 from psreg_jax.model.layers import Linear, LinearWeights
 from psreg_jax.model.pce import PriorCorrespondenceEncoding
 
@@ -22,17 +22,21 @@ class GeometricStructureEmbedding(nn.Module):
     config: ModelConfig
 
     @nn.compact
-    def __call__(self, points, mask):
-        """points [2, N, 3], mask [2, N] -> rows [R] -> r [2, R, N, D]."""
+    def __call__(self, points, mask) -> RowEmbedding:
+        """points [2, N, 3], mask [2, N] -> the rows r [2, R, N, D] of both clouds (RowEmbedding)."""
         cfg = self.config
         d = cfg.transformer_hidden_dim
-        return make_row_embedding(
+        rows_fn = make_row_embedding(
             points, mask,
             LinearWeights(d, d, name="proj_d")(),
             LinearWeights(d, d, name="proj_a")(),
             hidden_dim=d, sigma_d=cfg.sigma_d, sigma_a=cfg.sigma_a, angle_k=cfg.angle_k,
             reduction_a=cfg.reduction_a, mode=cfg.embedding_mode, table_size=cfg.embedding_table_size,
         )
+        n = points.shape[1]
+        if points.shape[0] * n * n * d * 4 <= cfg.embedding_memory_mb * 2**20:
+            return RowEmbedding(rows_fn, rows_fn(jnp.arange(n)))
+        return RowEmbedding(rows_fn, None)
 
 
 def _one_way(layer, ref, src, mask, anchors):
