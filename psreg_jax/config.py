@@ -149,8 +149,9 @@ class EvalConfig:
     ransac_confidence: float = 0.999
     fpfh_voxel: float = 0.05  # the FPFH + RANSAC baseline (and the fpfh prior)
     icp_distance: float = 0.1  # point-to-plane ICP from identity: max correspondence distance
-    # 3DMatch: folder of <split>/<scene>/gt.log + gt.info (the official benchmark files); when set,
-    # every row also gets the official recall ("rr_official") by scoring the est.log files written
+    # 3DMatch: folder of <split>/<scene>/gt.log + gt.info (the official benchmark files; "" = use
+    # <data.root>/metadata/benchmarks when it exists); every row then gets the official recall
+    # ("rr_official") by scoring the est.log files written
     benchmark_dir: str = ""
     success_rre: float = 5.0  # objects: success at RRE < 5 deg and RTE < 0.1 x object radius
     success_rte: float = 0.1

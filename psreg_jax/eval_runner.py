@@ -86,9 +86,10 @@ def summarize(rows: list[dict], kind: str, fmr_inlier_ratio: float = 0.05) -> di
     else:
         scenes = [r["scene"] for r in rows]
         out["rr_per_scene_mean"] = per_scene_mean(g("success"), scenes)
-        if "ir" in rows[0]:
-            out["ir"] = float(g("ir").mean())
-            out["fmr"] = float(np.mean(g("ir") >= fmr_inlier_ratio))
+        if "ir" in rows[0]:  # as the papers report them: per scene, then averaged over scenes
+            ir, matched = g("ir"), (g("ir") >= fmr_inlier_ratio).astype(np.float64)
+            out["ir"], out["fmr"] = per_scene_mean(ir, scenes), per_scene_mean(matched, scenes)
+            out["ir_pairs"], out["fmr_pairs"] = float(ir.mean()), float(matched.mean())  # pooled over pairs
     return out
 
 
@@ -176,15 +177,17 @@ def markdown_table(results: dict[str, Any]) -> str:
                              f"{s['rte_median']:.4f} | {s['cd_mean']:.5f} | {100 * s['success_rate']:.1f} % | {s['time_s_mean']:.3f} |")
         else:
             official = any("rr_official" in s for s in res["summary"].values())
-            lines.append("| method | FMR | IR | RR (pairs) | RR (scene mean) |" + (" RR (gt.info) |" if official else "")
-                         + " RRE median (deg) | RTE median | s/pair |")
+            lines.append("| method | FMR | IR |" + (" RR (gt.info) |" if official else "")
+                         + " RR by RMSE (scene mean) | RR by RMSE (pairs) | RRE median (deg) | RTE median | s/pair |")
             lines.append("|---" * (8 + official) + "|")
             for m, s in res["summary"].items():
                 fmr = f"{100 * s['fmr']:.1f} %" if "fmr" in s else "-"
                 ir = f"{100 * s['ir']:.1f} %" if "ir" in s else "-"
                 off = (f" {100 * s['rr_official']:.1f} % |" if "rr_official" in s else " - |") if official else ""
-                lines.append(f"| {m} | {fmr} | {ir} | {100 * s['rr']:.1f} % | {100 * s['rr_per_scene_mean']:.1f} % |{off} "
+                lines.append(f"| {m} | {fmr} | {ir} |{off} {100 * s['rr_per_scene_mean']:.1f} % | {100 * s['rr']:.1f} % | "
                              f"{s['rre_median']:.3f} | {s['rte_median']:.4f} | {s['time_s_mean']:.3f} |")
+            lines.append("\nFMR and IR: per scene, then averaged over scenes (as GeoTransformer / PEAL report them);"
+                         " RR (gt.info): the official recall, non-consecutive pairs, scene mean.")
         lines.append("")
     return "\n".join(lines)
 
@@ -268,6 +271,22 @@ def write_est_logs(res: dict[str, Any], out_dir: pathlib.Path, num_fragments: di
     return out_dir
 
 
+def benchmark_split_dir(c: Config, split: str) -> pathlib.Path | None:
+    """The official benchmark folder (<scene>/gt.log, gt.info) of a 3DMatch-like split: eval.benchmark_dir
+    when set (an error if it or the split is missing), else the GeoTransformer layout's
+    <data.root>/metadata/benchmarks/<split> when it exists, else None (RR by RMSE only)."""
+    if c.eval.benchmark_dir:
+        bench = pathlib.Path(c.eval.benchmark_dir) / split
+        if not bench.is_dir():
+            raise FileNotFoundError(f"eval.benchmark_dir: {bench} not found (expected {split}/<scene>/gt.log and "
+                                    f"gt.info under {c.eval.benchmark_dir})")
+        return bench
+    if c.data.dataset == "3dmatch" and c.data.root:
+        bench = pathlib.Path(c.data.root) / "metadata" / "benchmarks" / split
+        return bench if bench.is_dir() else None
+    return None
+
+
 def run_evaluation(c: Config, registrar, out_dir: str | pathlib.Path, splits=None,
                    methods=None, max_pairs=None, progress: bool = True) -> dict[str, Any]:
     """Evaluate every split of a typed config; writes results.json, results.md and PNG plots."""
@@ -284,8 +303,8 @@ def run_evaluation(c: Config, registrar, out_dir: str | pathlib.Path, splits=Non
         results["splits"][split] = res
         if res["kind"] == "scans":
             logs = write_est_logs(res, out_dir / "est_logs" / split)
-            bench = pathlib.Path(c.eval.benchmark_dir) / split if c.eval.benchmark_dir else None
-            if bench is not None and bench.is_dir():  # the official gt.info recall of every row
+            bench = benchmark_split_dir(c, split)
+            if bench is not None:  # the official gt.info recall of every row (the papers' RR)
                 from psreg_jax.evaluate import score_logs
 
                 for m, summ in res["summary"].items():

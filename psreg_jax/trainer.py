@@ -362,6 +362,9 @@ class _Loop:
                 state, metrics = self.train_step(state, loaded.batch)
                 if step == start + 1:
                     self._first_step_done(metrics)
+                if loaded.prior_replaced is not None and self.cfg.prior.train_source != "none":
+                    # a host fact: the share of this batch whose prior PEAL's safeguard replaced by the truth
+                    metrics = {**metrics, "prior_safeguard_rate": float(np.mean(loaded.prior_replaced))}
                 pending.append((step, metrics, float(self.schedule(step - 1))))
                 indices[step] = np.asarray(loaded.index).tolist()
                 out_of_time = tc.max_seconds is not None and time.perf_counter() - t0 > tc.max_seconds

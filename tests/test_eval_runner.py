@@ -49,8 +49,11 @@ def test_summaries():
             {"rre": 9.0, "rte": 0.2, "success": True, "time_s": 3.0, "scene": "b", "ir": 0.2}]
     s = summarize(rows, "scans")
     assert s["rr"] == pytest.approx(2 / 3) and s["rr_per_scene_mean"] == pytest.approx(0.75)
-    assert s["fmr"] == pytest.approx(2 / 3)
-    assert summarize(rows, "scans", fmr_inlier_ratio=0.3)["fmr"] == pytest.approx(1 / 3)
+    # FMR / IR per scene, then over scenes: scene a {0.5}, scene b {0.01, 0.2}
+    assert s["ir"] == pytest.approx((0.5 + (0.01 + 0.2) / 2) / 2) and s["ir_pairs"] == pytest.approx(0.71 / 3)
+    assert s["fmr"] == pytest.approx((1 + 0.5) / 2) and s["fmr_pairs"] == pytest.approx(2 / 3)
+    strict = summarize(rows, "scans", fmr_inlier_ratio=0.3)
+    assert strict["fmr"] == pytest.approx((1 + 0) / 2) and strict["fmr_pairs"] == pytest.approx(1 / 3)
     assert per_scene_mean([1, 0, 1, 1], ["a", "b", "b", "c"]) == pytest.approx((1 + 0.5 + 1) / 3)
 
 
@@ -159,6 +162,16 @@ def test_threedmatch_rows_become_est_logs_scored_with_gt_info(tmp_path):
     expected = score_scene(bench / "7-scenes-mini", logs / "7-scenes-mini" / "est.log")
     assert expected["pairs"] == 1 and summ["rr_official"] == expected["recall"]
     assert "RR (gt.info)" in markdown_table(res)
+    # the GeoTransformer layout's <root>/metadata/benchmarks is found without being asked for
+    (root / "metadata" / "benchmarks").mkdir()
+    (tmp_path / "bench" / "3DMatch").rename(root / "metadata" / "benchmarks" / "3DMatch")
+    c.eval.benchmark_dir = ""
+    found = run_evaluation(c, None, tmp_path / "out2", splits=("3DMatch",), methods=("icp",), progress=False)
+    assert found["splits"]["3DMatch"]["summary"]["ICP (point-to-plane, from I)"]["rr_official"] == expected["recall"]
+    # asked for and missing: an error naming the folder
+    c.eval.benchmark_dir = str(tmp_path / "nowhere")
+    with pytest.raises(FileNotFoundError, match="eval.benchmark_dir.*nowhere"):
+        run_evaluation(c, None, tmp_path / "out3", splits=("3DMatch",), methods=("icp",), progress=False)
 
 
 def test_eval_scalars_go_to_tensorboard_and_jsonl(tmp_path):

@@ -118,6 +118,7 @@ def test_logging_validation_best_checkpoint_and_the_resumed_message(tmp_path, ca
     c = load_config_file(REPO / "configs" / "test.py")
     c.train.num_steps, c.train.log_every, c.train.ckpt_every = 3, 2, 3
     c.train.eval_every, c.train.eval_pairs = 1, 2
+    c.prior.safeguard_min_points = 10**6  # every (ground-truth) prior "fails" the safeguard: rate 1
     out = train_and_evaluate(c, tmp_path, progress=False)
     assert "resumed" not in capsys.readouterr().out
     # metrics.jsonl every log_every steps and at the end; all steps in the history
@@ -125,6 +126,7 @@ def test_logging_validation_best_checkpoint_and_the_resumed_message(tmp_path, ca
     assert [r["step"] for r in rows] == [2, 3] and [r["step"] for r in out["history"]] == [1, 2, 3]
     assert {"lr", "grad_norm", "moe/layers_0/dropped_fraction"} <= set(rows[0])
     assert rows[1]["loss"] == out["history"][2]["loss"]
+    assert all(r["prior_safeguard_rate"] == 1.0 for r in rows)
     events = b"".join(p.read_bytes() for p in (tmp_path / "tensorboard").glob("events.out.tfevents.*"))
     assert b"train/loss" in events and b"train/moe/layers_0/load_e0" in events and b"val/loss" in events
     assert json.loads((tmp_path / "config.json").read_text())["name"] == "test"
