@@ -1,7 +1,8 @@
 """Training-step benchmark: one full step (forward, losses, backward, Adam) of a config on given pairs.
 
     python experiments/bench_train.py [--config CFG ...] [--sizes 5000 20000] [--pair NPZ] [--json]
-        [--repeats 5] [--epoch-shapes]
+        [--repeats 5] [--epoch-shapes] [--dataset-pair] [--devices 1 2 4] [--dtype float32 bfloat16]
+        [--expert-parallel K]
 
 Rows: for each config (default: configs/geotransformer_3dmatch.py and configs/3dmatch.py on the
 benchmark pairs `fragment_pair(n, seed=n)`, the pairs of shared/spec/peer_timings.md; configs/demo.py
@@ -14,6 +15,10 @@ dataset (packaged data) or over a 3DMatch-like size spread (15k-30k points, synt
 Single given pairs (fragment_pair, --pair) are padded by the bucket multiple, not a config's ladder
 (`pyramid.bucket_shapes`, fitted to a dataset); --epoch-shapes counts with the config's own rule.
 Each row runs in a fresh process, so peak RSS and compile time belong to it alone.
+--devices N ...: one row per device count, a global batch of N copies of the pair (one per
+device; on a CPU-only machine N forced host devices share the same cores, so this shows the
+sharding's overhead, not a speed-up) and `pairs_per_s`; --dtype: model.dtype per row;
+--expert-parallel K: experts sharded over K of the devices (MoE configs).
 The official figures quoted beside ours are peer_timings.md's (same pairs, same machine).
 """
 
@@ -21,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import resource
 import statistics
@@ -31,6 +37,12 @@ import time
 REPO = pathlib.Path(__file__).resolve().parents[1]
 # shared/spec/peer_timings.md: official GeoTransformer training step (median of its 2-3 runs), ms
 OFFICIAL_STEP_MS = {("geotransformer_3dmatch", 5000): 1318, ("geotransformer_3dmatch", 20000): 12245}
+
+
+def _has_gpu() -> bool:
+    import importlib.util
+
+    return any(importlib.util.find_spec(m) is not None for m in ("jax_cuda12_plugin", "jax_cuda13_plugin"))
 
 
 def _pair_sample(spec: dict):
@@ -87,9 +99,13 @@ def measure(config_path: str, spec: dict, repeats: int, epoch_shapes: bool) -> d
 
     from psreg_jax.config import apply_overrides, load_config_file, translate
     from psreg_jax.data.pipeline import collate, preprocess
-    from psreg_jax.trainer import data_mesh, initial_state, make_optimizer, make_train_step
+    from psreg_jax import distributed
+    from psreg_jax.trainer import data_mesh, initial_state, make_optimizer, make_train_step, put_state
 
-    surface = apply_overrides(load_config_file(config_path), ["data.batch_size=1"])
+    devices = spec.get("devices", 1)
+    overrides = [f"data.batch_size={devices}", f"model.dtype={spec.get('dtype', 'float32')}",
+                 f"mesh.expert_parallel={spec.get('expert_parallel', 1)}"]
+    surface = apply_overrides(load_config_file(config_path), overrides)
     epoch_cfg = translate(surface)
     if spec["kind"] in ("fragment", "npz"):  # one given pair: padded tightly, not to a dataset's ladder
         surface = apply_overrides(surface, ["pyramid.bucket_shapes=()"])
@@ -102,10 +118,14 @@ def measure(config_path: str, spec: dict, repeats: int, epoch_shapes: bool) -> d
         spec = {**spec, "source": source}
     sample = _pair_sample(spec)
     rng = np.random.default_rng(0)
-    loaded = collate([preprocess(sample, rng, cfg)], cfg.bucket)
+    loaded = collate([preprocess(sample, rng, cfg)] * devices, cfg.bucket)
     tx = make_optimizer(cfg, 1000)
     state = initial_state(cfg, loaded, tx)
-    step = make_train_step(cfg, tx, data_mesh(1))
+    if jax.device_count() != devices:
+        raise SystemExit(f"bench_train: {jax.device_count()} devices here, the row asks for {devices}")
+    mesh = data_mesh(devices, cfg.mesh.expert_parallel, cfg.model.moe.num_experts)
+    state = put_state(state, distributed.state_shardings(state, mesh))
+    step = make_train_step(cfg, tx, mesh, state)
     t0 = time.perf_counter()
     compiled = step.lower(state, loaded.batch).compile()
     compile_s = time.perf_counter() - t0
@@ -118,7 +138,7 @@ def measure(config_path: str, spec: dict, repeats: int, epoch_shapes: bool) -> d
             times.append(time.perf_counter() - t0)
     for _ in range(max(repeats // 2, 1)):
         t0 = time.perf_counter()
-        batch = collate([preprocess(sample, rng, cfg)], cfg.bucket)
+        batch = collate([preprocess(sample, rng, cfg)] * devices, cfg.bucket)
         state, metrics = compiled(state, batch.batch)
         jax.block_until_ready(metrics)
         with_pipeline.append(time.perf_counter() - t0)
@@ -128,8 +148,11 @@ def measure(config_path: str, spec: dict, repeats: int, epoch_shapes: bool) -> d
            "step_ms": round(median * 1e3, 1), "step_min_ms": round(min(times) * 1e3, 1),
            "step_with_pipeline_ms": round(statistics.median(with_pipeline) * 1e3, 1),
            "steps_per_s": round(1.0 / median, 3), "compile_s": round(compile_s, 1),
+           "devices": devices, "device_kind": jax.devices()[0].device_kind, "dtype": cfg.model.dtype,
+           "expert_parallel": cfg.mesh.expert_parallel, "pairs_per_s": round(devices / median, 3),
            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-           "loss": float(metrics["loss"]), "official_step_ms": OFFICIAL_STEP_MS.get((cfg.name, spec.get("points")))}
+           "loss": float(metrics["loss"]),
+           "official_step_ms": OFFICIAL_STEP_MS.get((cfg.name, spec.get("points"))) if devices == 1 else None}
     if epoch_shapes:
         row.update(_epoch_shapes(epoch_cfg, source if source is not None else _SizeSpread()))
     return row
@@ -155,9 +178,15 @@ def main(argv=None):
     parser.add_argument("--config", nargs="+", help="config files (default: see the module docstring)")
     parser.add_argument("--sizes", type=int, nargs="+", default=[5000], help="fragment_pair sizes")
     parser.add_argument("--pair", help="an .npz pair (ref, src, transform) instead of the benchmark pairs")
+    parser.add_argument("--dataset-pair", action="store_true",
+                        help="time pair 0 of each config's own training dataset instead of the benchmark pairs")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--epoch-shapes", action="store_true", help="also count compiled shapes over an epoch")
     parser.add_argument("--json", action="store_true", help="print one JSON list of rows")
+    parser.add_argument("--devices", type=int, nargs="+", default=[1],
+                        help="device counts (forced host devices on CPU); global batch = one pair per device")
+    parser.add_argument("--dtype", nargs="+", default=["float32"], choices=["float32", "bfloat16"])
+    parser.add_argument("--expert-parallel", type=int, default=1, help="mesh.expert_parallel of every row")
     parser.add_argument("--_one", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args._one:
@@ -166,15 +195,23 @@ def main(argv=None):
         return
     if args.pair:
         specs = [{"kind": "npz", "path": args.pair, "label": pathlib.Path(args.pair).name}]
+    elif args.dataset_pair:
+        specs = [{"kind": "dataset", "label": "dataset pair 0"}]
     else:
         specs = [{"kind": "fragment", "points": n, "label": f"fragment_pair({n})"} for n in args.sizes]
     jobs = [(c, s) for c in args.config for s in specs] if args.config else default_rows(args.sizes)
     if args.pair and not args.config:
         jobs = [(str(REPO / "configs" / "geotransformer_3dmatch.py"), specs[0])]
+    jobs = [(c, {**s, "devices": n, "dtype": dt, "expert_parallel": args.expert_parallel})
+            for c, s in jobs for n in args.devices for dt in args.dtype]
     rows = []
     for cfg_path, spec in jobs:  # a fresh process per row
         cmd = [sys.executable, __file__, "--_one", json.dumps([cfg_path, spec]), "--repeats", str(args.repeats)]
-        proc = subprocess.run(cmd + (["--epoch-shapes"] if args.epoch_shapes else []), capture_output=True, text=True)
+        env = dict(os.environ)
+        if spec["devices"] > 1 and not _has_gpu():
+            env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={spec['devices']}"
+        proc = subprocess.run(cmd + (["--epoch-shapes"] if args.epoch_shapes else []), capture_output=True, text=True,
+                              env=env)
         if proc.returncode:  # a row that cannot run here (e.g. out of memory) says why and the rest go on
             last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
             rows.append({"config": pathlib.Path(cfg_path).stem, "pair": spec["label"], "points": spec.get("points"),
@@ -184,8 +221,9 @@ def main(argv=None):
     if args.json:
         print(json.dumps(rows))
         return
-    print(f"{'config':>24} {'pair':>22} {'points':>7} {'step ms':>8} {'+pipeline':>10} {'compile s':>9} "
-          f"{'RSS MB':>7} {'official ms':>11} {'ratio':>6}" + ("  shapes/epoch  padding" if args.epoch_shapes else ""))
+    print(f"{'config':>24} {'pair':>22} {'points':>7} {'dev':>3} {'dtype':>8} {'step ms':>8} {'pairs/s':>7} "
+          f"{'+pipeline':>10} {'compile s':>9} {'RSS MB':>7} {'official ms':>11} {'ratio':>6}"
+          + ("  shapes/epoch  padding" if args.epoch_shapes else ""))
     for r in rows:
         if r.get("error"):
             print(f"{r['config']:>24} {r['pair']:>22}  failed: {r['error']}")
@@ -194,7 +232,8 @@ def main(argv=None):
         ratio = f"{off / r['step_ms']:.2f}x" if off else "-"
         extra = f"  {r['epoch_shapes']:>5} of {r['epoch_pairs']:<4} {100 * r['padding_overhead']:>6.1f} %" \
             if args.epoch_shapes else ""
-        print(f"{r['config']:>24} {r['pair']:>22} {r['points']:>7} {r['step_ms']:>8.0f} {r['step_with_pipeline_ms']:>10.0f} "
+        print(f"{r['config']:>24} {r['pair']:>22} {r['points']:>7} {r['devices']:>3} {r['dtype']:>8} {r['step_ms']:>8.0f} "
+              f"{r['pairs_per_s']:>7.2f} {r['step_with_pipeline_ms']:>10.0f} "
               f"{r['compile_s']:>9.1f} {r['peak_rss_mb']:>7.0f} {off or '-':>11} {ratio:>6}{extra}")
 
 

@@ -136,6 +136,18 @@ class TrainConfig:
         checks.integer_at_least(w + "eval_every", self.eval_every, 1, optional=True)
 
 
+@dataclasses.dataclass(frozen=True)
+class MeshConfig:
+    """How training spreads over devices: the global batch (data.batch_size pairs) is split over
+    every device of every process; expert_parallel > 1 also splits each SwitchMoE's experts over
+    a mesh axis of that size (devices = data x expert_parallel), tokens exchanged by all-to-all."""
+
+    expert_parallel: int = 1
+
+    def __post_init__(self):
+        checks.integer_at_least("mesh.expert_parallel", self.expert_parallel, 1)
+
+
 METHODS = ("model", "fpfh_ransac", "icp")
 
 
@@ -218,8 +230,14 @@ class Config:
     train: TrainConfig = TrainConfig()
     eval: EvalConfig = EvalConfig()
     loss: LossConfig = LossConfig()
+    mesh: MeshConfig = MeshConfig()
 
     def __post_init__(self):
+        moe = self.model.moe
+        if self.mesh.expert_parallel > 1 and (not moe.enabled or moe.num_experts % self.mesh.expert_parallel):
+            checks.fail("mesh.expert_parallel", self.mesh.expert_parallel,
+                        f"must divide model.num_experts = {moe.num_experts} of a MoE model" if moe.enabled
+                        else "needs a MoE model (model.moe = 'vanilla' or 'prior')")
         if self.model.geometry != self.pyramid:
             raise ConfigError("model.geometry must be the config's pyramid (build configs with translate())")
         if self.model.moe.router is Router.PRIOR and self.prior.train_source == "none" \
@@ -242,7 +260,7 @@ GEOMETRY_ALIASES = {"num_stages": "num_stages", "fine_stage": "fine_stage", "ini
                     "num_points_in_patch": "patch_size"}
 BUCKET_KEYS = {"bucket_multiple": "multiple", "bucket_growth": "growth", "bucket_shapes": "shapes"}
 SECTIONS = {"prior": PriorConfig, "data": DataConfig, "optim": OptimConfig, "train": TrainConfig,
-            "eval": EvalConfig, "loss": LossConfig}
+            "eval": EvalConfig, "loss": LossConfig, "mesh": MeshConfig}
 
 
 def _hint(cls, name: str):
@@ -285,7 +303,7 @@ def to_surface(cfg: Config) -> ml_collections.ConfigDict:
     c.pyramid.bucket_shapes = tuple(tuple(shape) for shape in cfg.bucket.shapes)  # () = no ladder
     c.model = _section(cfg.model, skip=("geometry", "moe"))
     inverse = {v: k for k, v in MOE_KEYS.items()}
-    for key, value in _section(cfg.model.moe, skip=("router_init_std",), rename=inverse).items():
+    for key, value in _section(cfg.model.moe, skip=("router_init_std", "expert_axis"), rename=inverse).items():
         c.model[key] = value
     for alias in GEOMETRY_ALIASES:  # None = take pyramid.*
         c.model[alias] = config_dict.placeholder(float if alias == "init_radius" else int)
@@ -487,7 +505,7 @@ def _update(c: ml_collections.ConfigDict, d: dict, prefix: str) -> None:
                 c[k] = tuple(v) if isinstance(v, list) else v
 
 
-__all__ = ["Config", "ConfigError", "DataConfig", "Dispatcher", "EvalConfig", "LossConfig", "ModelConfig",
+__all__ = ["Config", "ConfigError", "DataConfig", "Dispatcher", "EvalConfig", "LossConfig", "MeshConfig", "ModelConfig",
            "MoEConfig", "OptimConfig", "PriorConfig", "PyramidConfig", "Router", "TrainConfig", "apply_overrides",
            "base_config", "config_from_json", "config_with", "load_config_file", "modelnet_config", "psreg_config", "to_surface",
            "translate"]

@@ -88,7 +88,7 @@ def _load_fixture(fixture_dir: pathlib.Path) -> tuple[dict, dict, dict, dict]:
             dict(np.load(fixture_dir / "params.npz")))
 
 
-def _forward(fixture_dir: pathlib.Path, tol: dict) -> _ParityRun:
+def _forward(fixture_dir: pathlib.Path, tol: dict, dtype: str = "float32") -> _ParityRun:
     config, inputs, outputs, state = _load_fixture(fixture_dir)
     num_stages = config["model"]["backbone"]["num_stages"]
     lengths = [np.asarray(inputs[f"lengths_{s}"]) for s in range(num_stages)]
@@ -96,7 +96,7 @@ def _forward(fixture_dir: pathlib.Path, tol: dict) -> _ParityRun:
     fine = [s for s in range(num_stages) if tuple(lengths[s]) == n_fine]
     if not fine:
         raise ValueError(f"no stage has the fine point counts {n_fine} of outputs.npz")
-    cfg = model_config_from_reference({**config, "fine_stage": fine[0]})
+    cfg = model_config_from_reference({**config, "fine_stage": fine[0]}).replace(dtype=dtype)
     sizes = [128 * math.ceil(int(max(l)) / 128) for l in lengths]  # padding is part of the test
     batch = batch_from_stacked(inputs, num_stages, cfg.fine_stage, cfg.num_points_in_patch, sizes)
     model = GeoTransformer(cfg)
@@ -109,16 +109,20 @@ def _forward(fixture_dir: pathlib.Path, tol: dict) -> _ParityRun:
                       [int(x) for x in lengths[c_stage]], c_stage, sizes)
 
 
-def run_parity(fixture_dir: str | pathlib.Path, tolerances: dict | None = None) -> dict[str, Any]:
-    """Compare every stage the fixture stores; {"ok", "failed", "stages", ...}."""
+def run_parity(fixture_dir: str | pathlib.Path, tolerances: dict | None = None,
+               dtype: str = "float32") -> dict[str, Any]:
+    """Compare every stage the fixture stores; {"ok", "failed", "stages", ...}. dtype: the
+    model's compute dtype (bfloat16: how far mixed precision moves each stage; its tolerances
+    are the float32 ones, so failures there measure bf16, not a bug)."""
     fixture_dir = pathlib.Path(fixture_dir)
-    run = _forward(fixture_dir, {**TOLERANCES, **(tolerances or {})})
+    run = _forward(fixture_dir, {**TOLERANCES, **(tolerances or {})}, dtype)
     stages: dict[str, dict] = {}
     for compare in (_backbone_stages, _embedding_stages, _transformer_stages, _patches_stages, _matching_stages, _sinkhorn_stages,
                     _end_to_end_stages, _final_stages):
         stages.update(compare(run))
     return {
         "fixture": str(fixture_dir),
+        "dtype": dtype,
         "padded_sizes": run.sizes,
         "ok": all(s["ok"] for s in stages.values()),
         "failed": [k for k, s in stages.items() if not s["ok"]],

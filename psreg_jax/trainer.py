@@ -3,12 +3,16 @@ validation with the best checkpoint kept.
 
 `train_and_evaluate(config, workdir)` is what `python -m psreg_jax.train` calls. The fine stage
 is trained on ground-truth node correspondences (sampled targets), as the reference does.
+Several processes (`psreg_jax.distributed.initialize`) train one model on a global mesh: each
+loads its share of every batch, only process 0 writes metrics, TensorBoard and config files,
+orbax writes the checkpoints together with every process's iterator state.
 Metrics stay on the device between log points: they are fetched every `train.log_every` steps
 (and before every checkpoint, so a non-finite step is never saved).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import pathlib
@@ -23,10 +27,13 @@ import optax
 import orbax.checkpoint as ocp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from psreg_jax import distributed
 from psreg_jax.batch import LoadedBatch, PairBatch
 from psreg_jax.config import Config, translate
 from psreg_jax.data.pipeline import make_dataset
 from psreg_jax.data.registry import make_source
+from psreg_jax.distributed import BATCH_AXES
+from psreg_jax.geometry.pyramid import repad_batch
 from psreg_jax.inference import forward_pair, init_variables
 from psreg_jax.losses import registration_losses
 from psreg_jax.metrics import rotation_error_deg, translation_error
@@ -83,40 +90,82 @@ def pair_losses(params, constants, pair: PairBatch, cfg: Config, train: bool = T
     return registration_losses(out, pair.pyramid, t, cfg.loss)
 
 
-def make_train_step(cfg: Config, tx, mesh: Mesh):
-    """jit(state, PairBatch) -> (state, metrics); batch sharded over the mesh's data axis."""
+def make_grad_fn(cfg: Config, mesh: Mesh):
+    """(params, constants, global batch) -> ((loss, metrics), grads), the batch mean.
+
+    One `expert` device: plain jit (GSPMD splits the pairs). mesh.expert_parallel > 1: the loss
+    runs in a shard_map over (data, expert), each device on its pairs and its experts, SwitchMoE
+    exchanging tokens by all-to-all; the means are pmeans, so the result is the unsharded one."""
+    if mesh.shape["expert"] == 1:
+        def loss_fn(params, constants, batch):
+            totals, metrics = jax.vmap(lambda p: pair_losses(params, constants, p, cfg))(batch)
+            return jnp.mean(totals), jax.tree.map(jnp.mean, metrics)
+
+        return jax.value_and_grad(loss_fn, has_aux=True)
+
+    moe = dataclasses.replace(cfg.model.moe, expert_axis="expert")
+    local_cfg = dataclasses.replace(cfg, model=cfg.model.replace(moe=moe))
+
+    def local_loss(params, constants, batch):
+        totals, metrics = jax.vmap(lambda p: pair_losses(params, constants, p, local_cfg))(batch)
+        mean = lambda x: jax.lax.pmean(jnp.mean(x), BATCH_AXES)  # noqa: E731 (equal pairs per device)
+        return mean(totals), jax.tree.map(mean, metrics)
 
     def loss_fn(params, constants, batch):
-        totals, metrics = jax.vmap(lambda p: pair_losses(params, constants, p, cfg))(batch)
-        return jnp.mean(totals), jax.tree.map(jnp.mean, metrics)
+        specs = (distributed.expert_spec(params, mesh), PartitionSpec(), PartitionSpec(BATCH_AXES))
+        return jax.shard_map(local_loss, mesh=mesh, in_specs=specs,
+                             out_specs=(PartitionSpec(), PartitionSpec()))(params, constants, batch)
+
+    return jax.value_and_grad(loss_fn, has_aux=True)
+
+
+def make_train_step(cfg: Config, tx, mesh: Mesh, state: TrainState | None = None):
+    """jit(state, PairBatch) -> (state, metrics); pairs sharded over the mesh, expert weights (and
+    their Adam moments) over its expert axis. `state` (any tree of its structure) is needed only
+    to place expert weights when mesh.expert_parallel > 1."""
+    grad_fn = make_grad_fn(cfg, mesh)
 
     def step(state: TrainState, batch):
-        (_, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, state.constants, batch)
+        (_, metrics), grads = grad_fn(state.params, state.constants, batch)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         metrics = {**metrics, "grad_norm": optax.tree.norm(grads)}
         return TrainState(state.step + 1, params, state.constants, opt_state), metrics
 
     replicated = NamedSharding(mesh, PartitionSpec())
-    data = NamedSharding(mesh, PartitionSpec("data"))
-    return jax.jit(step, in_shardings=(replicated, data), out_shardings=(replicated, replicated), donate_argnums=0)
+    if state is None:
+        if mesh.shape["expert"] > 1:
+            raise ValueError("make_train_step needs the state to shard experts (mesh.expert_parallel > 1)")
+        state_sharding = replicated
+    else:
+        state_sharding = distributed.state_shardings(state, mesh)
+    data = distributed.batch_sharding(mesh)
+    return jax.jit(step, in_shardings=(state_sharding, data), out_shardings=(state_sharding, replicated),
+                   donate_argnums=0)
 
 
-def make_eval_step(cfg: Config):
+def make_eval_step(cfg: Config, mesh: Mesh | None = None):
     """jit(state, PairBatch) -> per-pair validation metrics: the loss terms (eval capacity) and the
-    transform the model predicts with its own superpoint matching."""
+    transform the model predicts with its own superpoint matching. With a mesh the outputs are
+    replicated, so every process can read them."""
 
     def one(params, constants, pair):
         _, metrics = pair_losses(params, constants, pair, cfg, train=False)
         out = forward_pair({"params": params, "constants": constants}, pair, cfg.model)
         return {k: metrics[k] for k in ("loss", "coarse_loss", "fine_loss")}, out["transform"]
 
-    return jax.jit(lambda s, b: jax.vmap(lambda p: one(s.params, s.constants, p))(b))
+    out = None if mesh is None else NamedSharding(mesh, PartitionSpec())
+    return jax.jit(lambda s, b: jax.vmap(lambda p: one(s.params, s.constants, p))(b), out_shardings=out)
 
 
 def _model_signature(cfg: Config) -> str:
     s = cfg.surface()
     return json.dumps({"model": s.model.to_dict(), "pyramid": s.pyramid.to_dict()}, sort_keys=True, default=str)
+
+
+def _is_writer() -> bool:
+    """Process 0 writes the workdir's files (metrics, TensorBoard, config); orbax coordinates the rest."""
+    return jax.process_index() == 0
 
 
 def _same_model(signature: str, cfg: Config) -> bool:
@@ -130,7 +179,7 @@ def _same_model(signature: str, cfg: Config) -> bool:
         old = translate(config_from_json(signature, base=cfg.surface()))
     except (ValueError, TypeError):
         return False
-    return old.model.resolved() == cfg.model.resolved() and old.bucket == cfg.bucket
+    return old.model.resolved().replace(dtype=cfg.model.dtype) == cfg.model.resolved() and old.bucket == cfg.bucket
 
 
 def prepare_workdir(cfg: Config, workdir) -> pathlib.Path:
@@ -141,20 +190,24 @@ def prepare_workdir(cfg: Config, workdir) -> pathlib.Path:
     if sig_path.exists() and not _same_model(sig_path.read_text(), cfg):
         raise IncompatibleCheckpointError(
             f"{workdir} holds a run with another model/pyramid configuration; use a new --workdir")
-    sig_path.write_text(_model_signature(cfg))
-    (workdir / "config.json").write_text(cfg.surface().to_json_best_effort(indent=1))
+    if _is_writer():  # atomically: the other processes may be reading the signature right now
+        for path, text in ((sig_path, _model_signature(cfg)), (workdir / "config.json",
+                                                               cfg.surface().to_json_best_effort(indent=1))):
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(text)
+            tmp.replace(path)
     return workdir
 
 
-def data_mesh(batch_size: int) -> Mesh:
-    devices = jax.devices()
-    if batch_size % len(devices):
-        raise ValueError(f"data.batch_size {batch_size} must be a multiple of the {len(devices)} devices")
-    return Mesh(np.array(devices), ("data",))
+def data_mesh(batch_size: int, expert_parallel: int = 1, num_experts: int | None = None) -> Mesh:
+    """The training mesh (axes data, expert) over every device of every process."""
+    return distributed.training_mesh(batch_size, expert_parallel, num_experts)
 
 
 class Checkpoints:
-    """The run's orbax checkpoints (state + grain iterator state) and the best one by val loss."""
+    """The run's orbax checkpoints (state + every process's grain iterator state) and the best one
+    by validation loss. The state is saved as the global (possibly expert-sharded) arrays it is,
+    each process writing its shards; restore places it on `shardings`."""
 
     def __init__(self, workdir: pathlib.Path, max_to_keep: int):
         opts = lambda n: ocp.CheckpointManagerOptions(max_to_keep=n, save_interval_steps=1)  # noqa: E731
@@ -164,21 +217,30 @@ class Checkpoints:
         best_json = workdir / "best.json"
         self.best_loss = json.loads(best_json.read_text())["val_loss"] if best_json.is_file() else math.inf
 
-    def restore(self, state: TrainState):
-        """(state, iterator state, step) of the latest checkpoint, or None."""
+    def restore(self, state: TrainState, shardings=None):
+        """(state, this process's iterator state, step) of the latest checkpoint, or None."""
         self.manager.wait_until_finished()
         latest = self.manager.latest_step()
         if latest is None:
             return None
+        if shardings is None:
+            target = jax.tree.map(np.asarray, state)
+        else:
+            target = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype, sharding=s),
+                                  state, shardings)
         restored = self.manager.restore(latest, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(jax.tree.map(np.asarray, state)), data=ocp.args.JsonRestore()))
-        return restored["state"], restored["data"], latest
+            state=ocp.args.StandardRestore(target), data=ocp.args.JsonRestore()))
+        return restored["state"], _own_iterator_state(restored["data"], latest), latest
 
     @staticmethod
     def _args(state, iterator_state):
-        # host copies (np.array, not a view): the step donates the device buffers it is given
-        return ocp.args.Composite(state=ocp.args.StandardSave(jax.tree.map(np.array, state)),
-                                  data=ocp.args.JsonSave(iterator_state))
+        # a copy the next step cannot donate; host numpy on one process, global arrays on several
+        if jax.process_count() == 1:
+            copy = jax.tree.map(np.array, state)
+        else:
+            copy = jax.jit(lambda t: jax.tree.map(jnp.copy, t))(state)
+        return ocp.args.Composite(state=ocp.args.StandardSave(copy),
+                                  data=ocp.args.JsonSave({"processes": distributed.allgather_json(iterator_state)}))
 
     def save(self, step: int, state: TrainState, iterator_state) -> None:
         """Asynchronous: returns once the state is copied to the host; orbax writes it in the
@@ -191,7 +253,8 @@ class Checkpoints:
         self.best.save(step, args=self._args(state, iterator_state), force=True)
         self.best.wait_until_finished()
         self.best_loss = val_loss
-        (self.workdir / "best.json").write_text(json.dumps({"step": step, "val_loss": val_loss}))
+        if _is_writer():
+            (self.workdir / "best.json").write_text(json.dumps({"step": step, "val_loss": val_loss}))
         return True
 
     def close(self) -> None:
@@ -200,19 +263,33 @@ class Checkpoints:
             m.close()
 
 
+def _own_iterator_state(data: dict, step: int) -> dict:
+    """This process's entry of a checkpoint's iterator states (older checkpoints: one bare state)."""
+    if "processes" not in data:
+        states = [data]
+    else:
+        states = data["processes"]
+    if len(states) != jax.process_count():
+        raise IncompatibleCheckpointError(
+            f"checkpoint {step} was written by {len(states)} process(es); resume it with --num_processes "
+            f"{len(states)} (the data shards would differ)")
+    return states[jax.process_index()]
+
+
 class MetricLog:
     """metrics.jsonl (train) / metrics_val.jsonl (validation) and TensorBoard scalars train/*, val/*."""
 
     def __init__(self, workdir: pathlib.Path, tensorboard: bool):
         self.workdir = workdir
         self.writer = None
-        if tensorboard:
+        self.enabled = _is_writer()
+        if tensorboard and self.enabled:
             from tensorboardX import SummaryWriter
 
             self.writer = SummaryWriter(str(workdir / "tensorboard"))
 
     def write(self, rows: list[dict], prefix: str = "train") -> None:
-        if not rows:
+        if not rows or not self.enabled:
             return
         name = "metrics.jsonl" if prefix == "train" else f"metrics_{prefix}.jsonl"
         with open(self.workdir / name, "a") as f:
@@ -233,7 +310,7 @@ class MetricLog:
 class Validator:
     """Periodic validation on the first train.eval_pairs pairs of data.val_split (preprocessed once)."""
 
-    def __init__(self, cfg: Config):
+    def __init__(self, cfg: Config, mesh: Mesh | None = None):
         source = make_source(cfg, cfg.data.val_split, train=False)
         n = min(len(source), cfg.train.eval_pairs)
         if n == 0:
@@ -241,12 +318,16 @@ class Validator:
         one = dataclass_replace(cfg, batch_size=1)
         self.batches = list(make_dataset(source, one, train=False))[:n]
         self.gts = [np.asarray(b.batch.targets.transform[0], np.float64) for b in self.batches]
-        self.step_fn = make_eval_step(one)
+        self.step_fn = make_eval_step(one, mesh)
+        self.mesh = mesh
 
     def __call__(self, state: TrainState, step: int) -> dict:
         losses, rre, rte = [], [], []
         for lb, gt in zip(self.batches, self.gts):
-            metrics, t = self.step_fn(state, lb.batch)
+            batch = lb.batch
+            if jax.process_count() > 1:  # every process validates the same pairs: replicated global arrays
+                batch = put_state(batch, NamedSharding(self.mesh, PartitionSpec()))
+            metrics, t = self.step_fn(state, batch)
             losses.append({k: float(v[0]) for k, v in metrics.items()})
             t = np.asarray(t[0], np.float64)
             rre.append(rotation_error_deg(t[:3, :3], gt[:3, :3]))
@@ -257,8 +338,6 @@ class Validator:
 
 
 def dataclass_replace(cfg: Config, **data) -> Config:
-    import dataclasses
-
     return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, **data))
 
 
@@ -274,7 +353,8 @@ def _check_finite(rows: list[dict], indices: dict, workdir: pathlib.Path) -> Non
     for row in rows:
         if not math.isfinite(row["loss"]):
             bad = {"step": row["step"], "batch_index": indices[row["step"]], "metrics": row}
-            (workdir / "nan_batch.json").write_text(json.dumps(bad))
+            if _is_writer():
+                (workdir / "nan_batch.json").write_text(json.dumps(bad))
             raise FloatingPointError(f"non-finite loss at step {row['step']} (batch {bad['batch_index']}); "
                                      f"the last good checkpoint is kept in {workdir / 'checkpoints'}")
 
@@ -285,35 +365,72 @@ def initial_state(cfg: Config, first: LoadedBatch, tx) -> TrainState:
                       tx.init(variables["params"]))
 
 
+def put_state(state: TrainState, shardings) -> TrainState:
+    """Host (or local) state -> global arrays on `shardings` (identical values on every process)."""
+    if jax.process_count() == 1:
+        return jax.device_put(state, shardings)
+    host = jax.tree.map(np.asarray, state)
+    if isinstance(shardings, NamedSharding):
+        shardings = jax.tree.map(lambda _: shardings, host)
+    return jax.tree.map(lambda x, s: jax.make_array_from_callback(x.shape, s, lambda idx: x[idx]), host, shardings)
+
+
+class DeviceBatches:
+    """This process's LoadedBatches -> global PairBatches on the mesh. Several processes first
+    agree on the batch's shape (the bucket of the largest pair anywhere; `repad_batch`), and on
+    the host facts (safeguard replacements) of the whole global batch."""
+
+    def __init__(self, cfg: Config, mesh: Mesh):
+        self.cfg, self.sharding = cfg, distributed.batch_sharding(mesh)
+
+    def __call__(self, loaded: LoadedBatch) -> tuple[PairBatch, float | None]:
+        replaced = loaded.prior_replaced
+        if jax.process_count() == 1:
+            return loaded.batch, None if replaced is None else float(np.mean(replaced))
+        lengths = np.asarray(loaded.batch.pyramid.lengths)
+        local = np.concatenate([lengths.reshape(-1, lengths.shape[-1]).max(axis=0),
+                                [0 if replaced is None else int(np.sum(replaced)), len(loaded.index)]])
+        gathered = distributed.host_allgather(local.astype(np.int64))
+        sizes = self.cfg.bucket.sizes(gathered[:, :-2].max(axis=0).tolist())
+        batch = repad_batch(loaded.batch, sizes, self.cfg.pyramid.fine_stage)
+        rate = None if replaced is None else float(gathered[:, -2].sum() / gathered[:, -1].sum())
+        return distributed.global_batch(batch, self.sharding), rate
+
+
 def train_and_evaluate(config, workdir: str | pathlib.Path, progress: bool = True) -> dict:
     """Train for train.num_steps (resuming from the latest checkpoint in workdir), validating every
-    train.eval_every steps when set. `config`: a surface ConfigDict or a typed Config."""
+    train.eval_every steps when set. `config`: a surface ConfigDict or a typed Config. Under
+    jax.distributed every process calls it with the same config and (shared) workdir."""
     cfg = translate(config)
     t_start = time.perf_counter()
+    mesh = data_mesh(cfg.data.batch_size, cfg.mesh.expert_parallel, cfg.model.moe.num_experts)
     workdir = prepare_workdir(cfg, workdir)
     source = make_source(cfg)
-    mesh = data_mesh(cfg.data.batch_size)
-    dataset = make_dataset(source, cfg, train=True)
+    dataset = make_dataset(source, cfg, train=True, shard=(jax.process_index(), jax.process_count()))
     steps_per_epoch = cfg.optim.steps_per_epoch or math.ceil(len(source) / cfg.data.batch_size)
     tx = make_optimizer(cfg, steps_per_epoch)
     it = iter(dataset)
     first = next(it)
     state = initial_state(cfg, first, tx)
+    shardings = distributed.state_shardings(state, mesh)
+    distributed.synchronize("checkpoints")  # orbax's first collective comes next
     ckpt = Checkpoints(workdir, cfg.train.max_to_keep)
-    restored = ckpt.restore(state)
+    restored = ckpt.restore(state, shardings)
     if restored is not None:
         state, data_state, latest = restored
         it = iter(dataset)
         it.set_state(data_state)
         first = None
-        print(f"resumed from step {latest} ({workdir})", flush=True)
+        if _is_writer():
+            print(f"resumed from step {latest} ({workdir})", flush=True)
     # commit the state to the mesh up front, so step 2 sees the same input signature as step 1
-    state = jax.device_put(state, NamedSharding(mesh, PartitionSpec()))
-    loop = _Loop(cfg, workdir, make_train_step(cfg, tx, mesh), lr_schedule(cfg, steps_per_epoch), ckpt,
-                 MetricLog(workdir, cfg.train.tensorboard), Validator(cfg) if cfg.train.eval_every else None)
+    state = put_state(state, shardings)
+    loop = _Loop(cfg, workdir, make_train_step(cfg, tx, mesh, state), lr_schedule(cfg, steps_per_epoch), ckpt,
+                 MetricLog(workdir, cfg.train.tensorboard), Validator(cfg, mesh) if cfg.train.eval_every else None,
+                 DeviceBatches(cfg, mesh))
     loop.t_start = t_start
     try:
-        return loop.run(state, it, first, progress)
+        return loop.run(state, it, first, progress and _is_writer())
     finally:
         loop.close()
 
@@ -321,9 +438,10 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, progress: bool = Tru
 class _Loop:
     """The step loop: run steps, fetch metrics at log points, checkpoint, validate, stop on time."""
 
-    def __init__(self, cfg: Config, workdir, train_step, schedule, ckpt: Checkpoints, log: MetricLog, validator):
+    def __init__(self, cfg: Config, workdir, train_step, schedule, ckpt: Checkpoints, log: MetricLog, validator,
+                 device_batches):
         self.cfg, self.workdir, self.train_step, self.schedule = cfg, workdir, train_step, schedule
-        self.ckpt, self.log, self.validator = ckpt, log, validator
+        self.ckpt, self.log, self.validator, self.device_batches = ckpt, log, validator, device_batches
         self.history: list[dict] = []
         self.validations: list[dict] = []
         self.t_start = time.perf_counter()
@@ -333,6 +451,8 @@ class _Loop:
         from psreg_jax.compile_cache import CacheStats
 
         jax.block_until_ready(metrics)
+        if not _is_writer():
+            return
         print(f"first step {time.perf_counter() - self.t_start:.1f} s after start (compile cache: "
               f"{CacheStats.hits} hits, {CacheStats.misses} misses)", flush=True)
 
@@ -359,12 +479,17 @@ class _Loop:
             for step in range(start + 1, num_steps + 1):
                 loaded = first if first is not None else next(it)
                 first = None
-                state, metrics = self.train_step(state, loaded.batch)
+                batch, replaced = self.device_batches(loaded)
+                if step == start + 1 and jax.process_count() > 1:
+                    # compile first (the jit call below reuses it), then meet: see distributed.synchronize
+                    self.train_step.lower(state, batch).compile()
+                    distributed.synchronize("first step", self.device_batches.sharding.mesh)
+                state, metrics = self.train_step(state, batch)
                 if step == start + 1:
                     self._first_step_done(metrics)
-                if loaded.prior_replaced is not None and self.cfg.prior.train_source != "none":
+                if replaced is not None and self.cfg.prior.train_source != "none":
                     # a host fact: the share of this batch whose prior PEAL's safeguard replaced by the truth
-                    metrics = {**metrics, "prior_safeguard_rate": float(np.mean(loaded.prior_replaced))}
+                    metrics = {**metrics, "prior_safeguard_rate": replaced}
                 pending.append((step, metrics, float(self.schedule(step - 1))))
                 indices[step] = np.asarray(loaded.index).tolist()
                 out_of_time = tc.max_seconds is not None and time.perf_counter() - t0 > tc.max_seconds

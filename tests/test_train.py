@@ -1,11 +1,9 @@
-"""Training entry point: resume after a real SIGKILL, config errors, incompatible workdirs."""
+"""Training entry point: config errors, incompatible workdirs, divergence, logging and validation,
+schedules, old workdirs. SIGKILL-and-resume and the compile cache: tests/test_distributed.py."""
 
 import json
-import os
-import signal
 import subprocess
 import sys
-import time
 
 import pytest
 
@@ -15,30 +13,6 @@ from psreg_jax.trainer import IncompatibleCheckpointError, train_and_evaluate
 from conftest import REPO
 
 CMD = [sys.executable, "-m", "psreg_jax.train", f"--config={REPO / 'configs' / 'test.py'}"]
-
-
-def _losses(workdir):
-    return {json.loads(l)["step"]: json.loads(l)["loss"] for l in open(workdir / "metrics.jsonl")}
-
-
-@pytest.mark.slow
-def test_resume_after_sigkill_gives_identical_losses(tmp_path):
-    ref_dir, kill_dir = tmp_path / "ref", tmp_path / "killed"
-    subprocess.run(CMD + [f"--workdir={ref_dir}"], check=True, capture_output=True, timeout=900)
-    reference = _losses(ref_dir)
-    assert sorted(reference) == [1, 2, 3, 4, 5, 6]
-    proc = subprocess.Popen(CMD + [f"--workdir={kill_dir}"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 900
-    while not (kill_dir / "checkpoints" / "4").is_dir():
-        assert proc.poll() is None and time.time() < deadline, "the run ended before its step-4 checkpoint"
-        time.sleep(0.2)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert not (kill_dir / "checkpoints" / "6").exists()
-    subprocess.run(CMD + [f"--workdir={kill_dir}"], check=True, capture_output=True, timeout=900)
-    resumed = _losses(kill_dir)
-    for step in (5, 6):
-        assert resumed[step] == pytest.approx(reference[step], rel=1e-6, abs=1e-7)
 
 
 @pytest.mark.parametrize("args, message", [
@@ -65,44 +39,13 @@ def test_incompatible_workdir_is_refused(tmp_path):
         train_and_evaluate(c, tmp_path, progress=False)
 
 
-DEVICE_SCRIPT = """
-import json, sys
-import jax, numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
-from psreg_jax.config import apply_overrides, load_config_file, translate
-from psreg_jax.data.pipeline import make_dataset
-from psreg_jax.data.registry import make_source
-from psreg_jax.trainer import TrainState, initial_state, make_optimizer, make_train_step
-cfg = translate(apply_overrides(load_config_file(sys.argv[1]), ["data.batch_size=4"]))
-loaded = next(iter(make_dataset(make_source(cfg), cfg)))
-tx = make_optimizer(cfg, 10)
-host = jax.tree.map(np.array, initial_state(cfg, loaded, tx))  # host copies: each run donates its own state
-losses = []
-for devices in (jax.devices()[:1], jax.devices()):
-    mesh = Mesh(np.array(devices), ("data",))
-    state = jax.device_put(host, NamedSharding(mesh, PartitionSpec()))
-    _, metrics = make_train_step(cfg, tx, mesh)(state, loaded.batch)
-    losses.append(float(metrics["loss"]))
-print(json.dumps({"devices": len(jax.devices()), "losses": losses}))
-"""
-
-
-@pytest.mark.slow
-def test_four_host_devices_give_the_single_device_loss():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
-    proc = subprocess.run([sys.executable, "-c", DEVICE_SCRIPT, str(REPO / "configs" / "test.py")],
-                          capture_output=True, text=True, timeout=900, env=env)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert out["devices"] == 4
-    one, four = out["losses"]
-    assert one == pytest.approx(four, rel=1e-5)
 
 
 def test_a_diverging_step_stops_with_step_and_batch_and_keeps_the_last_good_checkpoint(tmp_path):
     """A real non-finite step: at lr 1e30 the first update blows the weights up, so step 2's loss is
     not finite. Metrics stay on the device between log points; the check runs before every save."""
     c = load_config_file(REPO / "configs" / "test.py")
+    c.model.blocks = ("self", "cross")  # short compiles: the loop is what is tested
     c.train.num_steps, c.train.ckpt_every, c.train.log_every = 4, 1, 3
     c.optim.learning_rate = 1e30
     with pytest.raises(FloatingPointError, match="non-finite loss at step 2"):
@@ -116,6 +59,7 @@ def test_logging_validation_best_checkpoint_and_the_resumed_message(tmp_path, ca
     from psreg_jax.checkpoints import restore_workdir
 
     c = load_config_file(REPO / "configs" / "test.py")
+    c.model.blocks = ("self", "cross")  # short compiles: the loop is what is tested
     c.train.num_steps, c.train.log_every, c.train.ckpt_every = 3, 2, 3
     c.train.eval_every, c.train.eval_pairs = 1, 2
     c.prior.safeguard_min_points = 10**6  # every (ground-truth) prior "fails" the safeguard: rate 1
@@ -171,22 +115,3 @@ def test_a_workdir_written_before_the_typed_configs_still_resumes(tmp_path):
     (tmp_path / "model_signature.json").write_text(old)
     with pytest.raises(IncompatibleCheckpointError):
         prepare_workdir(translate(load_config_file(REPO / "configs" / "test.py")), tmp_path)
-
-
-@pytest.mark.slow
-def test_a_restarted_run_loads_its_programs_from_the_compile_cache(tmp_path):
-    """Two processes on one workdir and one cache folder: the first compiles (misses, no hits), the
-    second, resuming, finds its programs on disk (hits)."""
-    env = dict(os.environ, PSREG_COMPILE_CACHE=str(tmp_path / "xla"))
-    env.pop("JAX_COMPILATION_CACHE_DIR", None)
-    small = CMD + ["--config.model.blocks=('self','cross')"]  # a cold compile here, keep it short
-    first = subprocess.run(small + [f"--workdir={tmp_path / 'run'}", "--config.train.num_steps=1"], env=env,
-                           capture_output=True, text=True, timeout=900)
-    assert first.returncode == 0, first.stderr[-2000:]
-    assert "(compile cache: 0 hits" in first.stdout and any((tmp_path / "xla").iterdir())
-    second = subprocess.run(small + [f"--workdir={tmp_path / 'run'}", "--config.train.num_steps=2"], env=env,
-                            capture_output=True, text=True, timeout=900)
-    assert second.returncode == 0, second.stderr[-2000:]
-    assert "resumed from step 1" in second.stdout
-    line = next(l for l in second.stdout.splitlines() if l.startswith("first step"))
-    assert int(line.split("compile cache: ")[1].split(" hits")[0]) > 0, line

@@ -116,9 +116,18 @@ def collate(elements: Sequence[dict], rule: BucketRule) -> LoadedBatch:
 
 
 def make_dataset(source, cfg: Config, train: bool = True, shuffle: bool = True,
-                 num_epochs: int | None = None) -> grain.IterDataset:
-    """The full pipeline as a grain IterDataset of `LoadedBatch`es (num_epochs None = forever)."""
+                 num_epochs: int | None = None, shard: tuple[int, int] = (0, 1)) -> grain.IterDataset:
+    """The full pipeline as a grain IterDataset of `LoadedBatch`es (num_epochs None = forever).
+
+    shard (index, count): this process's share of every global batch of data.batch_size pairs
+    (batches of data.batch_size / count): element j of the global stream goes to process j % count,
+    taken after the random maps, so every pair gets the augmentation and targets it gets in one
+    process and the global batches hold the same pairs for any process count."""
     d = cfg.data
+    index, count = shard
+    if not 0 <= index < count or d.batch_size % count:
+        raise ValueError(f"shard {index} of {count}: data.batch_size {d.batch_size} must be a multiple of the "
+                         f"process count")
     ds = grain.MapDataset.range(len(source)).seed(cfg.seed)
     if train and shuffle:
         ds = ds.shuffle()
@@ -127,7 +136,9 @@ def make_dataset(source, cfg: Config, train: bool = True, shuffle: bool = True,
     if train and d.augment:
         ds = ds.random_map(lambda s, rng: augment(s, rng, d.rotation, d.noise))
     ds = ds.random_map(lambda s, rng: preprocess(s, rng, cfg))
-    ds = ds.batch(d.batch_size, drop_remainder=train, batch_fn=lambda els: collate(els, cfg.bucket))
+    if count > 1:
+        ds = ds[index::count]
+    ds = ds.batch(d.batch_size // count, drop_remainder=train, batch_fn=lambda els: collate(els, cfg.bucket))
     it = ds.to_iter_dataset()
     if d.workers > 0:
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=d.workers))

@@ -314,3 +314,47 @@ def collate_pairs(
     if len({q is None for q in priors}) > 1:
         raise ValueError("either every pair of a batch has a prior or none has")
     return stack_trees([pad_pair(p, sizes=sizes, prior=q) for p, q in zip(pairs, priors)])
+
+
+def _grow(a: np.ndarray, axis: int, size: int, fill) -> np.ndarray:
+    a = np.asarray(a)
+    pad = [(0, 0)] * a.ndim
+    pad[axis] = (0, size - a.shape[axis])
+    return np.pad(a, pad, constant_values=fill)
+
+
+def _grow_table(table: np.ndarray, rows: int, shadow: int, new_shadow: int) -> np.ndarray:
+    """An index table [..., R, k] whose value `shadow` means "no point": more rows, new shadow."""
+    table = np.where(np.asarray(table) >= shadow, new_shadow, table).astype(np.int32)
+    return _grow(table, table.ndim - 2, rows, new_shadow)
+
+
+def repad_batch(batch: PairBatch, sizes: Sequence[int], fine_stage: int) -> PairBatch:
+    """A collated batch [B, 2, ...] padded to larger per-stage `sizes` (the shadow indices moved):
+    what `collate_pairs(..., sizes=sizes)` of the same pairs gives. Used when processes that load
+    parts of one global batch must agree on its shape."""
+    pyr = batch.pyramid
+    old = [p.shape[-2] for p in pyr.points]
+    sizes = [int(s) for s in sizes]
+    if len(sizes) != len(old) or any(s < o for s, o in zip(sizes, old)):
+        raise ValueError(f"cannot repad a batch of per-stage sizes {old} to {sizes}")
+    if sizes == old:
+        return batch
+    ns, f, c = len(old), fine_stage, len(old) - 1
+    pyramid = PyramidArrays(
+        points=tuple(_grow(pyr.points[s], pyr.points[s].ndim - 2, sizes[s], 0.0) for s in range(ns)),
+        masks=tuple(_grow(pyr.masks[s], pyr.masks[s].ndim - 1, sizes[s], False) for s in range(ns)),
+        neighbors=tuple(_grow_table(pyr.neighbors[s], sizes[s], old[s], sizes[s]) for s in range(ns)),
+        subsampling=tuple(_grow_table(pyr.subsampling[s], sizes[s + 1], old[s], sizes[s]) for s in range(ns - 1)),
+        upsampling=tuple(_grow_table(pyr.upsampling[s], sizes[s], old[s + 1], sizes[s + 1]) for s in range(ns - 1)),
+        lengths=np.asarray(pyr.lengths),
+        point_to_node=_grow(np.where(np.asarray(pyr.point_to_node) >= old[c], sizes[c], pyr.point_to_node)
+                            .astype(np.int32), pyr.point_to_node.ndim - 1, sizes[f], sizes[c]),
+        node_masks=_grow(pyr.node_masks, pyr.node_masks.ndim - 1, sizes[c], False),
+        node_knn_indices=_grow_table(pyr.node_knn_indices, sizes[c], old[f], sizes[f]),
+        node_knn_masks=_grow(pyr.node_knn_masks, pyr.node_knn_masks.ndim - 2, sizes[c], False),
+    )
+    prior = batch.prior
+    if prior is not None:
+        prior = prior.replace(anchor_masks=_grow(prior.anchor_masks, prior.anchor_masks.ndim - 1, sizes[c], False))
+    return batch.replace(pyramid=pyramid, prior=prior)

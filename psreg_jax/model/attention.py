@@ -64,14 +64,14 @@ class RPEMultiHeadAttention(nn.Module):
         k = _heads(Linear(d, name="proj_k")(x), h)
         v = _heads(Linear(d, name="proj_v")(x), h)
         wp, bp = LinearWeights(d, d, name="proj_p")()
-        wp, bp = wp.reshape(d, h, c), bp.reshape(h, c)
+        wp, bp = wp.reshape(d, h, c).astype(x.dtype), bp.reshape(h, c).astype(x.dtype)
         q_tilde = jnp.einsum("bnhc,dhc->bnhd", q, wp)  # [2, N, H, D]
         q_bias = jnp.einsum("bnhc,hc->bhn", q, bp)  # [2, H, N]
         scale = 1.0 / math.sqrt(c)
 
         def scores_attend(q_rows, q_tilde_rows, q_bias_rows, r):
             s_e = jnp.einsum("brhc,bmhc->bhrm", q_rows, k)
-            s_p = jnp.einsum("brhd,brmd->bhrm", q_tilde_rows, r) + q_bias_rows[..., None]
+            s_p = jnp.einsum("brhd,brmd->bhrm", q_tilde_rows, r.astype(x.dtype)) + q_bias_rows[..., None]
             return _softmax_attend((s_e + s_p) * scale, key_mask, v)
 
         n = x.shape[1]
@@ -107,7 +107,7 @@ class AttentionOutput(nn.Module):
     @nn.compact
     def __call__(self, x):
         h = jax.nn.relu(Linear(2 * self.d_model, name="expand")(x))
-        return layer_norm("norm")(x + Linear(self.d_model, name="squeeze")(h))
+        return layer_norm("norm", x.dtype)(x + Linear(self.d_model, name="squeeze")(h))
 
 
 class _AttentionBlock(nn.Module):
@@ -126,7 +126,7 @@ class _AttentionBlock(nn.Module):
             )
         else:
             hidden = MultiHeadAttention(self.d_model, self.num_heads, name="attention")(x, memory, key_mask)
-        return layer_norm("norm")(x + Linear(self.d_model, name="linear")(hidden))
+        return layer_norm("norm", x.dtype)(x + Linear(self.d_model, name="linear")(hidden))
 
 
 class MoEOutput(nn.Module):
@@ -141,7 +141,7 @@ class MoEOutput(nn.Module):
             x.reshape(b * n, d), mask.reshape(b * n),
             None if prior is None else prior.reshape(b * n, d), train,
         )
-        return layer_norm("norm")(x + y.reshape(b, n, d)), metrics
+        return layer_norm("norm", x.dtype)(x + y.reshape(b, n, d).astype(x.dtype)), metrics
 
 
 class SelfLayer(nn.Module):

@@ -25,7 +25,7 @@ class KPConvFPN(nn.Module):
         r = [cfg.init_radius * 2**s for s in range(cfg.num_stages)]
         sg = [cfg.kernel_sigma * 2**s for s in range(cfg.num_stages)]
         gn, ks, d0 = cfg.group_norm, cfg.kernel_size, cfg.init_dim
-        x = masks[0][..., None].astype(jnp.float32)  # input feature: ones on real points
+        x = masks[0][..., None].astype(cfg.dtype)  # input feature: ones on real points (sets the compute dtype)
         x = ConvBlock(d0, r[0], sg[0], gn, ks, name="encoder1_1")(pts[0], pts[0], x, nbrs[0], masks[0])
         self.sow("intermediates", "out:encoder1_1", x)
         x = ResidualBlock(2 * d0, r[0], sg[0], gn, ks, name="encoder1_2")(pts[0], pts[0], x, nbrs[0], masks[0],

@@ -43,6 +43,9 @@ class MoEConfig:
     layers: tuple[int, ...] | None = None  # indices into `blocks`; None = every self block
     dispatcher: Dispatcher = Dispatcher.INDEX
     router_init_std: float = 0.02
+    # set by the trainer inside its shard_map when mesh.expert_parallel > 1 (never in config files):
+    # this device holds num_experts / axis size experts, tokens reach them by all-to-all
+    expert_axis: str | None = None
 
     def __post_init__(self):
         checks.choice("model.moe", self.router, tuple(Router))
@@ -105,6 +108,9 @@ class ModelConfig:
     # LGR counts inliers over at most this many (highest-scoring) correspondences; None = all
     # P * K * topk slots. Exact unless a pair has more (outputs["corr_overflow"] says so).
     max_correspondences: int | None = 8192
+    # compute precision: "bfloat16" runs the backbone and transformer matmuls / activations in bf16
+    # (weights stay float32); routers, softmax normalisations, Sinkhorn, LGR and losses stay float32
+    dtype: str = "float32"
 
     def __post_init__(self):
         w = "model."
@@ -121,6 +127,7 @@ class ModelConfig:
         checks.fraction(w + "confidence_threshold", self.confidence_threshold)
         checks.choice(w + "reduction_a", self.reduction_a, ("max", "mean"))
         checks.choice(w + "embedding_mode", self.embedding_mode, ("table", "exact"))
+        checks.choice(w + "dtype", self.dtype, ("float32", "bfloat16"))
         for b in self.blocks:
             checks.choice(w + "blocks", b, ("self", "cross"))
         if self.init_dim % 2 or (self.init_dim // 2) % self.group_norm:  # narrowest block: init_dim / 2

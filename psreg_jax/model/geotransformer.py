@@ -54,6 +54,8 @@ class GeoTransformer(nn.Module):
         points_c, mask_c = pyramid.points[-1], pyramid.masks[-1]
         points_f = pyramid.points[cfg.fine_stage]
         out_c, moe_layers = GeometricTransformer(cfg, name="transformer")(points_c, feats_c, mask_c, prior, train)
+        # matching, Sinkhorn, LGR and the losses run in float32 whatever the compute dtype
+        out_c, feats_c, feats_f = (a.astype(jnp.float32) for a in (out_c, feats_c, feats_f))
         norm_c = out_c / jnp.maximum(jnp.linalg.norm(out_c, axis=-1, keepdims=True), 1e-12)
         alpha = OptimalTransport(name="optimal_transport")()
 

@@ -46,9 +46,9 @@ def kpconv(q_points, s_points, s_feats, neighbors, kernel_points, weights, sigma
     sq = sum((rel[..., c, None] - kernel_points[:, c]) ** 2 for c in range(3))  # [2, M, H, K]
     influence = jnp.maximum(1.0 - jnp.sqrt(sq) / sigma, 0.0)
     nfeats = gather_rows(s_feats, neighbors)  # [2, M, H, C]
-    weighted = jnp.einsum("bmhk,bmhc->bmkc", influence, nfeats)
+    weighted = jnp.einsum("bmhk,bmhc->bmkc", influence.astype(nfeats.dtype), nfeats)  # geometry in float32
     b, m, k, c = weighted.shape
-    out = jnp.dot(weighted.reshape(b, m, k * c), weights.reshape(k * c, -1))  # one GEMM
+    out = jnp.dot(weighted.reshape(b, m, k * c), weights.reshape(k * c, -1).astype(weighted.dtype))  # one GEMM
     count = jnp.sum(jnp.sum(nfeats, axis=-1) > 0.0, axis=-1)
     return out / jnp.maximum(count, 1)[..., None].astype(out.dtype)
 
@@ -83,7 +83,7 @@ class KPConv(nn.Module):
         )
         bias = self.param("bias", nn.initializers.zeros, (self.out_channels,))
         out = kpconv(q_points, s_points, s_feats, neighbors, kernel_points, weights, self.sigma)
-        return out + bias
+        return out + bias.astype(out.dtype)
 
 
 class UnaryBlock(nn.Module):

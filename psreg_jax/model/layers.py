@@ -1,4 +1,8 @@
-"""Small building blocks with PyTorch's numerics: Linear init, masked GroupNorm, LayerNorm."""
+"""Small building blocks with PyTorch's numerics: Linear init, masked GroupNorm, LayerNorm.
+
+Mixed precision follows the activations: weights are stored float32 and cast to the dtype of the
+input they multiply (bf16 activations -> bf16 matmuls); the norms compute their statistics in
+float32 and return the input's dtype."""
 
 from __future__ import annotations
 
@@ -32,9 +36,9 @@ class Linear(nn.Module):
     def __call__(self, x):
         fan_in = x.shape[-1]
         kernel = self.param("kernel", torch_uniform(fan_in), (fan_in, self.features))
-        y = jnp.dot(x, kernel)
+        y = jnp.dot(x, kernel.astype(x.dtype))
         if self.use_bias:
-            y = y + self.param("bias", torch_uniform(fan_in), (self.features,))
+            y = y + self.param("bias", torch_uniform(fan_in), (self.features,)).astype(x.dtype)
         return y
 
 
@@ -83,9 +87,10 @@ class GroupNorm(nn.Module):
         return group_norm(x, mask, self.num_groups, scale, bias)
 
 
-def layer_norm(name: str) -> nn.LayerNorm:
-    """torch.nn.LayerNorm numerics (eps 1e-5, two-pass variance)."""
-    return nn.LayerNorm(epsilon=NORM_EPS, use_fast_variance=False, name=name)
+def layer_norm(name: str, dtype=None) -> nn.LayerNorm:
+    """torch.nn.LayerNorm numerics (eps 1e-5, two-pass variance); statistics in float32, output
+    in `dtype` (None: promoted with the float32 scale, i.e. float32)."""
+    return nn.LayerNorm(epsilon=NORM_EPS, use_fast_variance=False, dtype=dtype, name=name)
 
 
 def leaky_relu(x):

@@ -11,6 +11,11 @@ the capacity, and with it every output and loss, depends on the real tokens only
 padding; padding tokens take no slot. Tokens over capacity get a zero output (the residual
 outside the layer carries them). Experts are stacked weights with a leading [E] axis.
 The router returns a dispatcher (a pytree with `dispatch`/`combine`) and its metrics, as vmoe's do.
+
+Expert parallelism (`MoEConfig.expert_axis`, inside a shard_map over that mesh axis of size k):
+each device holds E / k experts; the [E, C, D] buffer of every pair goes through one all-to-all
+(device j receives every device's slots of its experts), the local experts run, and a second
+all-to-all brings the outputs home. Routing, capacity and the combine stay per pair, unchanged.
 """
 
 from __future__ import annotations
@@ -133,11 +138,22 @@ class SwitchMoE(nn.Module):
             route_in = route_in + prior.astype(jnp.float32)
         dispatcher, metrics = switch_route(route_in @ router, mask, capacity, buffer_size, cfg.dispatcher)
 
-        w1 = self.param("w1", torch_uniform(d), (e, d, f))
-        b1 = self.param("b1", torch_uniform(d), (e, f))
-        w2 = self.param("w2", torch_uniform(f), (e, f, d))
-        b2 = self.param("b2", torch_uniform(f), (e, d))
+        axis = cfg.expert_axis
+        k = 1 if axis is None else jax.lax.axis_size(axis)
+        if e % k:
+            raise ValueError(f"model.num_experts = {e} is not divisible by the {k} devices of mesh axis {axis!r}")
+        local = e // k  # experts held here
+        w1 = self.param("w1", torch_uniform(d), (local, d, f))
+        b1 = self.param("b1", torch_uniform(d), (local, f))
+        w2 = self.param("w2", torch_uniform(f), (local, f, d))
+        b2 = self.param("b2", torch_uniform(f), (local, d))
         buf = dispatcher.dispatch(x).reshape(e, buffer_size, d)
-        hidden = jax.nn.relu(jnp.einsum("ecd,edf->ecf", buf, w1) + b1[:, None])
-        out = jnp.einsum("ecf,efd->ecd", hidden, w2) + b2[:, None]
+        if axis is not None:  # [E, C, D] -> [k sources x local experts, C, D]
+            buf = jax.lax.all_to_all(buf, axis, 0, 0, tiled=True)
+        buf = buf.reshape(k, local, buffer_size, d)
+        hidden = jax.nn.relu(jnp.einsum("kecd,edf->kecf", buf, w1.astype(buf.dtype)) + b1[:, None].astype(buf.dtype))
+        out = jnp.einsum("kecf,efd->kecd", hidden, w2.astype(buf.dtype)) + b2[:, None].astype(buf.dtype)
+        out = out.reshape(e, buffer_size, d)
+        if axis is not None:
+            out = jax.lax.all_to_all(out, axis, 0, 0, tiled=True)
         return dispatcher.combine(out.reshape(e * buffer_size, d)), metrics

@@ -34,8 +34,9 @@ class GeometricStructureEmbedding(nn.Module):
             reduction_a=cfg.reduction_a, mode=cfg.embedding_mode, table_size=cfg.embedding_table_size,
         )
         n = points.shape[1]
-        if points.shape[0] * n * n * d * 4 <= cfg.embedding_memory_mb * 2**20:
-            return RowEmbedding(rows_fn, rows_fn(jnp.arange(n)))
+        itemsize = jnp.dtype(cfg.dtype).itemsize  # stored in the compute dtype (bf16: half the memory)
+        if points.shape[0] * n * n * d * itemsize <= cfg.embedding_memory_mb * 2**20:
+            return RowEmbedding(rows_fn, rows_fn(jnp.arange(n)).astype(cfg.dtype))
         return RowEmbedding(rows_fn, None)
 
 
