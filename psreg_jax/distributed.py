@@ -15,6 +15,9 @@ from __future__ import annotations
 
 import json
 import os
+import sys
+import threading
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -31,16 +34,24 @@ class DistributedError(ValueError):
 
 def cluster_detected() -> bool:
     """A launcher that jax.distributed.initialize() reads by itself (SLURM, Open MPI, explicit env)."""
-    return any(int(os.environ.get(k, "1") or 1) > 1 for k in ("SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE")) \
-        or "JAX_COORDINATOR_ADDRESS" in os.environ
+    def count(name: str) -> int:
+        try:
+            return int(os.environ.get(name, "1"))
+        except ValueError:
+            return 1
+
+    return count("SLURM_NTASKS") > 1 or count("OMPI_COMM_WORLD_SIZE") > 1 or "JAX_COORDINATOR_ADDRESS" in os.environ
 
 
 def initialize(coordinator_address: str | None = None, num_processes: int | None = None,
-               process_id: int | None = None, timeout_s: int = 300, heartbeat_s: int = 100) -> bool:
+               process_id: int | None = None, timeout_s: int = 300, heartbeat_s: int = 100,
+               on_timeout: Callable[[str], None] | None = None) -> bool:
     """Start jax.distributed (before any other JAX call). Explicit flags, else the cluster's own
     variables (SLURM / Open MPI), else nothing (one process). Returns whether it started.
     heartbeat_s: how long the coordination service waits for a silent process before it stops
-    every other one (a lost host ends the run instead of hanging it; restart resumes)."""
+    every other one (a lost host ends the run instead of hanging it; restart resumes).
+    on_timeout(message): called (e.g. to print a one-line error) before the process exits with 2
+    when not every process joined within timeout_s."""
     given = [v is not None for v in (coordinator_address, num_processes, process_id)]
     if any(given) and not all(given):
         raise DistributedError("--coordinator_address, --num_processes and --process_id go together")
@@ -60,15 +71,32 @@ def initialize(coordinator_address: str | None = None, num_processes: int | None
         _wait_for_coordinator(host, int(port), timeout_s, process_id, num_processes)
     if jax.config.jax_platforms in (None, "", "cpu") and not _has_accelerator():
         jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU all-reduce across processes
+    # When not every process registers in time (fewer started than --num_processes, a duplicate id)
+    # the JAX client aborts the process from C++; a watchdog says why first, in one line, exit 2.
+    watchdog = threading.Timer(max(timeout_s - 1.0, 0.5), _give_up, args=(
+        f"not all {num_processes or 'expected'} processes joined the run at {coordinator_address or 'the coordinator'} "
+        f"within {timeout_s} s (this is process {process_id}): start exactly --num_processes processes, with the "
+        f"ids 0..N-1 once each, that all reach the coordinator", on_timeout))
+    watchdog.daemon = True
+    watchdog.start()
     try:
         jax.distributed.initialize(coordinator_address, num_processes, process_id,
                                    initialization_timeout=timeout_s, heartbeat_timeout_seconds=heartbeat_s)
     except Exception as e:  # noqa: BLE001 (XlaRuntimeError, RuntimeError, ValueError by version)
+        watchdog.cancel()
         where = coordinator_address or os.environ.get("JAX_COORDINATOR_ADDRESS", "the cluster's coordinator")
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise DistributedError(f"could not join the run at {where} within {timeout_s} s "
                                f"(process {process_id} of {num_processes}): {first[:200]}") from None
+    watchdog.cancel()
     return True
+
+
+def _give_up(message: str, on_timeout) -> None:
+    if on_timeout is not None:
+        on_timeout(message)
+    print(f"error: {message}", file=sys.stderr, flush=True)
+    os._exit(2)
 
 
 def _wait_for_coordinator(host: str, port: int, timeout_s: float, process_id: int, num_processes: int) -> None:

@@ -11,6 +11,7 @@ data.batch_size is the global batch; mesh.expert_parallel=k shards each MoE's ex
 
 from __future__ import annotations
 
+import os
 import sys
 
 from psreg_jax.cli import ArgumentParser, add_config_flags, load_config, parse_args, run_main
@@ -38,8 +39,12 @@ def main(argv=None) -> int:
 
         logging.set_verbosity(logging.WARNING)  # orbax logs every file operation at INFO
         _, cfg = load_config(args.config, overrides)  # bad config: fail before joining anyone
+        def gave_up(message: str) -> None:  # called from the watchdog thread, just before exit 2
+            print(f"train: error: {message}", file=sys.stderr, flush=True)
+            os._exit(2)
+
         initialize(args.coordinator_address, args.num_processes, args.process_id, args.distributed_timeout,
-                   args.distributed_heartbeat)
+                   args.distributed_heartbeat, on_timeout=gave_up)
         from psreg_jax.trainer import train_and_evaluate
 
         enable_compile_cache(cfg.compile_cache)

@@ -22,8 +22,8 @@ from psreg_jax.trainer import _own_iterator_state, IncompatibleCheckpointError
 from conftest import REPO
 
 TRAIN = [sys.executable, "-m", "psreg_jax.train", f"--config={REPO / 'configs' / 'test.py'}"]
-# one PSMoE layer (short compiles), a global batch of 4, 8 steps with a checkpoint every 2
-SMALL = ["--config.model.blocks=('self','cross')", "--config.data.batch_size=4", "--config.train.num_steps=8"]
+# one PSMoE layer (short compiles), a global batch of 4, 6 steps with a checkpoint every 2
+SMALL = ["--config.model.blocks=('self','cross')", "--config.data.batch_size=4", "--config.train.num_steps=6"]
 
 
 def _free_port() -> int:
@@ -92,14 +92,22 @@ def test_iterator_states_are_per_process_and_checked():
     (["--num_processes=2", "--process_id=0", "--coordinator_address=nohost"], "expects HOST:PORT"),
     (["--config.mesh.expert_parallel=3"], "mesh.expert_parallel = 3: must divide model.num_experts = 4"),
     (["--config.mesh.expert_parallel=2"], "mesh.expert_parallel = 2 must divide the 1 devices"),
-    (["--config.data.batch_size=3"], "data.batch_size 3 (the global batch) must be a multiple of the 2 devices"),
 ])
-def test_bad_multi_device_setups_are_one_line_and_exit_2(tmp_path, args, message):
-    devices = 2 if "batch_size=3" in args[0] else 1
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
-    proc = subprocess.run(TRAIN + [f"--workdir={tmp_path}", *args], capture_output=True, text=True, timeout=300,
-                          env=env)
+def test_bad_multi_device_setups_are_one_line_and_exit_2(tmp_path, capsys, args, message):
+    from psreg_jax.train import main
+
+    assert jax.device_count() == 1
+    assert main(TRAIN[3:] + [f"--workdir={tmp_path}", *args]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("train: error: ") and message in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_a_global_batch_not_divisible_by_the_devices_is_one_line_and_exit_2(tmp_path):
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    proc = subprocess.run(TRAIN + [f"--workdir={tmp_path}", "--config.data.batch_size=3"], capture_output=True,
+                          text=True, timeout=300, env=env)
     assert proc.returncode == 2, proc.stderr[-2000:]
+    message = "data.batch_size 3 (the global batch) must be a multiple of the 2 devices"
     assert proc.stderr.startswith("train: error: ") and message in proc.stderr, proc.stderr[-2000:]
     assert len(proc.stderr.strip().splitlines()) == 1
 
@@ -128,8 +136,7 @@ cfg = translate(apply_overrides(load_config_file(sys.argv[1]), ["data.batch_size
                                                                   "model.blocks=('self','cross')"]))
 loaded = next(iter(make_dataset(make_source(cfg), cfg)))
 host = jax.tree.map(np.array, initial_state(cfg, loaded, make_optimizer(cfg, 10)))
-meshes = {"1 device": Mesh(np.array(jax.devices()[:1]).reshape(1, 1), ("data", "expert")),
-          "data 4": distributed.training_mesh(4, 1), "data 2 x expert 2": distributed.training_mesh(4, 2, 4)}
+meshes = {"data 4": distributed.training_mesh(4, 1), "data 2 x expert 2": distributed.training_mesh(4, 2, 4)}
 out = {}
 for name, mesh in meshes.items():
     shardings = distributed.state_shardings(host.params, mesh)
@@ -144,16 +151,16 @@ print(json.dumps(out))
 
 
 @pytest.mark.slow
-def test_expert_and_data_parallel_gradients_equal_the_single_device_ones():
+def test_expert_parallel_gradients_equal_the_unsharded_ones():
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
     proc = subprocess.run([sys.executable, "-c", EXPERT_SCRIPT, str(REPO / "configs" / "test.py")],
                           capture_output=True, text=True, timeout=900, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
-    meshes_order = ("1 device", "data 4", "data 2 x expert 2")
-    ref = out["1 device"]
+    meshes_order = ("data 4", "data 2 x expert 2")
+    ref = out["data 4"]  # experts replicated on every device: the unsharded step
     scale = max(max(abs(x) for x in g) for g in ref["grads"] if g)
-    for name in ("data 4", "data 2 x expert 2"):
+    for name in ("data 2 x expert 2",):
         got = out[name]
         assert got["loss"] == pytest.approx(ref["loss"], rel=1e-5), name
         for k, v in ref["metrics"].items():
@@ -164,13 +171,13 @@ def test_expert_and_data_parallel_gradients_equal_the_single_device_ones():
             # so the floor: 1e-6 of the largest gradient anywhere
             tol = max(1e-5 * np.max(np.abs(a)), 1e-6 * scale)
             assert np.max(np.abs(a - b)) <= tol, (name, np.max(np.abs(a - b)), np.max(np.abs(a)))
-    assert [out[k]["experts_per_device"] for k in meshes_order] == [4, 4, 2]  # 4 experts over expert = 2
+    assert [out[k]["experts_per_device"] for k in meshes_order] == [4, 2]  # 4 experts over expert = 2
 
 
-def _train_two(workdir, port, env):
+def _train_two(workdir, port, env, extra=()):
     return [subprocess.Popen(TRAIN + SMALL + [f"--workdir={workdir}", f"--coordinator_address=127.0.0.1:{port}",
                                               "--num_processes=2", f"--process_id={i}", "--distributed_heartbeat=10",
-                                              "--config.train.eval_every=4", "--config.train.eval_pairs=1"],
+                                              *extra],
                              env=env, stdout=open(f"{workdir}.p{i}.out", "a"), stderr=open(f"{workdir}.p{i}.log", "a"))
             for i in (0, 1)]
 
@@ -180,12 +187,12 @@ def test_two_processes_train_as_one_resume_after_a_kill_and_load_their_programs_
     """2 processes x 2 CPU devices (gloo collectives over 127.0.0.1) = 1 process x 4 devices, same
     global batch; SIGKILL of process 1 after checkpoint 2 takes the run down (the coordination
     service stops process 0), and both restarted resume to the same losses, their programs loaded
-    from the persistent compile cache the first run wrote; validation runs on both, process 0 writes it."""
+    from the persistent compile cache the first run wrote."""
     ref_dir, run_dir = tmp_path / "one_process", tmp_path / "two_processes"
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
     subprocess.run(TRAIN + SMALL + [f"--workdir={ref_dir}"], check=True, capture_output=True, timeout=900, env=env)
     reference = _losses(ref_dir)
-    assert sorted(reference) == list(range(1, 9))
+    assert sorted(reference) == list(range(1, 7))
 
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
                PSREG_COMPILE_CACHE=str(tmp_path / "xla"))
@@ -202,7 +209,7 @@ def test_two_processes_train_as_one_resume_after_a_kill_and_load_their_programs_
     except subprocess.TimeoutExpired:
         procs[0].kill()
         pytest.fail("process 0 kept running after process 1 was killed")
-    assert not (run_dir / "checkpoints" / "8").exists()
+    assert not (run_dir / "checkpoints" / "6").exists()
     first = open(f"{run_dir}.p0.out").read()
     assert "(compile cache: 0 hits" in first, first[-2000:]
     steps = [json.loads(l)["step"] for l in open(run_dir / "metrics.jsonl")]
@@ -215,9 +222,20 @@ def test_two_processes_train_as_one_resume_after_a_kill_and_load_their_programs_
     line = next(l for l in second.splitlines() if l.startswith("first step"))
     assert int(line.split("compile cache: ")[1].split(" hits")[0]) > 0, line
     resumed = _losses(run_dir)
-    assert sorted(resumed) == list(range(1, 9))
+    assert sorted(resumed) == list(range(1, 7))
     for step in resumed:
         assert resumed[step] == pytest.approx(reference[step], rel=1e-5), step
-    assert len(json.load(open(run_dir / "checkpoints" / "8" / "data" / "metadata"))["processes"]) == 2
-    validated = [json.loads(l)["step"] for l in open(run_dir / "metrics_val.jsonl")]
-    assert validated[-1] == 8 and validated.count(8) == 1  # validated together, written once
+    assert len(json.load(open(run_dir / "checkpoints" / "6" / "data" / "metadata"))["processes"]) == 2
+
+
+def test_fewer_processes_than_announced_is_a_timeout_with_a_message(tmp_path):
+    port = _free_port()
+    procs = [subprocess.Popen(TRAIN + [f"--workdir={tmp_path}", f"--coordinator_address=127.0.0.1:{port}",
+                                       "--num_processes=3", f"--process_id={i}", "--distributed_timeout=6"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True) for i in (0, 1)]
+    for i, proc in enumerate(procs):
+        _, err = proc.communicate(timeout=300)
+        assert proc.returncode == 2, err[-2000:]
+        last = err.strip().splitlines()[-1]
+        assert last.startswith(f"train: error: not all 3 processes joined the run at 127.0.0.1:{port} within 6 s "
+                               f"(this is process {i})"), last

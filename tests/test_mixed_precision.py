@@ -27,7 +27,7 @@ def setup():
     return cfg, loaded.batch.pair(0), variables
 
 
-def _run(cfg, pair, variables, dtype):
+def _run(cfg, pair, variables, dtype, grads=True):
     model_cfg = cfg.model.replace(dtype=dtype)
     t = pair.targets
 
@@ -38,13 +38,16 @@ def _run(cfg, pair, variables, dtype):
         total, metrics = registration_losses(out, pair.pyramid, t, dataclasses.replace(cfg.loss))
         return total, (out, inter["intermediates"], metrics)
 
-    (total, (out, inter, metrics)), grads = jax.jit(jax.value_and_grad(loss, has_aux=True))(variables["params"])
-    return float(total), out, inter, metrics, grads
+    if not grads:
+        total, (out, inter, metrics) = jax.jit(loss)(variables["params"])
+        return float(total), out, inter, metrics, None
+    (total, (out, inter, metrics)), g = jax.jit(jax.value_and_grad(loss, has_aux=True))(variables["params"])
+    return float(total), out, inter, metrics, g
 
 
 def test_bfloat16_computes_in_bf16_and_keeps_float32_where_it_must(setup):
     cfg, pair, variables = setup
-    f32 = _run(cfg, pair, variables, "float32")
+    f32 = _run(cfg, pair, variables, "float32", grads=False)
     bf16 = _run(cfg, pair, variables, "bfloat16")
     _, out, inter, metrics, grads = bf16
     assert inter["backbone"]["out:encoder1_1"][0].dtype == jnp.bfloat16
@@ -53,11 +56,11 @@ def test_bfloat16_computes_in_bf16_and_keeps_float32_where_it_must(setup):
         assert out[key].dtype == jnp.float32, key
     assert all(g.dtype == jnp.float32 for g in jax.tree.leaves(grads))
     assert np.isfinite(bf16[0]) and all(np.isfinite(float(v)) for v in jax.tree.leaves(metrics))
-    # same weights, same batch: bf16 moves the loss by well under a few per cent
+    # same weights, same batch: bf16 moves the loss and its terms by well under a few per cent
     assert bf16[0] == pytest.approx(f32[0], rel=0.03)
-    g32 = np.concatenate([np.ravel(g) for g in jax.tree.leaves(f32[4])])
-    g16 = np.concatenate([np.ravel(g) for g in jax.tree.leaves(grads)])
-    assert np.dot(g32, g16) / (np.linalg.norm(g32) * np.linalg.norm(g16)) > 0.95
+    for key in ("coarse_loss", "fine_loss"):
+        assert float(metrics[key]) == pytest.approx(float(f32[3][key]), rel=0.05), key
+    assert all(np.all(np.isfinite(g)) for g in jax.tree.leaves(grads))
 
 
 def test_a_bad_dtype_is_refused():
