@@ -24,12 +24,14 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/python -m psreg_jax.demo --workdir runs/demo
 
+# two xdist workers: a test mostly waits on one XLA compile thread; files stay on one worker
+# (module fixtures are built once), the slow tests are spread one by one
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow"
-	timeout 900 $(BIN)/python -m pytest -q -m slow
+	$(BIN)/python -m pytest -q -m "not slow" -n 2 --dist loadfile
+	timeout 900 $(BIN)/python -m pytest -q -m slow -n 2 --dist load
 
 test-slow: $(STAMP)
-	$(BIN)/python -m pytest -q -m slow
+	$(BIN)/python -m pytest -q -m slow -n 2 --dist load
 
 bench: $(STAMP)
 	$(BIN)/python experiments/bench_preprocess.py

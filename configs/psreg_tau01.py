@@ -7,4 +7,5 @@ def get_config():
     c = psreg_config()
     c.name = "psreg_tau01"
     c.prior.tau_o = 0.1
+    c.prior.train_source = "file"  # the first model's priors (configs/3dmatch.py says how)
     return c

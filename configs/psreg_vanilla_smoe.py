@@ -7,4 +7,5 @@ def get_config():
     c = psreg_config()
     c.name = "psreg_vanilla_smoe"
     c.model.moe = "vanilla"
+    c.prior.train_source = "file"  # the first model's priors (configs/3dmatch.py says how)
     return c

@@ -117,6 +117,9 @@ def measure(config_path: str, spec: dict, repeats: int, epoch_shapes: bool) -> d
         source = make_source(cfg, cfg.data.train_split, train=False)
         spec = {**spec, "source": source}
     sample = _pair_sample(spec)
+    if cfg.prior.train_source in ("file", "model"):
+        # a first model's estimate stands in as the ground truth: the same prior arrays and safeguard work
+        sample = {**sample, "prior_transform": np.asarray(sample["transform"], np.float64)}
     rng = np.random.default_rng(0)
     loaded = collate([preprocess(sample, rng, cfg)] * devices, cfg.bucket)
     tx = make_optimizer(cfg, 1000)

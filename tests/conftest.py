@@ -11,8 +11,11 @@ import pytest
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
 # One persistent XLA compilation cache for the whole run, subprocesses and notebook kernels
-# included (they inherit the environment): the tiny test model is compiled by many tests.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(REPO / ".pytest_cache" / "jax_compile"))
+# included (they inherit the environment): the tiny test model is compiled by many tests. One per
+# pytest-xdist worker (make test runs two): JAX writes cache files in place, so two processes
+# compiling the same program could read each other's half-written entry.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(REPO / ".pytest_cache" / "jax_compile" /
+                                                       os.environ.get("PYTEST_XDIST_WORKER", "main")))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 SHARED = pathlib.Path(os.environ.get("PSREG_SHARED", REPO.parent / "shared"))

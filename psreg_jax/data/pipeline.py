@@ -11,6 +11,7 @@ It yields `psreg_jax.batch.LoadedBatch`: a `PairBatch` with pyramid, prior and t
 
 from __future__ import annotations
 
+import threading
 from typing import Sequence
 
 import grain
@@ -35,18 +36,23 @@ def load_sample(source, index: int, rng: np.random.Generator | None) -> dict:
 
 def augment(sample: dict, rng: np.random.Generator, rotation: float, noise: float) -> dict:
     """GeoTransformer's augmentation: rotate ref or src (coin flip) by Euler zyx angles
-    U[0, 2 pi * rotation), update the transform, then add U[-noise/2, noise/2] noise to both."""
-    ref, src, t = sample["ref_points"].copy(), sample["src_points"].copy(), sample["transform"].copy()
-    aug = Rotation.from_euler("zyx", rng.random(3) * 2 * np.pi * rotation).as_matrix()
-    if rng.random() > 0.5:
-        ref = ref @ aug.T
-        t[:3, :3], t[:3, 3] = aug @ t[:3, :3], aug @ t[:3, 3]
-    else:
-        src = src @ aug.T
-        t[:3, :3] = t[:3, :3] @ aug.T
+    U[0, 2 pi * rotation), update the transform, then add U[-noise/2, noise/2] noise to both.
+    A sample's prior_transform (src -> ref, like transform) moves with the clouds."""
+    ref, src = sample["ref_points"].copy(), sample["src_points"].copy()
+    aug = np.eye(4)
+    aug[:3, :3] = Rotation.from_euler("zyx", rng.random(3) * 2 * np.pi * rotation).as_matrix()
+    if rng.random() > 0.5:  # ref' = A ref: T' = A T
+        ref = ref @ aug[:3, :3].T
+        left, right = aug, np.eye(4)
+    else:  # src' = A src: T' = T A^T
+        src = src @ aug[:3, :3].T
+        left, right = np.eye(4), aug.T
     ref += (rng.random(ref.shape) - 0.5) * noise
     src += (rng.random(src.shape) - 0.5) * noise
-    return {**sample, "ref_points": ref, "src_points": src, "transform": t}
+    out = {**sample, "ref_points": ref, "src_points": src, "transform": left @ sample["transform"] @ right}
+    if "prior_transform" in sample:
+        out["prior_transform"] = left @ sample["prior_transform"] @ right
+    return out
 
 
 def noisy_prior(t: np.ndarray, rng: np.random.Generator, max_deg: float, max_trans: float,
@@ -68,7 +74,58 @@ def noisy_prior(t: np.ndarray, rng: np.random.Generator, max_deg: float, max_tra
     return delta @ t
 
 
-def sample_prior(pair, t: np.ndarray, rng: np.random.Generator, cfg: Config) -> tuple[dict | None, bool]:
+class FilePriors:
+    """prior.train_source = 'file': the first model's estimate for a loaded pair, read from
+    `<prior.file_root>/<scene>/<ref_frame>_<src_frame>.npz` (written by `python -m psreg_jax.priors.dump`)."""
+
+    def __init__(self, root: str):
+        from psreg_jax.priors.sources import NpzPriorFile
+
+        if not root:
+            raise ValueError("prior.train_source = 'file' needs prior.file_root: dump the first model's priors with "
+                             "`python -m psreg_jax.priors.dump --config CFG --checkpoint PRIOR_MODEL --split SPLIT "
+                             "--out DIR` and set prior.file_root=DIR")
+        self.reader = NpzPriorFile(root)
+
+    def __call__(self, sample: dict) -> dict:
+        if sample.get("scene") is None or sample.get("ref_frame", -1) < 0 or sample.get("src_frame", -1) < 0:
+            raise ValueError("prior.train_source = 'file' needs pairs with scene, ref_frame and src_frame "
+                             "(3DMatch-format datasets); for datasets that draw crops per epoch use "
+                             "prior.train_source = 'model'")
+        prior = self.reader(None, None, scene=sample["scene"], ref_frame=sample["ref_frame"],
+                            src_frame=sample["src_frame"])
+        return {**sample, "prior_transform": prior}
+
+
+class ModelPriors:
+    """prior.train_source = 'model': the prior model (prior.model_checkpoint) registers every
+    augmented training pair. Loaded on first use in each process (pickles as its path, so grain
+    workers load their own); one pair at a time (grain's reader threads would otherwise load and
+    compile it several times over)."""
+
+    def __init__(self, checkpoint: str):
+        if not checkpoint:
+            raise ValueError("prior.train_source = 'model' needs prior.model_checkpoint: an export or workdir "
+                             "of the prior model (e.g. one trained with configs/geotransformer_*.py)")
+        self.checkpoint, self._prior, self._lock = checkpoint, None, threading.Lock()
+
+    def __getstate__(self):
+        return {"checkpoint": self.checkpoint}
+
+    def __setstate__(self, state):
+        self.__init__(state["checkpoint"])
+
+    def __call__(self, sample: dict) -> dict:
+        with self._lock:
+            if self._prior is None:
+                from psreg_jax.priors.sources import ModelPrior
+
+                self._prior = ModelPrior.load(self.checkpoint)
+            prior = self._prior(sample["ref_points"], sample["src_points"])
+        return {**sample, "prior_transform": prior}
+
+
+def sample_prior(pair, sample: dict, t: np.ndarray, rng: np.random.Generator, cfg: Config) -> tuple[dict | None, bool]:
     """The training prior of a pair (prior.train_source) as prior arrays, and whether PEAL's
     safeguard replaced it by the ground truth."""
     source = cfg.prior.train_source
@@ -76,9 +133,11 @@ def sample_prior(pair, t: np.ndarray, rng: np.random.Generator, cfg: Config) -> 
         return None, False
     if source == "gt":
         prior_t, replaced = training_prior(pair, t, t, cfg.prior)
-    else:  # noisy_gt: imperfect or wrong on purpose, so no safeguard
+    elif source == "noisy_gt":  # imperfect or wrong on purpose, so no safeguard
         prior_t, replaced = noisy_prior(t, rng, cfg.prior.noise_deg, cfg.prior.noise_trans,
                                         cfg.prior.noise_outlier), False
+    else:  # file / model: the first model's estimate, in this (augmented) sample's frame
+        prior_t, replaced = training_prior(pair, np.asarray(sample["prior_transform"], np.float64), t, cfg.prior)
     return prior_arrays(pair, prior_t, cfg.prior), replaced
 
 
@@ -99,7 +158,7 @@ def preprocess(sample: dict, rng: np.random.Generator, cfg: Config) -> dict:
           "gt_overlaps": np.zeros(g, np.float32), "gt_mask": np.arange(g) < n}
     gt["gt_ref_idx"][:n], gt["gt_src_idx"][:n], gt["gt_overlaps"][:n] = corr.ref_idx[:n], corr.src_idx[:n], corr.overlaps[:n]
     ref_t, src_t, valid_t = sample_node_targets(corr, rng, d.num_targets, d.target_overlap)
-    prior, replaced = sample_prior(pair, t, rng, cfg)
+    prior, replaced = sample_prior(pair, sample, t, rng, cfg)
     targets = TrainTargets(transform=t.astype(np.float32), target_ref_idx=ref_t, target_src_idx=src_t,
                            target_mask=valid_t, **gt)
     return {"pair": pair, "prior": prior, "targets": targets, "index": int(sample.get("index", -1)),
@@ -132,10 +191,14 @@ def make_dataset(source, cfg: Config, train: bool = True, shuffle: bool = True,
     if train and shuffle:
         ds = ds.shuffle()
     ds = ds.repeat(num_epochs) if train else ds
-    ds = ds.random_map(lambda i, rng: load_sample(source, int(i), rng if train else None))
+    # the first model's prior: read with the pair (file), or computed on the augmented pair (model);
+    # inside the same maps, so that every source gets the same per-element random streams
+    with_file = FilePriors(cfg.prior.file_root) if cfg.prior.train_source == "file" else (lambda s: s)
+    with_model = ModelPriors(cfg.prior.model_checkpoint) if cfg.prior.train_source == "model" else (lambda s: s)
+    ds = ds.random_map(lambda i, rng: with_file(load_sample(source, int(i), rng if train else None)))
     if train and d.augment:
         ds = ds.random_map(lambda s, rng: augment(s, rng, d.rotation, d.noise))
-    ds = ds.random_map(lambda s, rng: preprocess(s, rng, cfg))
+    ds = ds.random_map(lambda s, rng: preprocess(with_model(s), rng, cfg))
     if count > 1:
         ds = ds[index::count]
     ds = ds.batch(d.batch_size // count, drop_remainder=train, batch_fn=lambda els: collate(els, cfg.bucket))

@@ -28,7 +28,7 @@ from psreg_jax.geometry.correspondences import (
 )
 
 
-TRAIN_SOURCES = ("none", "gt", "noisy_gt")
+TRAIN_SOURCES = ("none", "gt", "noisy_gt", "file", "model")
 EVAL_SOURCES = ("none", "identity", "gt", "file", "model", "fpfh")
 
 
@@ -41,7 +41,11 @@ class PriorConfig:
     max_correspondences: int = 2048
     anchor_radius: float = 0.0375  # PEAL: fine points with a partner this close are putative overlap
     min_anchor_points: int = 100
-    train_source: str = "none"  # none | gt | noisy_gt (a prior that training pairs carry)
+    # the prior training pairs carry: none | gt | noisy_gt | file (a first model's dumped estimates,
+    # prior.file_root; fixed pairs, 3DMatch format) | model (prior.model_checkpoint run on every
+    # augmented training pair; for datasets that draw crops per epoch). file and model go through
+    # PEAL's safeguard (safeguard_min_points); gt and noisy_gt do not need it.
+    train_source: str = "none"
     # noisy_gt: the ground truth moved by a rotation U[0, noise_deg] and translation U[0, noise_trans]
     # about random axes, replaced by a random motion with probability noise_outlier (priors that are
     # imperfect or wrong, like a first model's or FPFH's)
@@ -49,8 +53,8 @@ class PriorConfig:
     noise_trans: float = 0.1
     noise_outlier: float = 0.3
     eval_source: str = "none"  # none | identity | gt | file | model | fpfh
-    file_root: str = ""  # folder of <scene>/<i>_<j>.npz with estimated_transform
-    model_checkpoint: str = ""  # a psreg-jax export of the prior model (source = model)
+    file_root: str = ""  # folder of <scene>/<i>_<j>.npz with estimated_transform (source = file)
+    model_checkpoint: str = ""  # a psreg-jax export or workdir of the prior model (source = model)
     iterations: int = 1  # passes at evaluation; PEAL/PSReg: 7 (the prior + 6 updates)
     safeguard_min_points: int = 50  # training: fewer prior point matches -> use the ground truth
     safeguard_radius: float = 0.0375
