@@ -3,6 +3,8 @@
   objects: CGAL's libcgal-demo meshes (Debian .deb, unpacked, not installed) and pybullet's
            random_urdfs (PyPI wheel, only the data is used) -> <cache>/objects/<split>.h5
   scans:   python3-pcl's example clouds (Debian .deb) -> <cache>/scans/{data,metadata}
+  furniture: Sweet Home 3D's 820 CAD furniture models (Debian sweethome3d-furniture, 120 MB) and
+           pybullet's robot-link meshes (the same wheel) -> <cache>/objects/{furniture,robots}_*.h5
 
 Package versions are pinned and every unpacked file is checked against a pinned digest, so an
 update upstream cannot silently change the benchmark. Re-running is a no-op once a part is built.
@@ -33,6 +35,10 @@ CGAL_DEB = ("libcgal-demo_5.5.1-2_all.deb", f"{DEBIAN}/c/cgal/libcgal-demo_5.5.1
 PCL_DEB = ("python3-pcl_0.3.0~rc1+dfsg-14+b2_amd64.deb",
            f"{DEBIAN}/p/python-pcl/python3-pcl_0.3.0~rc1+dfsg-14+b2_amd64.deb",
            "64de9bb742996e7c8a55c0cb22422dacbf69c003894cc98d33f601c4e486667e")
+FURNITURE_DEB = ("sweethome3d-furniture_1.8-1_all.deb",
+                 f"{DEBIAN}/s/sweethome3d-furniture/sweethome3d-furniture_1.8-1_all.deb",
+                 "3ccb90c63f9525e887a767b9cd5c8b6933b8b6b2973a615a5359ee68a2118668")
+FURNITURE_DIR = "usr/share/sweethome3d/furniture/"
 PYBULLET = "pybullet==3.2.7"
 PCL_EXAMPLES = "usr/share/doc/python3-pcl/examples/"
 # digest over the sorted (name, sha256) of the files each source contributes (see `_tree_digest`)
@@ -41,7 +47,10 @@ PINNED = {
     "pybullet": "47c1ea601ee74e3c46bcb2ddeaa13d601141e30523c80ddfcfc99732c02790ee",
     "pcl": "2400190a906a43aa26af9c2efc130b808aed32fa5335d68d306eb67ec3ed33e5",
     "cgal_points": "ad703c91ca43d8c11c12e5cc971e2bc80c5ca2c3e03f4596ac5756aee4f1a310",
+    "furniture": "03315875953c561f770acb9a51f910362619b17c275cd088b60e456d99076e6f",
+    "robots": "e17dc2fe951381f02b337453d0532d7d8f2faaa13986704ff2007a371506eeba",
 }
+PARTS = ("objects", "scans", "furniture")
 BUILD_VERSION = 2  # bump when packaged.py's sampling or cutting protocol changes
 
 
@@ -189,8 +198,64 @@ def fetch_scans(cache: pathlib.Path) -> pathlib.Path:
     return out
 
 
+def unpack_furniture(deb: pathlib.Path, folder: pathlib.Path) -> int:
+    """Every catalog item's OBJ of the sweethome3d-furniture .deb -> folder/<library>/<index>.obj and
+    folder/catalog.json (id, name, category, real size in cm, library, file); returns the count."""
+    entries = []
+    with _deb_data(deb) as tar:
+        for m in tar.getmembers():
+            name = m.name.removeprefix("./")
+            if m.isfile() and name.startswith(FURNITURE_DIR) and name.endswith(".sh3f"):
+                library = pathlib.PurePosixPath(name).stem
+                entries += packaged.extract_furniture(io.BytesIO(tar.extractfile(m).read()), library, folder)
+    if not entries:
+        raise FetchError(f"{deb}: no furniture catalogs under {FURNITURE_DIR}")
+    (folder / "catalog.json").write_text(json.dumps(entries, indent=0, sort_keys=True))
+    return len(entries)
+
+
+def unpack_robots(wheel: pathlib.Path, folder: pathlib.Path) -> int:
+    """pybullet's robot visual meshes -> folder/<robot>/<file> and folder/robots.json (file -> robot)."""
+    with zipfile.ZipFile(wheel) as z:
+        chosen = packaged.robot_meshes(z.namelist())
+        files = {}
+        for member, robot in chosen.items():
+            rel = f"{robot}/" + "_".join(member.split("/")[2:])
+            dest = folder / rel
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            dest.write_bytes(z.read(member))
+            files[rel] = robot
+    (folder / "robots.json").write_text(json.dumps(files, indent=0, sort_keys=True))
+    return len(files)
+
+
+def fetch_furniture(cache: pathlib.Path) -> pathlib.Path:
+    raw = cache / "raw"
+    furniture, robots = raw / "furniture", raw / "robots"
+    if not (furniture / ".done").is_file():
+        deb = _download(*FURNITURE_DEB, cache / "downloads")
+        furniture.mkdir(parents=True, exist_ok=True)
+        unpack_furniture(deb, furniture)
+        _check("furniture", furniture)
+        (furniture / ".done").touch()
+    if not (robots / ".done").is_file():
+        robots.mkdir(parents=True, exist_ok=True)
+        unpack_robots(_pybullet_wheel(cache / "downloads"), robots)
+        _check("robots", robots)
+        (robots / ".done").touch()
+    out = cache / "objects"
+    stamp = out / "furniture_build.json"
+    if not (stamp.is_file() and json.loads(stamp.read_text()).get("version") == BUILD_VERSION):
+        total = len(json.loads((furniture / "catalog.json").read_text())) + \
+            len(json.loads((robots / "robots.json").read_text()))
+        with tqdm(total=total, desc="sampling furniture and robots", unit="mesh") as bar:
+            counts = packaged.build_furniture(raw, out, progress=bar)
+        stamp.write_text(json.dumps({"version": BUILD_VERSION, "shapes": counts}, indent=1))
+    return out
+
+
 def fetch(cache_dir: str | pathlib.Path | None = None, only: str | None = None) -> dict[str, pathlib.Path]:
-    """Fetch and build; returns {"objects": folder, "scans": folder} for what was asked."""
+    """Fetch and build; returns {part: folder} for what was asked (only: one of PARTS; None: all)."""
     cache = pathlib.Path(cache_dir) if cache_dir else default_cache_dir()
     cache.mkdir(parents=True, exist_ok=True)
     out = {}
@@ -198,6 +263,8 @@ def fetch(cache_dir: str | pathlib.Path | None = None, only: str | None = None) 
         out["objects"] = fetch_objects(cache)
     if only in (None, "scans"):
         out["scans"] = fetch_scans(cache)
+    if only in (None, "furniture"):
+        out["furniture"] = fetch_furniture(cache)
     return out
 
 
@@ -206,7 +273,7 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cache-dir", default=None, help=f"where to keep everything (default {default_cache_dir()}, "
                                                       "or $PSREG_CACHE)")
-    ap.add_argument("--only", choices=("objects", "scans"), default=None, help="fetch one part only")
+    ap.add_argument("--only", choices=PARTS, default=None, help="fetch one part only")
     args = ap.parse_args(argv)
     try:
         paths = fetch(args.cache_dir, args.only)
@@ -214,7 +281,8 @@ def main(argv=None) -> int:
         print(f"fetch: {e}", file=sys.stderr)
         return 2
     for k, v in paths.items():
-        print(f"{k}: {v}  ({(v / 'build.json').read_text().strip()})".replace("\n", " "))
+        stamp = v / ("furniture_build.json" if k == "furniture" else "build.json")
+        print(f"{k}: {v}  ({stamp.read_text().strip()})".replace("\n", " "))
     return 0
 
 

@@ -3,7 +3,14 @@
 Objects (ModelNet-style): every mesh is sampled like ModelNet's HDF5 files (2048 area-weighted
 surface points with face normals, seed = mesh index, centred and scaled into the unit sphere)
 and written in the `modelnet40_ply_hdf5_2048` format, so the ModelNet protocols apply unchanged.
-Split: pybullet random_urdfs 000-799 train, 800-899 val, 900-999 test; CGAL meshes test_cgal.
+Splits, always by whole model:
+  train / val / test       pybullet's procedural random_urdfs blobs 000-799 / 800-899 / 900-999;
+  test_cgal                CGAL's real meshes (the out-of-distribution test);
+  furniture_{train,val,test}  Sweet Home 3D's 820 real CAD furniture models (5 libraries) outside
+                           FURNITURE_HELDOUT, 85 / 5 / 10 % by a hash of the model id; label = category;
+  furniture_test_category  every model of the held-out categories (never seen in any other split);
+  robots_{train,val,test}  pybullet's real robot-link meshes, whole robots per split (ROBOT_SPLITS).
+Splits join with "+" (data.train_split = "furniture_train+robots_train+train").
 
 Scans (3DMatch-like), the cutting protocol:
   1. a PCL example cloud, non-finite points dropped, voxelised at 2.5 cm (grid centroids);
@@ -49,7 +56,18 @@ CGAL_OBJECTS = (
     "triceratops.off", "turbine.off",
 )
 PYBULLET_SPLITS = {"train": range(0, 800), "val": range(800, 900), "test": range(900, 1000)}
-OBJECT_SPLITS = ("train", "val", "test", "test_cgal")
+# Sweet Home 3D furniture: categories held out whole (test_furniture_category), libraries in the .deb
+FURNITURE_HELDOUT = ("Bathroom", "Lights", "Vehicles")
+FURNITURE_LIBRARIES = ("BlendSwap-CC-0", "BlendSwap-CC-BY", "KatorLegaz", "Reallusion", "Scopia")
+FURNITURE_SPLITS = ("furniture_train", "furniture_val", "furniture_test", "furniture_test_category")
+# pybullet_data robots (folder -> split); visual meshes only (collision / VHACD / low-res copies left out)
+ROBOT_SPLITS = {
+    "laikago": "robots_train", "xarm": "robots_train", "kuka_iiwa": "robots_train", "racecar": "robots_train",
+    "quadruped": "robots_train", "differential": "robots_train", "aliengo": "robots_train",
+    "mini_cheetah": "robots_train", "gripper": "robots_train", "a1": "robots_val",
+    "franka_panda": "robots_test", "husky": "robots_test", "bicycle": "robots_test",
+}
+OBJECT_SPLITS = ("train", "val", "test", "test_cgal", *FURNITURE_SPLITS, "robots_train", "robots_val", "robots_test")
 
 # name -> (file under the PCL examples folder, split, centre: "origin" | "centroid")
 SCAN_SCENES = {
@@ -123,20 +141,146 @@ def build_objects(raw: pathlib.Path, out: pathlib.Path, progress=None) -> dict[s
 
 def packaged_objects(root: str | pathlib.Path, split: str, protocol: ModelNetProtocol = ModelNetProtocol(),
                      deterministic: bool | None = None) -> ShapePairs:
-    """Registration pairs over the packaged objects (`python -m psreg_jax.data.fetch --only objects`)."""
+    """Registration pairs over the packaged objects (`python -m psreg_jax.data.fetch --only objects`;
+    the furniture_* and robots_* splits: `--only furniture`); "a+b" joins splits."""
     import h5py
 
-    if split not in OBJECT_SPLITS:
-        raise ValueError(f"unknown packaged-objects split {split!r}; expected one of {OBJECT_SPLITS}")
-    path = pathlib.Path(root) / f"{split}.h5"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} not found; run `python -m psreg_jax.data.fetch --only objects` "
-                                f"(or point data.root at its objects/ folder)")
-    data = read_modelnet_h5([path])
-    with h5py.File(path, "r") as h:
-        names = [n.decode() for n in h["name"][()]] if "name" in h else None
-    det = (split != "train") if deterministic is None else deterministic
-    return ShapePairs(data["points"], data["labels"], protocol, names, deterministic=det)
+    parts = split.split("+")
+    for part in parts:
+        if part not in OBJECT_SPLITS:
+            raise ValueError(f"unknown packaged-objects split {part!r}; expected one of {OBJECT_SPLITS} "
+                             f"(joined with '+')")
+    points, labels, names = [], [], []
+    for part in parts:
+        path = pathlib.Path(root) / f"{part}.h5"
+        if not path.is_file():
+            which = "furniture" if part.startswith(("furniture", "robots")) else "objects"
+            raise FileNotFoundError(f"{path} not found; run `python -m psreg_jax.data.fetch --only {which}` "
+                                    f"(or point data.root at its objects/ folder)")
+        data = read_modelnet_h5([path])
+        with h5py.File(path, "r") as h:
+            part_names = [n.decode() for n in h["name"][()]] if "name" in h else [""] * len(data["points"])
+        points.append(data["points"]), labels.append(data["labels"]), names.extend(part_names)
+    det = (not any(p.endswith("train") for p in parts)) if deterministic is None else deterministic
+    return ShapePairs(np.concatenate(points), np.concatenate(labels), protocol, names, deterministic=det)
+
+
+# ---- Sweet Home 3D furniture and pybullet robots
+
+def read_catalog(text: str) -> list[dict]:
+    """A Sweet Home 3D PluginFurnitureCatalog.properties (Java properties, latin-1 with \\uXXXX
+    escapes) -> one dict per item: index, id, name, category, model (path in the .sh3f zip) and the
+    real width / depth / height in cm."""
+    import re
+
+    props: dict[str, str] = {}
+    lines = text.splitlines()
+    i = 0
+    while i < len(lines):
+        line = lines[i].strip()
+        while line.endswith("\\") and i + 1 < len(lines):  # a continued value
+            i += 1
+            line = line[:-1] + lines[i].strip()
+        i += 1
+        if not line or line[0] in "#!" or "=" not in line:
+            continue
+        key, value = line.split("=", 1)
+        props[key.strip()] = re.sub(r"\\u([0-9a-fA-F]{4})", lambda m: chr(int(m.group(1), 16)), value.strip())
+    items = []
+    for key in sorted((k for k in props if re.fullmatch(r"model#\d+", k)), key=lambda k: int(k.split("#")[1])):
+        n = key.split("#")[1]
+        try:
+            size = [float(props[f"{d}#{n}"]) for d in ("width", "depth", "height")]
+        except (KeyError, ValueError):
+            size = [float("nan")] * 3
+        items.append({"index": int(n), "id": props.get(f"id#{n}", f"item{n}"), "name": props.get(f"name#{n}", ""),
+                      "category": props.get(f"category#{n}", ""), "model": props[key].lstrip("/"),
+                      "width": size[0], "depth": size[1], "height": size[2]})
+    return items
+
+
+def extract_furniture(sh3f, library: str, out: pathlib.Path) -> list[dict]:
+    """The OBJ of every catalog item of one .sh3f zip (path or file object) -> out/<library>/<index>.obj;
+    returns the catalog entries (plus library and file)."""
+    import zipfile
+
+    with zipfile.ZipFile(sh3f) as z:
+        items = read_catalog(z.read("PluginFurnitureCatalog.properties").decode("latin-1"))
+        folder = out / library
+        folder.mkdir(parents=True, exist_ok=True)
+        entries = []
+        for item in items:
+            if not item["model"].lower().endswith(".obj"):
+                continue
+            dest = folder / f"{item['index']:04d}.obj"
+            dest.write_bytes(z.read(item["model"]))
+            entries.append({**item, "library": library, "file": f"{library}/{dest.name}"})
+    return entries
+
+
+def furniture_split(entry: dict) -> str:
+    """Held-out categories -> furniture_test_category; else 85 / 5 / 10 % train / val / test by a
+    hash of library and id (stable whatever else the catalog holds)."""
+    import hashlib
+
+    if entry["category"] in FURNITURE_HELDOUT:
+        return "furniture_test_category"
+    u = int(hashlib.sha256(f"{entry['library']}/{entry['id']}".encode()).hexdigest()[:8], 16) / 2 ** 32
+    return "furniture_train" if u < 0.85 else "furniture_val" if u < 0.90 else "furniture_test"
+
+
+def robot_meshes(names) -> dict[str, str]:
+    """pybullet_data member names -> {member: robot} for the visual meshes of ROBOT_SPLITS' robots:
+    collision / VHACD / low-res copies dropped, one file per (robot, link) with .obj before .stl."""
+    chosen: dict[tuple, str] = {}
+    for name in sorted(names):
+        parts = name.split("/")
+        if len(parts) < 3 or parts[0] != "pybullet_data" or parts[1] not in ROBOT_SPLITS:
+            continue
+        low = name.lower()
+        if not low.endswith((".obj", ".stl")) or any(w in low for w in ("collision", "vhacd", "lores")):
+            continue
+        key = (parts[1], pathlib.PurePosixPath(low).stem)
+        if key not in chosen or (low.endswith(".obj") and not chosen[key].lower().endswith(".obj")):
+            chosen[key] = name
+    return {member: key[0] for key, member in chosen.items()}
+
+
+def build_furniture(raw: pathlib.Path, out: pathlib.Path, progress=None) -> dict[str, int]:
+    """Sample raw/furniture (catalog.json + OBJs) and raw/robots (robots.json + meshes) into
+    out/<split>.h5 for FURNITURE_SPLITS and the robot splits; returns shapes per split."""
+    import json
+
+    out.mkdir(parents=True, exist_ok=True)
+    catalog = json.loads((raw / "furniture" / "catalog.json").read_text())
+    categories = sorted({e["category"] for e in catalog})
+    sources: dict[str, list] = {s: [] for s in (*FURNITURE_SPLITS, "robots_train", "robots_val", "robots_test")}
+    for e in catalog:
+        sources[furniture_split(e)].append((raw / "furniture" / e["file"], categories.index(e["category"]),
+                                            f"{e['library']}/{e['id']}"))
+    robots = json.loads((raw / "robots" / "robots.json").read_text())
+    names = sorted(ROBOT_SPLITS)
+    for file, robot in sorted(robots.items()):
+        sources[ROBOT_SPLITS[robot]].append((raw / "robots" / file, names.index(robot), file))
+    counts = {}
+    for split, files in sources.items():
+        pts, nrm, labels, ids, skipped = [], [], [], [], []
+        for k, (f, label, name) in enumerate(files):
+            try:
+                p, n = sample_mesh(f, seed=k)
+            except (ValueError, FileNotFoundError) as e:
+                skipped.append(str(e))
+                continue
+            pts.append(p), nrm.append(n), labels.append(label), ids.append(name)
+            if progress is not None:
+                progress.update(1)
+        if skipped:
+            warnings.warn(f"objects/{split}: skipped {len(skipped)} mesh(es): {'; '.join(skipped[:5])}", stacklevel=2)
+        if not pts:
+            raise ValueError(f"objects/{split}: no readable mesh")
+        write_shapes_h5(out / f"{split}.h5", np.stack(pts), np.stack(nrm), np.asarray(labels), ids)
+        counts[split] = len(pts)
+    return counts
 
 
 def _random_pose(rng: np.random.Generator) -> np.ndarray:
