@@ -1,0 +1,54 @@
+"""experiments/ablation.py at a tiny budget: the prior model first, its priors in the other rows'
+training, every row evaluated with the iterative passes, routing for the MoE rows, and a rerun
+that resumes instead of retraining."""
+
+import json
+import pathlib
+import sys
+
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "experiments"))
+
+
+@pytest.mark.slow
+def test_ablation_runs_at_a_tiny_budget_and_resumes(tmp_path, capsys):
+    import ablation
+
+    args = ["--config", str(REPO / "configs" / "test.py"), "--max-steps", "2", "--rows", "ordered",
+            "--eval-pairs", "2", "--routing-pairs", "1", "--out", str(tmp_path), "--set", "model.blocks=('self','cross')",
+            "--set", "data.eval_splits=('val',)", "--set", "train.ckpt_every=2"]
+    assert ablation.main(args) == 0
+    rows = json.loads((tmp_path / "ablation.json").read_text())
+    assert [r["row"] for r in rows] == ["geotransformer", "ordered"]  # the prior model always first
+    for r in rows:
+        assert r["seed"] == 0 and r["steps"] == 2 and set(r["metrics"]) == {"val"}
+        methods = r["metrics"]["val"]
+        assert f"{r['row']} (LGR)" in methods and all(m["pairs"] == 2 for m in methods.values())
+    assert "routing" in rows[1] and "routing" not in rows[0]
+    layer = next(iter(rows[1]["routing"].values()))
+    assert 0.0 <= layer["gt_pairs_same_expert"] <= 1.0 and 0.0 < layer["chance_same_expert"] <= 1.0
+    # the other rows trained on the first model's priors, computed on the fly (synthetic pairs
+    # are drawn per epoch), with the safeguard's rate logged
+    metrics = [json.loads(l) for l in open(tmp_path / "ordered_s0" / "metrics.jsonl")]
+    assert all("prior_safeguard_rate" in m for m in metrics)
+    saved = json.loads((tmp_path / "ordered_s0" / "config.json").read_text())
+    assert saved["prior"]["train_source"] == "model"
+    assert saved["prior"]["model_checkpoint"].endswith("geotransformer_s0/prior_model.psreg")
+    md = (tmp_path / "ablation.md").read_text()
+    assert "| ordered | 0 | 2 |" in md and "routing" in md
+    before = {p: p.stat().st_mtime_ns for p in tmp_path.rglob("row.json")}
+    capsys.readouterr()
+    assert ablation.main(args) == 0  # everything done: nothing retrained or re-evaluated
+    assert "training in" not in capsys.readouterr().out
+    assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("row.json")} == before
+
+
+def test_ablation_flags_are_checked():
+    import ablation
+
+    with pytest.raises(SystemExit):
+        ablation.main(["--out", "x"])  # neither --budget-min nor --max-steps
+    budget = ablation.Budget(pathlib.Path("/nonexistent"))
+    assert budget.spent == 0.0
