@@ -44,6 +44,45 @@ def test_sinkhorn_prefers_the_high_scores():
     assert np.all(np.argmax(p[:4, :4], axis=1) == np.arange(4)) and np.diag(p)[:4].min() > 0.9
 
 
+def _sinkhorn_loss_grads(backward, scores, rows, cols, weights, alpha):
+    def loss(s, a):
+        out = log_optimal_transport(s, rows, cols, a, 30, backward=backward)
+        valid = jnp.pad(rows, ((0, 0), (0, 1)), constant_values=True)[:, :, None] \
+            & jnp.pad(cols, ((0, 0), (0, 1)), constant_values=True)[:, None, :]
+        return jnp.sum(jnp.where(valid, out * weights, 0.0))  # the losses read valid slots only
+
+    return jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))(scores, alpha)
+
+
+@settings(max_examples=8, deadline=None)
+@given(seed=st.integers(0, 10**6), scale=st.sampled_from([0.5, 3.0, 10.0]))
+def test_sinkhorn_custom_vjp_equals_autodiff(seed, scale):
+    """The hand-written backward gives reverse mode's gradients (scores and the dustbin score)
+    on padded patches, including one with no valid row; padded scores get none."""
+    rng = np.random.default_rng(seed)
+    p, k = 4, 7
+    scores = jnp.asarray(rng.normal(size=(p, k, k)) * scale, jnp.float32)
+    rows = jnp.asarray(rng.random((p, k)) < 0.7).at[0].set(False)
+    cols = jnp.asarray(rng.random((p, k)) < 0.8)
+    weights = jnp.asarray(rng.normal(size=(p, k + 1, k + 1)), jnp.float32)
+    alpha = jnp.float32(rng.normal())
+    (ref_loss, (ref_ds, ref_da)) = _sinkhorn_loss_grads("autodiff", scores, rows, cols, weights, alpha)
+    for backward in ("custom", "remat"):
+        loss, (ds, da) = _sinkhorn_loss_grads(backward, scores, rows, cols, weights, alpha)
+        assert float(loss) == pytest.approx(float(ref_loss), rel=1e-6, abs=1e-5)
+        tol = 1e-5 * max(float(jnp.max(jnp.abs(ref_ds))), 1.0)
+        np.testing.assert_allclose(np.asarray(ds), np.asarray(ref_ds), rtol=0, atol=tol)
+        assert float(da) == pytest.approx(float(ref_da), rel=1e-4, abs=1e-4)
+    pad = ~(np.asarray(rows)[:, :, None] & np.asarray(cols)[:, None, :])
+    assert np.all(np.asarray(ds)[pad] == 0.0) and float(jnp.max(jnp.abs(ref_ds))) > 0
+
+
+def test_sinkhorn_rejects_an_unknown_backward():
+    ones = jnp.ones((1, 2), bool)
+    with pytest.raises(ValueError, match="backward = 'fast'"):
+        log_optimal_transport(jnp.zeros((1, 2, 2)), ones, ones, 1.0, 3, backward="fast")
+
+
 # ---------------------------------------------------------------- Procrustes and LGR
 
 

@@ -1,7 +1,7 @@
 """The fast training step computes the same loss and gradients as the straightforward one.
 
-Fast: the structure embedding built once and shared by the self blocks, Sinkhorn iterations
-rematerialised in the backward pass. Blocked: the embedding recomputed per row block under
+Fast: the structure embedding built once and shared by the self blocks, Sinkhorn through its
+hand-written VJP. Blocked: the embedding recomputed per row block under
 jax.checkpoint (large clouds). Straightforward: the embedding recomputed by every self block, all
 rows at once, and reverse mode through the stored Sinkhorn iterations. One fixed batch of the
 test config (PSMoE with a prior), compared within float32 noise.
@@ -65,7 +65,7 @@ def test_fast_step_equals_the_straightforward_step(fixed_batch, monkeypatch):
     assert n_coarse > 16, "the blocked variant must really use several row blocks"
     fast = _loss_and_grads(_config(), batch, state)
     blocked = _loss_and_grads(_config("model.embedding_memory_mb=0"), batch, state)
-    monkeypatch.setattr(geotransformer, "log_optimal_transport", functools.partial(log_optimal_transport, remat=False))
+    monkeypatch.setattr(geotransformer, "log_optimal_transport", functools.partial(log_optimal_transport, backward="autodiff"))
     plain = _loss_and_grads(_config("model.embedding_memory_mb=0", f"model.attention_block_rows={n_coarse}"),
                             batch, state)
 

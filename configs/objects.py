@@ -1,0 +1,31 @@
+"""The shipped object model: the demo architecture trained long on real CAD shapes.
+
+Packaged Sweet Home 3D furniture + pybullet robot meshes (`python -m psreg_jax.data.fetch --only
+furniture`), ModelNet protocol crops (p_keep 0.7) drawn per epoch, whole models held out
+(`furniture_val`, `furniture_test`) and the CGAL meshes as the out-of-distribution test. Training
+priors as the demo's (the ground truth perturbed up to 15 deg / 0.1, or a random motion 30 % of
+the time); at evaluation the prior is FPFH + RANSAC, then the model's own estimate. Resumable:
+rerun the same command on the same workdir and it continues (`train.max_seconds` per run).
+
+    python -m psreg_jax.train --config=configs/objects.py --workdir=runs/objects
+"""
+
+import pathlib
+
+from psreg_jax.config import load_config_file
+
+
+def get_config():
+    c = load_config_file(pathlib.Path(__file__).with_name("demo.py"))
+    c.name = "objects"
+    c.data.train_split = "furniture_train+robots_train"
+    c.data.val_split = "furniture_val"
+    c.data.eval_splits = ("furniture_test", "test_cgal")
+    c.optim.warmup_steps = 500
+    c.train.num_steps = 30000  # the cosine schedule's length; several runs of max_seconds get there
+    c.train.max_seconds = 2 * 3600.0
+    c.train.ckpt_every = 500
+    c.train.eval_every = 1000
+    c.train.eval_pairs = 34  # all of furniture_val
+    c.train.log_every = 50
+    return c
