@@ -217,16 +217,37 @@ class Checkpoints:
         best_json = workdir / "best.json"
         self.best_loss = json.loads(best_json.read_text())["val_loss"] if best_json.is_file() else math.inf
 
-    def restore(self, state: TrainState, shardings=None):
-        """(state, this process's iterator state, step) of the latest checkpoint, or None."""
+    def latest_step(self) -> int | None:
         self.manager.wait_until_finished()
-        latest = self.manager.latest_step()
+        return self.manager.latest_step()
+
+    def abstract_state(self, tx) -> TrainState | None:
+        """The latest checkpoint's TrainState as ShapeDtypeStructs, read from its metadata (params and
+        constants as stored, the optimizer state's structure from tx): a resumed run needs no model
+        init (its trace and compile were ~6 s of the restart at the demo size). None: no checkpoint."""
+        latest = self.latest_step()
+        if latest is None:
+            return None
+        from etils import epath
+
+        tree = ocp.StandardCheckpointHandler().metadata(epath.Path(self.manager.directory) / str(latest) / "state")
+        tree = getattr(tree, "tree", tree)
+        sds = lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype)  # noqa: E731
+        is_meta = lambda m: hasattr(m, "shape") and hasattr(m, "dtype")  # noqa: E731
+        params = jax.tree.map(sds, dict(tree["params"]), is_leaf=is_meta)
+        constants = jax.tree.map(sds, dict(tree.get("constants") or {}), is_leaf=is_meta)
+        return TrainState(jax.ShapeDtypeStruct((), jnp.int32), params, constants, jax.eval_shape(tx.init, params))
+
+    def restore(self, state: TrainState, shardings=None):
+        """(state, this process's iterator state, step) of the latest checkpoint, or None. `state`:
+        arrays or ShapeDtypeStructs of the expected structure."""
+        latest = self.latest_step()
         if latest is None:
             return None
         if shardings is None:
-            target = jax.tree.map(np.asarray, state)
+            target = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), state)
         else:
-            target = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(np.shape(x), np.asarray(x).dtype, sharding=s),
+            target = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=s),
                                   state, shardings)
         restored = self.manager.restore(latest, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(target), data=ocp.args.JsonRestore()))
@@ -410,11 +431,14 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, progress: bool = Tru
     steps_per_epoch = cfg.optim.steps_per_epoch or math.ceil(len(source) / cfg.data.batch_size)
     tx = make_optimizer(cfg, steps_per_epoch)
     it = iter(dataset)
-    first = next(it)
-    state = initial_state(cfg, first, tx)
-    shardings = distributed.state_shardings(state, mesh)
     distributed.synchronize("checkpoints")  # orbax's first collective comes next
     ckpt = Checkpoints(workdir, cfg.train.max_to_keep)
+    state = ckpt.abstract_state(tx)  # resuming: the structure from the checkpoint, no model init
+    first = None
+    if state is None:
+        first = next(it)
+        state = initial_state(cfg, first, tx)
+    shardings = distributed.state_shardings(state, mesh)
     restored = ckpt.restore(state, shardings)
     if restored is not None:
         state, data_state, latest = restored

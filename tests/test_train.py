@@ -5,6 +5,8 @@ import json
 import subprocess
 import sys
 
+import jax
+import numpy as np
 import pytest
 
 from psreg_jax.config import load_config_file
@@ -55,7 +57,8 @@ def test_a_diverging_step_stops_with_step_and_batch_and_keeps_the_last_good_chec
     assert (tmp_path / "checkpoints" / "1").is_dir() and not (tmp_path / "checkpoints" / "2").exists()
 
 
-def test_logging_validation_best_checkpoint_and_the_resumed_message(tmp_path, capsys):
+def test_logging_validation_best_checkpoint_and_the_resumed_message(tmp_path, capsys, monkeypatch):
+    import psreg_jax.trainer as trainer
     from psreg_jax.checkpoints import restore_workdir
 
     c = load_config_file(REPO / "configs" / "test.py")
@@ -80,10 +83,18 @@ def test_logging_validation_best_checkpoint_and_the_resumed_message(tmp_path, ca
     best_step = min(val, key=lambda v: v["loss"])["step"]
     assert json.loads((tmp_path / "best.json").read_text())["step"] == best_step
     assert restore_workdir(tmp_path, best=True)[2] == best_step
-    # a second run on the finished workdir says that it resumed
+    # a second run on the finished workdir says that it resumed, takes the state's structure from
+    # the checkpoint (no model init) and continues from the saved weights
+    saved = restore_workdir(tmp_path)[0]
+    monkeypatch.setattr(trainer, "initial_state", lambda *a: pytest.fail("a resumed run initialised the model"))
     c.train.num_steps = 4
-    train_and_evaluate(c, tmp_path, progress=False)
+    again = train_and_evaluate(c, tmp_path, progress=False)
     assert f"resumed from step 3 ({tmp_path.absolute()})" in capsys.readouterr().out
+    assert [r["step"] for r in again["history"]] == [4] and int(again["state"].step) == 4
+    moved = jax.tree.map(lambda a, b: float(np.max(np.abs(np.asarray(a) - np.asarray(b)))),
+                         saved["params"], again["state"].params)
+    # one Adam step (lr 1e-3) from the saved weights; a fresh init would differ by ~0.1 and more
+    assert 0 < max(jax.tree.leaves(moved)) < 1e-2
 
 
 def test_learning_rate_schedules():
