@@ -1,6 +1,8 @@
 """The maths on their own: Sinkhorn marginals, Procrustes, the tabulated embedding, the KPConv shadow
 row, LGR. Each property is checked on small generated inputs (hypothesis where it ranges)."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -44,6 +46,7 @@ def test_sinkhorn_prefers_the_high_scores():
     assert np.all(np.argmax(p[:4, :4], axis=1) == np.arange(4)) and np.diag(p)[:4].min() > 0.9
 
 
+@functools.partial(jax.jit, static_argnums=0)
 def _sinkhorn_loss_grads(backward, scores, rows, cols, weights, alpha):
     def loss(s, a):
         out = log_optimal_transport(s, rows, cols, a, 30, backward=backward)
@@ -51,7 +54,7 @@ def _sinkhorn_loss_grads(backward, scores, rows, cols, weights, alpha):
             & jnp.pad(cols, ((0, 0), (0, 1)), constant_values=True)[:, None, :]
         return jnp.sum(jnp.where(valid, out * weights, 0.0))  # the losses read valid slots only
 
-    return jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))(scores, alpha)
+    return jax.value_and_grad(loss, argnums=(0, 1))(scores, alpha)
 
 
 @settings(max_examples=8, deadline=None)
