@@ -127,6 +127,9 @@ class TrainConfig:
     tensorboard: bool = True
     eval_every: int | None = None  # validate on data.val_split this often; keeps the best checkpoint
     eval_pairs: int = 32  # validation pairs per evaluation (the first ones of the split)
+    # one device: the train step serialized per input shape to WORKDIR/compiled (jax.export), so a
+    # resumed run skips tracing it (psreg_jax/exported_step.py)
+    export_step: bool = True
 
     def __post_init__(self):
         w = "train."

@@ -418,6 +418,20 @@ class DeviceBatches:
         return distributed.global_batch(batch, self.sharding), rate
 
 
+def _train_step(cfg: Config, tx, mesh: Mesh, state: TrainState, workdir: pathlib.Path):
+    """The jitted step; on one device (train.export_step) wrapped so that each input shape's program
+    is traced once per workdir and deserialised by later runs."""
+    step = make_train_step(cfg, tx, mesh, state)
+    if not cfg.train.export_step or jax.process_count() > 1 or jax.device_count() > 1:
+        return step
+    from psreg_jax.exported_step import ExportedStep
+
+    surface = cfg.surface()
+    salt = {k: v for k, v in json.loads(surface.to_json_best_effort()).items() if k not in ("train", "compile_cache")}
+    salt["train.num_steps"] = cfg.train.num_steps  # the schedule's length is part of the program
+    return ExportedStep(step, workdir / "compiled", json.dumps(salt, sort_keys=True, default=str))
+
+
 def train_and_evaluate(config, workdir: str | pathlib.Path, progress: bool = True) -> dict:
     """Train for train.num_steps (resuming from the latest checkpoint in workdir), validating every
     train.eval_every steps when set. `config`: a surface ConfigDict or a typed Config. Under
@@ -449,7 +463,7 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, progress: bool = Tru
             print(f"resumed from step {latest} ({workdir})", flush=True)
     # commit the state to the mesh up front, so step 2 sees the same input signature as step 1
     state = put_state(state, shardings)
-    loop = _Loop(cfg, workdir, make_train_step(cfg, tx, mesh, state), lr_schedule(cfg, steps_per_epoch), ckpt,
+    loop = _Loop(cfg, workdir, _train_step(cfg, tx, mesh, state, workdir), lr_schedule(cfg, steps_per_epoch), ckpt,
                  MetricLog(workdir, cfg.train.tensorboard), Validator(cfg, mesh) if cfg.train.eval_every else None,
                  DeviceBatches(cfg, mesh))
     loop.t_start = t_start

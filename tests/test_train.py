@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -126,3 +127,53 @@ def test_a_workdir_written_before_the_typed_configs_still_resumes(tmp_path):
     (tmp_path / "model_signature.json").write_text(old)
     with pytest.raises(IncompatibleCheckpointError):
         prepare_workdir(translate(load_config_file(REPO / "configs" / "test.py")), tmp_path)
+
+
+def test_a_resumed_run_loads_its_exported_step_and_trains_as_the_first_run_did(tmp_path, monkeypatch):
+    import shutil
+
+    import psreg_jax.trainer as trainer
+
+    c = load_config_file(REPO / "configs" / "test.py")
+    c.model.blocks = ("self", "cross")  # one shape for every pair (configs/test.py), short compiles
+    c.train.num_steps, c.train.ckpt_every, c.train.tensorboard = 3, 1, False
+    first = train_and_evaluate(c, tmp_path, progress=False)
+    assert len(list((tmp_path / "compiled").glob("*.jaxexport"))) == 1
+    for step in (2, 3):  # back to checkpoint 1, as if the run had been killed after it
+        shutil.rmtree(tmp_path / "checkpoints" / str(step))
+    # the resumed process takes the step from the artifact; tracing the loss would fail the test
+    monkeypatch.setattr(trainer, "pair_losses", lambda *a, **k: pytest.fail("the resumed run traced the step"))
+    resumed = train_and_evaluate(c, tmp_path, progress=False)
+    assert [r["step"] for r in resumed["history"]] == [2, 3]
+    np.testing.assert_allclose([r["loss"] for r in resumed["history"]],
+                               [r["loss"] for r in first["history"][1:]], rtol=1e-6)
+    np.testing.assert_allclose([r["grad_norm"] for r in resumed["history"]],
+                               [r["grad_norm"] for r in first["history"][1:]], rtol=1e-6)
+
+
+def test_the_exported_step_computes_what_the_jitted_step_does(tmp_path):
+    from psreg_jax.exported_step import ExportedStep
+
+    def step(state, batch):
+        new = {"w": state["w"] - 0.1 * batch["x"].sum(0), "n": state["n"] + 1}
+        return new, {"loss": jnp.sum(new["w"] ** 2), "mean": jnp.mean(batch["x"])}
+
+    jitted = jax.jit(step, donate_argnums=0)
+    state = {"w": jnp.arange(3.0), "n": jnp.zeros((), jnp.int32)}
+    batch = {"x": jnp.ones((4, 3))}
+    want_state, want = jitted(jax.tree.map(jnp.copy, state), batch)
+    exported = ExportedStep(jitted, tmp_path, salt="a")
+    got_state, got = exported(jax.tree.map(jnp.copy, state), batch)
+    assert got.keys() == want.keys() and exported.loaded == 0
+    for a, b in zip(jax.tree.leaves((got_state, got)), jax.tree.leaves((want_state, want))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # a second process (here: object) with the same salt and shapes loads the artifact
+    again = ExportedStep(jitted, tmp_path, salt="a")
+    np.testing.assert_array_equal(np.asarray(again(jax.tree.map(jnp.copy, state), batch)[1]["loss"]),
+                                  np.asarray(want["loss"]))
+    assert again.loaded == 1
+    # another salt (config) or another shape is another program: a new artifact, not the old one
+    other = ExportedStep(jitted, tmp_path, salt="b")
+    other(jax.tree.map(jnp.copy, state), batch)
+    other(jax.tree.map(jnp.copy, state), {"x": jnp.ones((5, 3))})
+    assert other.loaded == 0 and len(list(tmp_path.glob("*.jaxexport"))) == 3
