@@ -223,8 +223,13 @@ def test_two_processes_train_as_one_resume_after_a_kill_and_load_their_programs_
     assert int(line.split("compile cache: ")[1].split(" hits")[0]) > 0, line
     resumed = _losses(run_dir)
     assert sorted(resumed) == list(range(1, 7))
+    # 2 x 2 devices reduce the gradients in another order than 1 x 4 (float noise ~1e-7), and Adam
+    # turns noise-level gradients into +-lr steps, so the runs drift apart slowly after the first
+    # steps (measured: equal to 6 digits through the first resumed step, then 2e-6, 1e-4, 2e-5
+    # relative); another batch order or a wrong restore differs by several per cent
     for step in resumed:
-        assert resumed[step] == pytest.approx(reference[step], rel=1e-5), step
+        assert resumed[step] == pytest.approx(reference[step], rel=1e-3), step
+    assert resumed[1] == pytest.approx(reference[1], rel=1e-6)
     assert len(json.load(open(run_dir / "checkpoints" / "6" / "data" / "metadata"))["processes"]) == 2
 
 
