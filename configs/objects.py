@@ -1,7 +1,8 @@
 """The shipped object model: the demo architecture trained long on real CAD shapes.
 
 Packaged Sweet Home 3D furniture + pybullet robot meshes (`python -m psreg_jax.data.fetch --only
-furniture`), ModelNet protocol crops (p_keep 0.7) drawn per epoch, whole models held out
+furniture`), ModelNet protocol crops drawn per epoch at p_keep 0.5 or 0.7 (one per pair, at random;
+the shipped model's first 3050 steps were 0.7 only), whole models held out
 (`furniture_val`, `furniture_test`) and the CGAL meshes as the out-of-distribution test. Training
 priors as the demo's (the ground truth perturbed up to 15 deg / 0.1, or a random motion 30 % of
 the time); at evaluation the prior is FPFH + RANSAC, then the model's own estimate. Resumable:
@@ -21,11 +22,13 @@ def get_config():
     c.data.train_split = "furniture_train+robots_train"
     c.data.val_split = "furniture_val"
     c.data.eval_splits = ("furniture_test", "test_cgal")
+    c.data.train_p_keep_choices = (0.5, 0.7)  # ModelNet and ModelLoNet crops; validation/test at p_keep
     c.optim.warmup_steps = 500
     c.train.num_steps = 30000  # the cosine schedule's length; several runs of max_seconds get there
     c.train.max_seconds = 2 * 3600.0
     c.train.ckpt_every = 500
     c.train.eval_every = 1000
     c.train.eval_pairs = 34  # all of furniture_val
+    c.train.best_metric = "rre_median"  # what users see; the validation loss tracked it poorly (step 4000)
     c.train.log_every = 50
     return c

@@ -12,7 +12,10 @@ Measured here (`python experiments/bench_train.py --config configs/scans.py --da
 2 cores, nothing else running): 12.6 s per training step on pair 0 (16.7k points), 14.8 GB peak
 RSS, compile 44 s: too slow to train on this CPU (the structure embedding of ~1k superpoints,
 2 x N x N x 128 floats plus its three angle branches, dominates the memory). No scan model ships
-yet; this config is the starting point for one on a faster machine.
+yet; this config is the starting point for one on a faster machine. Measured the same way (one
+run each, a niced training beside it): this config 14.7 s / 14.7 GB; with a sixth stage (0.8 m,
+neighbour limit 36, no ladder) 4.6 s / 4.8 GB per step on pair 0 (a room_lidar pair; the
+tabletop scenes would keep only ~10-20 superpoints there), compile 53 s.
 
     python -m psreg_jax.train --config=configs/scans.py --workdir=runs/scans
 """

@@ -18,7 +18,7 @@ def nb(cells, path):
 
 
 nb([
-    "md:# psreg-jax quickstart\nFetch the packaged real data, register a held-out pair with the shipped demo model, look at the picture.",
+    "md:# psreg-jax quickstart\nFetch the packaged real data, register a held-out pair with the shipped object model (real CAD shapes in the unit sphere), look at the picture.",
     INSTALL,
     """from psreg_jax.data.fetch import fetch
 paths = fetch(only="objects")   # CGAL + pybullet meshes from Debian/PyPI, sampled like ModelNet (cached)
@@ -29,7 +29,7 @@ test = packaged_objects(paths["objects"], "test_cgal")   # held-out real-object 
 sample = test[29]   # the lion
 print(sample["scene"], sample["src_points"].shape, sample["ref_points"].shape)""",
     """import psreg_jax
-result = psreg_jax.register(sample["src_points"], sample["ref_points"])   # the shipped demo model
+result = psreg_jax.register(sample["src_points"], sample["ref_points"])   # model="objects", the default
 print(result.transform.round(3))
 print("valid", result.valid, "inlier ratio", round(result.inlier_ratio, 3), "time", {k: round(v, 2) for k, v in result.timings.items()})""",
     """from psreg_jax.metrics import rotation_error_deg, translation_error

@@ -1,6 +1,7 @@
 """Register your own clouds: `psreg_jax.register(source, target)` and the reusable `Registrar`.
 
-    result = psreg_jax.register("scan_a.ply", "scan_b.ply")        # the shipped demo model
+    result = psreg_jax.register("a.ply", "b.ply")                  # the shipped object model
+    result = psreg_jax.register(a, b, model="scans")               # another shipped model, by name
     result.transform                                               # [4, 4], maps source onto target
 
 Inputs are NumPy [N, 3] arrays or file paths (.ply .pcd .xyz .npy .pth). The work outside `jit`
@@ -22,7 +23,6 @@ from psreg_jax.config import Config, translate
 from psreg_jax.metrics import inlier_ratio
 from psreg_jax.priors.sources import make_prior_source
 
-DEFAULT_CHECKPOINT = pathlib.Path(__file__).parent / "model" / "data" / "demo_packaged_objects.psreg"
 
 
 @dataclasses.dataclass
@@ -74,16 +74,43 @@ class Registrar:
         self._prior_sources: dict = {}
 
     @classmethod
-    def load(cls, checkpoint: str | pathlib.Path | None = None) -> "Registrar":
-        """From a workdir or an export file; None = the demo model shipped in the package."""
-        path = pathlib.Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
-        if not path.exists():
-            raise CheckpointError(f"checkpoint not found: {path}" + (
-                "" if checkpoint is not None else " (the package was installed without its default model)"))
+    def load(cls, checkpoint: str | pathlib.Path | None = None, model: str | None = None) -> "Registrar":
+        """From a workdir or an export file, or a shipped model by name (`psreg_jax.shipped`);
+        neither = the default shipped model ('objects')."""
+        from psreg_jax.shipped import DEFAULT_MODEL, shipped_model_path
+
+        if checkpoint is not None and model is not None:
+            raise ValueError(f"give a checkpoint or a shipped model name, not both (model={model!r}, "
+                             f"checkpoint={str(checkpoint)!r})")
+        if checkpoint is None:
+            model = model or DEFAULT_MODEL
+            path = shipped_model_path(model)
+        else:
+            path = pathlib.Path(checkpoint)
+            if not path.exists():
+                raise CheckpointError(f"checkpoint not found: {path}")
         variables, config, info = load_model(path)
+        if model is not None:
+            info["model"] = model
         reg = cls(variables, config, info)
         reg.check()
         return reg
+
+    def domain_warnings(self, clouds: dict[str, np.ndarray]) -> list[str]:
+        """Warnings for clouds ({what: [N, 3]}) outside the training domain of a shipped model (by
+        its measured radius / spacing, naming the model that fits); for other checkpoints, when the
+        spacing is far from the model's voxel size."""
+        from psreg_jax.io import scale_warning
+        from psreg_jax.shipped import domain_warning
+
+        name = self.info.get("model")
+        out = []
+        for what, pts in clouds.items():
+            w = domain_warning(pts, name, what) if name else scale_warning(
+                pts, self.config.pyramid.init_voxel_size, what)
+            if w:
+                out.append(w)
+        return out
 
     def check(self) -> None:
         """Raise CheckpointError if the weights do not fit the config's architecture."""
@@ -163,14 +190,23 @@ class Registrar:
 _CACHE: dict[str, Registrar] = {}
 
 
-def register(source, target, *, checkpoint=None, params=None, config=None,
-             prior=None, iterations: int | None = None) -> Registration:
+def _domain_warnings(reg: Registrar, source: np.ndarray, target: np.ndarray) -> None:
+    import warnings
+
+    for w in reg.domain_warnings({"source": source, "target": target}):
+        warnings.warn(w, UserWarning, stacklevel=3)
+
+
+def register(source, target, *, model: str | None = None, checkpoint=None, params=None, config=None,
+             prior=None, iterations: int | None = None, scale_check: bool = True) -> Registration:
     """Register `source` onto `target` (arrays [N, 3] or file paths); returns a `Registration`.
 
-    checkpoint: a training workdir or an export file (default: the shipped demo model, trained on
-    packaged objects in the unit sphere; 3DMatch-scale use needs trained or converted weights).
+    model: a shipped model by name, 'objects' (the default: real CAD shapes in the unit sphere) or
+    'scans' (fragments in metres, 2.5 cm voxels); see `psreg_jax.shipped`.
+    checkpoint: a training workdir or an export file instead (3DMatch: trained or converted weights).
     params/config: in-memory variables and their config (surface ConfigDict or typed Config)
     instead of a checkpoint.
+    scale_check: warn (`warnings.warn`) when a cloud is outside the shipped model's training domain.
     prior: 'fpfh' | 'identity' | a [4, 4] array (default: the config's prior.eval_source).
     iterations: prior-guided passes (default: the config's prior.iterations).
     """
@@ -179,15 +215,19 @@ def register(source, target, *, checkpoint=None, params=None, config=None,
     if params is not None:
         if config is None:
             raise ValueError("params given without their config")
+        if model is not None or checkpoint is not None:
+            raise ValueError("params given together with a model name or checkpoint: give one of them")
         reg = Registrar(params if "params" in params else {"params": params}, config)
     else:
-        key = str(checkpoint)
+        key = f"{model}|{checkpoint}"
         if key not in _CACHE:
-            _CACHE[key] = Registrar.load(checkpoint)
+            _CACHE[key] = Registrar.load(checkpoint, model=model)
         reg = _CACHE[key]
     src = load_points(source, "source") if not isinstance(source, np.ndarray) else source
     tgt = load_points(target, "target") if not isinstance(target, np.ndarray) else target
     from psreg_jax.io import check_points
 
     src, tgt = check_points(src, "source"), check_points(tgt, "target")
+    if scale_check and "model" in reg.info:
+        _domain_warnings(reg, src, tgt)
     return reg.register_arrays(tgt, src, prior=prior, iterations=iterations)

@@ -10,12 +10,23 @@ disk instead of recompiling (tens of seconds per shape on a CPU). Where it lives
 
 `CacheStats` counts hits and misses of this process (jax.monitoring events), so a run can say
 whether it compiled or loaded.
+
+`default_xla_flags()` (called first by `train` and `demo`) turns XLA:CPU's YNNPACK library
+fusions off: their thunks load slowly from the cache (the demo train step: 11.4 s to deserialize
+with them, 7.5 s without; a restart's first step 19.6 -> 13.7 s). The price, measured here with a
+niced training beside it: +4-5 s per fresh compile and, on the GeoTransformer 5k step, a few per
+cent (2095-2142 ms with, 2147-2380 without; demo step 705 / 670 ms); inference at 5k points was
+~10 % slower without, so evaluate / register keep XLA's default. PSREG_XLA_FLAGS=off leaves
+$XLA_FLAGS alone; a flag already in $XLA_FLAGS wins.
 """
 
 from __future__ import annotations
 
 import os
 import pathlib
+
+# XLA:CPU flags of our entry points (flag name, value)
+ENTRY_POINT_XLA_FLAGS = (("--xla_cpu_experimental_ynn_fusion_type", ""),)
 
 _HITS = "/jax/compilation_cache/cache_hits"
 _MISSES = "/jax/compilation_cache/cache_misses"
@@ -42,6 +53,19 @@ class CacheStats:
 
         jax.monitoring.register_event_listener(on_event)
         cls._listening = True
+
+
+def default_xla_flags() -> str:
+    """Add ENTRY_POINT_XLA_FLAGS to $XLA_FLAGS (not those it sets already); returns the new value.
+    Effective only before JAX creates its CPU backend, so entry points call it first."""
+    current = os.environ.get("XLA_FLAGS", "")
+    if os.environ.get("PSREG_XLA_FLAGS", "").strip().lower() in ("off", "0", "false", "none"):
+        return current
+    given = {part.split("=", 1)[0] for part in current.split()}
+    extra = [f"{name}={value}" for name, value in ENTRY_POINT_XLA_FLAGS if name not in given]
+    if extra:
+        os.environ["XLA_FLAGS"] = " ".join([current, *extra]).strip()
+    return os.environ.get("XLA_FLAGS", "")
 
 
 def resolve_cache_dir(setting: str | None = "auto") -> pathlib.Path | None:

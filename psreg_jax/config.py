@@ -51,6 +51,8 @@ class DataConfig:
     # ModelNet-style datasets (modelnet, packaged_objects): the registration protocol
     protocol: str = "rpmnet"  # rpmnet (RPM-Net/Predator) | geotransformer
     p_keep: tuple[float, float] = (0.7, 0.7)  # ModelLoNet: (0.5, 0.5)
+    # training split only: each pair draws one keep ratio from these, e.g. (0.5, 0.7); () = p_keep
+    train_p_keep_choices: tuple[float, ...] = ()
     num_points: int = 717
     rotation_deg: float = 45.0
     point_limit: int = 30000
@@ -74,6 +76,8 @@ class DataConfig:
             checks.fail(w + "p_keep", self.p_keep, "must be (src, ref) keep ratios")
         for p in self.p_keep:
             checks.number(w + "p_keep", p, lo=0.0, lo_open=True, hi=1.0)
+        for p in self.train_p_keep_choices:
+            checks.number(w + "train_p_keep_choices", p, lo=0.0, lo_open=True, hi=1.0)
         for name in ("num_points", "point_limit", "synthetic_pairs", "synthetic_points", "batch_size",
                      "max_gt_correspondences", "num_targets"):
             checks.integer_at_least(w + name, getattr(self, name), 1)
@@ -127,6 +131,8 @@ class TrainConfig:
     tensorboard: bool = True
     eval_every: int | None = None  # validate on data.val_split this often; keeps the best checkpoint
     eval_pairs: int = 32  # validation pairs per evaluation (the first ones of the split)
+    # which validation figure picks the best checkpoint (lower is better): loss | rre_median | rte_median
+    best_metric: str = "loss"
     # one device: the train step serialized per input shape to WORKDIR/compiled (jax.export), so a
     # resumed run skips tracing it (psreg_jax/exported_step.py)
     export_step: bool = True
@@ -137,6 +143,7 @@ class TrainConfig:
             checks.integer_at_least(w + name, getattr(self, name), 1)
         checks.positive(w + "max_seconds", self.max_seconds, optional=True)
         checks.integer_at_least(w + "eval_every", self.eval_every, 1, optional=True)
+        checks.choice(w + "best_metric", self.best_metric, ("loss", "rre_median", "rte_median"))
 
 
 @dataclasses.dataclass(frozen=True)

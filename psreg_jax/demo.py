@@ -1,7 +1,8 @@
 """The CPU demo: fetch packaged objects, train the demo config, evaluate against FPFH + RANSAC
-and ICP on the held-out objects, print the table, draw a few registrations.
+and ICP on the held-out objects, and the shipped `objects` model (trained for hours on real CAD
+shapes) on the same real CGAL pairs; print the tables, draw a few registrations.
 
-    python -m psreg_jax.demo [--workdir runs/demo] [--train-minutes 15] [--max-pairs N]
+    python -m psreg_jax.demo [--workdir runs/demo] [--train-minutes 15] [--max-pairs N] [--no-shipped]
 
 Interrupt it at any time; re-running resumes training from the last checkpoint.
 """
@@ -73,8 +74,18 @@ def demo(args, overrides) -> int:
     results = run_evaluation(eval_cfg, registrar, workdir / "eval", max_pairs=args.max_pairs)
     print(markdown_table(results))
     picture = _picture(workdir, eval_cfg, results)
-    summary = {"train_minutes": train_s / 60, "total_minutes": (time.perf_counter() - t_start) / 60,
-               "results": {k: v["summary"] for k, v in results["splits"].items()}}
+    summary = {"train_minutes": train_s / 60, "results": {k: v["summary"] for k, v in results["splits"].items()}}
+    if not args.no_shipped:  # the same held-out pairs through the shipped model (its own pyramid / priors)
+        shipped = Registrar.load(model="objects")
+        shipped_cfg = dataclasses.replace(shipped.config, data=dataclasses.replace(
+            shipped.config.data, root=cfg.data.root, p_keep=eval_cfg.data.p_keep))
+        print("[demo] the shipped objects model on the same pairs", flush=True)
+        real = tuple(x for x in eval_cfg.data.eval_splits if x == "test_cgal") or eval_cfg.data.eval_splits
+        theirs = run_evaluation(shipped_cfg, shipped, workdir / "eval_shipped", splits=real, methods=("model",),
+                                max_pairs=args.max_pairs)
+        print(markdown_table(theirs))
+        summary["shipped_objects_model"] = {k: v["summary"] for k, v in theirs["splits"].items()}
+    summary["total_minutes"] = (time.perf_counter() - t_start) / 60
     (workdir / "demo_summary.json").write_text(json.dumps(summary, indent=1))
     print(f"[demo] wrote {workdir / 'eval' / 'results.md'}, {picture}; total "
           f"{summary['total_minutes']:.1f} min")
@@ -82,6 +93,9 @@ def demo(args, overrides) -> int:
 
 
 def main(argv=None) -> int:
+    from psreg_jax.compile_cache import default_xla_flags
+
+    default_xla_flags()  # before JAX starts its backend
     from psreg_jax.cli import ArgumentParser, add_config_flags, parse_args, run_main
 
     ap = ArgumentParser(prog="python -m psreg_jax.demo", description=__doc__)
@@ -91,6 +105,7 @@ def main(argv=None) -> int:
                                                                        "(default: the config's train.max_seconds)")
     ap.add_argument("--max-pairs", type=int, default=None, help="evaluate at most this many pairs per split")
     ap.add_argument("--cache-dir", default=None, help="packaged-data cache (default: psreg_jax.data.fetch's)")
+    ap.add_argument("--no-shipped", action="store_true", help="skip evaluating the shipped objects model")
     args, overrides = parse_args(ap, argv)
     if args.train_minutes is not None and args.train_minutes <= 0:
         ap.error(f"--train-minutes must be > 0, got {args.train_minutes}")

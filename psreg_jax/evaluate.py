@@ -1,9 +1,9 @@
 """Evaluation.
 
-    python -m psreg_jax.evaluate --config=configs/demo.py --workdir=runs/demo [--checkpoint=FILE]
+    python -m psreg_jax.evaluate --config=configs/demo.py --workdir=runs/demo [--checkpoint=FILE | --model NAME]
         [--splits test,test_cgal] [--methods model,fpfh_ransac,icp] [--max-pairs N] [--out DIR]
 
-evaluates a trained model (latest checkpoint of --workdir, or an export file) and the classical
+evaluates a trained model (latest checkpoint of --workdir, an export file, or a shipped model) and the classical
 baselines on the config's evaluation splits: results.json, results.md and PNG plots in --out
 (default WORKDIR/eval). Metrics: see psreg_jax/eval_runner.py.
 
@@ -85,10 +85,13 @@ def evaluate_model(args, overrides) -> int:
     registrar = None
     if methods is None or "model" in methods:
         source = args.checkpoint or args.workdir
-        if source is None:
-            raise CheckpointError("give --workdir (a training run) or --checkpoint (an export), "
-                                  "or --methods without 'model'")
-        registrar = Registrar.load(source)
+        if sum(x is not None for x in (args.checkpoint, args.workdir, args.model)) > 1:
+            raise CheckpointError("give one of --workdir, --checkpoint and --model")
+        if source is None and args.model is None:
+            raise CheckpointError("give --workdir (a training run), --checkpoint (an export) or --model (a shipped "
+                                  "model), or --methods without 'model'")
+        registrar = Registrar.load(source, model=args.model)
+        source = source or f"the shipped {args.model!r} model"
         if registrar.config.model.resolved() != cfg.model.resolved():
             raise CheckpointError(f"{source} holds a model of another configuration than {args.config}")
     out = pathlib.Path(args.out or (pathlib.Path(args.workdir) / "eval" if args.workdir else "eval"))
@@ -124,6 +127,9 @@ def main(argv=None) -> int:
                                           "--config.SECTION.KEY=VALUE")
     parser.add_argument("--workdir", help="training run whose latest checkpoint is evaluated")
     parser.add_argument("--checkpoint", help="a checkpoint export file (or workdir) instead of --workdir")
+    from psreg_jax.shipped import SHIPPED_MODELS
+
+    parser.add_argument("--model", choices=list(SHIPPED_MODELS), help="a shipped model instead of --workdir")
     parser.add_argument("--splits", help="comma-separated evaluation splits (default: data.eval_splits)")
     parser.add_argument("--methods", help="comma-separated: model, fpfh_ransac, icp (default: eval.methods)")
     parser.add_argument("--max-pairs", type=int, help="evaluate at most this many pairs per split")

@@ -1,13 +1,15 @@
 """Register two point clouds from the command line.
 
-    python -m psreg_jax.register SOURCE TARGET [--checkpoint CKPT] [--prior fpfh|identity|FILE]
-        [--iterations N] [--out result.json] [--plot result.png] [--save-aligned aligned.ply]
+    python -m psreg_jax.register SOURCE TARGET [--model objects|scans | --checkpoint CKPT]
+        [--prior fpfh|identity|FILE] [--iterations N] [--out result.json] [--plot result.png]
+        [--save-aligned aligned.ply]
 
 SOURCE and TARGET are .ply .pcd .xyz .txt .npy or .pth files; the estimated transform maps SOURCE
-onto TARGET. Without --checkpoint the demo model shipped in the package is used: it was trained
-on packaged objects scaled into the unit sphere, so it fits object-sized inputs in those units;
-3DMatch-scale scans (metres, ~2.5 cm spacing) need trained or converted weights
-(see README: importing official GeoTransformer weights). Errors print one line and exit 2.
+onto TARGET. The default model, `objects`, was trained on real CAD shapes scaled into the unit
+sphere (use --normalize for objects in other units); `scans` is for fragments in metres at 2.5 cm
+voxels. The command warns when a cloud is outside the chosen model's training domain and names
+the model that fits it. 3DMatch needs trained or converted weights (README: importing official
+GeoTransformer weights) through --checkpoint. Errors print one line and exit 2.
 """
 
 from __future__ import annotations
@@ -26,7 +28,12 @@ def build_parser():
     p = ArgumentParser(prog="python -m psreg_jax.register", description=__doc__)
     p.add_argument("source", help="the cloud to move (.ply .pcd .xyz .txt .npy .pth)")
     p.add_argument("target", help="the cloud it is aligned to")
-    p.add_argument("--checkpoint", help="a training workdir or an export file (default: the shipped demo model)")
+    from psreg_jax.shipped import SHIPPED_MODELS
+
+    p.add_argument("--model", choices=list(SHIPPED_MODELS), default=None,
+                   help="a shipped model: " + "; ".join(f"{m.name}: {m.summary}" for m in SHIPPED_MODELS.values())
+                        + " (default: objects)")
+    p.add_argument("--checkpoint", help="a training workdir or an export file instead of a shipped model")
     p.add_argument("--prior", default=None,
                    help="prior transform for prior-guided models: 'fpfh' (FPFH + RANSAC), 'identity', or a "
                         "file holding a 4x4 matrix (.npy or text); default: the model config's prior")
@@ -87,6 +94,8 @@ def _check_args(args) -> None:
             raise ValueError(f"--{opt.replace('_', '-')}: folder {pathlib.Path(v).absolute().parent} does not exist")
     if args.iterations is not None and args.iterations < 1:
         raise ValueError(f"--iterations must be >= 1, got {args.iterations}")
+    if args.model is not None and args.checkpoint is not None:
+        raise ValueError("--model and --checkpoint: give one of them")
     if args.max_points is not None and args.max_points < 16:
         raise ValueError(f"--max-points must be >= 16, got {args.max_points}")
 
@@ -111,16 +120,13 @@ def _voxelize_and_warn(args, reg, source, target):
     import numpy as np
 
     from psreg_jax.geometry.grid import grid_subsample
-    from psreg_jax.io import scale_warning
 
     if args.voxel_size:
         source = np.asarray(grid_subsample(source.astype(np.float32), args.voxel_size), np.float64)
         target = np.asarray(grid_subsample(target.astype(np.float32), args.voxel_size), np.float64)
     if not args.no_scale_check:
-        for pts, what in ((source, "source"), (target, "target")):
-            w = scale_warning(pts, reg.config.pyramid.init_voxel_size, what)
-            if w:
-                print(f"warning: {w}", file=sys.stderr)
+        for w in reg.domain_warnings({"source": source, "target": target}):
+            print(f"warning: {w}", file=sys.stderr)
     return source, target
 
 
@@ -181,7 +187,7 @@ def run(args) -> int:
     from psreg_jax.compile_cache import enable_compile_cache
 
     enable_compile_cache(args.compile_cache)
-    reg = Registrar.load(args.checkpoint)
+    reg = Registrar.load(args.checkpoint, model=args.model)
     source, target = _voxelize_and_warn(args, reg, source, target)
     if args.normalize and isinstance(prior, np.ndarray):  # a given prior is in input units
         prior = to_normalized_frame(prior, centre, scale)

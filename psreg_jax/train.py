@@ -18,6 +18,9 @@ from psreg_jax.cli import ArgumentParser, add_config_flags, load_config, parse_a
 
 
 def main(argv=None) -> int:
+    from psreg_jax.compile_cache import default_xla_flags
+
+    default_xla_flags()  # before JAX starts its backend
     parser = ArgumentParser(prog="python -m psreg_jax.train", description=__doc__)
     add_config_flags(parser)
     parser.add_argument("--workdir", required=True, help="where checkpoints, metrics and the resolved config go")

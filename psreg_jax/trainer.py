@@ -16,6 +16,8 @@ import dataclasses
 import json
 import math
 import pathlib
+import signal
+import threading
 import time
 from typing import Any
 
@@ -206,16 +208,20 @@ def data_mesh(batch_size: int, expert_parallel: int = 1, num_experts: int | None
 
 class Checkpoints:
     """The run's orbax checkpoints (state + every process's grain iterator state) and the best one
-    by validation loss. The state is saved as the global (possibly expert-sharded) arrays it is,
+    by a validation figure (`metric`, lower is better; best.json says which). The state is saved as the global (possibly expert-sharded) arrays it is,
     each process writing its shards; restore places it on `shardings`."""
 
-    def __init__(self, workdir: pathlib.Path, max_to_keep: int):
+    def __init__(self, workdir: pathlib.Path, max_to_keep: int, metric: str = "loss"):
         opts = lambda n: ocp.CheckpointManagerOptions(max_to_keep=n, save_interval_steps=1)  # noqa: E731
-        self.workdir = workdir
+        self.workdir, self.metric = workdir, metric
         self.manager = ocp.CheckpointManager(workdir / "checkpoints", options=opts(max_to_keep))
         self.best = ocp.CheckpointManager(workdir / "best", options=opts(1))
         best_json = workdir / "best.json"
-        self.best_loss = json.loads(best_json.read_text())["val_loss"] if best_json.is_file() else math.inf
+        best = json.loads(best_json.read_text()) if best_json.is_file() else {}
+        # a best chosen by another figure (or a file from before best_metric, keyed val_loss) is not
+        # comparable: the next validation replaces it
+        self.best_value = best.get("value", math.inf) if best.get("metric", "loss") == metric and \
+            "value" in best else (best["val_loss"] if metric == "loss" and "val_loss" in best else math.inf)
 
     def latest_step(self) -> int | None:
         self.manager.wait_until_finished()
@@ -268,14 +274,17 @@ class Checkpoints:
         background (atomically: a killed write leaves the previous checkpoint the latest)."""
         self.manager.save(step, args=self._args(state, iterator_state), force=True)
 
-    def offer_best(self, step: int, state: TrainState, iterator_state, val_loss: float) -> bool:
-        if not val_loss < self.best_loss:
+    def offer_best(self, step: int, state: TrainState, iterator_state, row: dict) -> bool:
+        """Keep this state as the best if its validation row's `metric` beats the best so far."""
+        value = row[self.metric]
+        if not value < self.best_value:
             return False
         self.best.save(step, args=self._args(state, iterator_state), force=True)
         self.best.wait_until_finished()
-        self.best_loss = val_loss
+        self.best_value = value
         if _is_writer():
-            (self.workdir / "best.json").write_text(json.dumps({"step": step, "val_loss": val_loss}))
+            (self.workdir / "best.json").write_text(json.dumps({"step": step, "metric": self.metric, "value": value,
+                                                                "val_loss": row["loss"]}))
         return True
 
     def close(self) -> None:
@@ -446,7 +455,7 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, progress: bool = Tru
     tx = make_optimizer(cfg, steps_per_epoch)
     it = iter(dataset)
     distributed.synchronize("checkpoints")  # orbax's first collective comes next
-    ckpt = Checkpoints(workdir, cfg.train.max_to_keep)
+    ckpt = Checkpoints(workdir, cfg.train.max_to_keep, cfg.train.best_metric)
     state = ckpt.abstract_state(tx)  # resuming: the structure from the checkpoint, no model init
     first = None
     if state is None:
@@ -468,9 +477,41 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, progress: bool = Tru
                  DeviceBatches(cfg, mesh))
     loop.t_start = t_start
     try:
-        return loop.run(state, it, first, progress and _is_writer())
+        with loop.stop:
+            return loop.run(state, it, first, progress and _is_writer())
     finally:
         loop.close()
+
+
+class StopRequest:
+    """SIGTERM or Ctrl-C asks the loop to save a checkpoint after the current step and stop (rerun
+    the command to resume); a second one stops at once. One process only: under jax.distributed a
+    lone process leaving would hang the others' collectives, so the default handlers stay."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self):
+        self.signal: int | None = None
+        self._previous: dict = {}
+
+    def __enter__(self) -> "StopRequest":
+        if threading.current_thread() is threading.main_thread() and jax.process_count() == 1:
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.signal is not None:  # the second request: no more waiting
+            self.__exit__()
+            raise KeyboardInterrupt
+        self.signal = signum
+        print(f"\n{signal.Signals(signum).name}: saving a checkpoint after this step, then stopping "
+              "(again to stop at once)", flush=True)
+
+    def __exit__(self, *exc) -> None:
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
+        self._previous = {}
 
 
 class _Loop:
@@ -483,6 +524,7 @@ class _Loop:
         self.history: list[dict] = []
         self.validations: list[dict] = []
         self.t_start = time.perf_counter()
+        self.stop = StopRequest()
 
     def _first_step_done(self, metrics) -> None:
         """Say how long the run took to its first step, and whether it compiled or loaded."""
@@ -530,7 +572,8 @@ class _Loop:
                     metrics = {**metrics, "prior_safeguard_rate": replaced}
                 pending.append((step, metrics, float(self.schedule(step - 1))))
                 indices[step] = np.asarray(loaded.index).tolist()
-                out_of_time = tc.max_seconds is not None and time.perf_counter() - t0 > tc.max_seconds
+                out_of_time = (tc.max_seconds is not None and time.perf_counter() - t0 > tc.max_seconds) or \
+                    self.stop.signal is not None
                 save = step % tc.ckpt_every == 0 or step == num_steps or out_of_time
                 validate = self.validator is not None and (step % tc.eval_every == 0 or step == num_steps)
                 if step % tc.log_every == 0 or save or validate:
@@ -545,6 +588,9 @@ class _Loop:
                     bar.update(1)
                 if out_of_time:
                     stopped_early = True
+                    if self.stop.signal is not None and _is_writer():
+                        print(f"stopped at step {step} (checkpoint saved in {self.workdir}); rerun the same "
+                              "command to resume", flush=True)
                     break
         finally:
             if bar is not None:
@@ -554,7 +600,7 @@ class _Loop:
 
     def _validate(self, state: TrainState, step: int, it) -> None:
         row = self.validator(state, step)
-        row["best"] = self.ckpt.offer_best(step, state, it.get_state(), row["loss"])
+        row["best"] = self.ckpt.offer_best(step, state, it.get_state(), row)
         self.validations.append(row)
         self.log.write([row], prefix="val")
 

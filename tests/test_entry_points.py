@@ -26,6 +26,8 @@ CASES = {
     "evaluate-bad-value": (("evaluate", "--config", TEST_CONFIG, "--set", "eval.ransac_distance=-1",
                             "--methods", "icp"), "eval.ransac_distance = -1.0: must be > 0"),
     "evaluate-bad-flag": (("evaluate", "--config", TEST_CONFIG, "--max-pairs", "0"), "--max-pairs must be >= 1"),
+    "evaluate-model-and-checkpoint": (("evaluate", "--config", TEST_CONFIG, "--model", "objects", "--checkpoint",
+                                       "{tmp}/x.psreg"), "give one of --workdir, --checkpoint and --model"),
     "demo-bad-value": (("demo", "--config.model.num_experts=0", "--workdir", "{tmp}"),
                        "model.num_experts = 0: must be >= 1"),
     "demo-missing-config": (("demo", "--config", "/no/such.py", "--workdir", "{tmp}"), "config file not found"),
@@ -118,6 +120,27 @@ def test_compile_cache_setting(monkeypatch, tmp_path):
     assert resolve_cache_dir("off") is None and resolve_cache_dir("") is None
     assert resolve_cache_dir(str(tmp_path / "x")) == tmp_path / "x"
     assert translate(apply_overrides(base_config(), ["compile_cache='off'"])).compile_cache == "off"
+
+
+def test_entry_points_turn_ynn_fusions_off_unless_told_otherwise(monkeypatch):
+    from psreg_jax.compile_cache import default_xla_flags
+
+    monkeypatch.delenv("PSREG_XLA_FLAGS", raising=False)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    assert default_xla_flags() == "--xla_force_host_platform_device_count=2 --xla_cpu_experimental_ynn_fusion_type="
+    assert default_xla_flags().count("ynn") == 1  # idempotent
+    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_experimental_ynn_fusion_type=dot")
+    assert default_xla_flags() == "--xla_cpu_experimental_ynn_fusion_type=dot"  # the user's value wins
+    monkeypatch.delenv("XLA_FLAGS")
+    monkeypatch.setenv("PSREG_XLA_FLAGS", "off")
+    assert default_xla_flags() == "" and "XLA_FLAGS" not in __import__("os").environ
+    # a real entry point sets it in its own process before JAX starts
+    monkeypatch.delenv("PSREG_XLA_FLAGS")
+    code = ("import importlib, os\n"
+            "try:\n    importlib.import_module('psreg_jax.train').main(['--help'])\n"
+            "except SystemExit:\n    print(os.environ['XLA_FLAGS'])\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.strip().endswith("--xla_cpu_experimental_ynn_fusion_type="), out.stderr
 
 
 def test_compile_cache_off_switch():

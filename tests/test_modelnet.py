@@ -126,3 +126,30 @@ def test_bad_input(tmp_path, modelnet_root):
     (tmp_path / "bad.h5").write_bytes(b"not hdf5")
     with pytest.raises(ValueError, match="bad.h5"):
         read_modelnet_h5([tmp_path / "bad.h5"])
+
+
+def test_training_keep_ratio_mix_draws_per_pair_and_leaves_evaluation_alone(modelnet_root):
+    """data.train_p_keep_choices: each training pair is cropped at one of the ratios (both clouds
+    alike: the same crop as that ratio's fixed protocol after the one extra draw); the val/test
+    splits keep data.p_keep."""
+    from psreg_jax.config import translate
+    from psreg_jax.data.registry import make_source
+
+    mixed = ModelNetProtocol(p_keep=(0.7, 0.7), p_keep_choices=(0.5, 0.7))
+    raw = _sphere_shape(np.random.default_rng(3))
+    drawn = set()
+    for seed in range(12):
+        k = mixed.draw_p_keep(np.random.default_rng(seed))
+        drawn.add(k)
+        rng = np.random.default_rng(seed)
+        rng.integers(2)
+        fixed = make_pair(raw, ModelNetProtocol(p_keep=k), rng)
+        got = make_pair(raw, mixed, np.random.default_rng(seed))
+        np.testing.assert_array_equal(got["src_points"], fixed["src_points"])
+    assert drawn == {(0.5, 0.5), (0.7, 0.7)}
+    cfg = translate(config_with("data.dataset=modelnet", f"data.root={modelnet_root}",
+                                "data.train_p_keep_choices=(0.5, 0.7)"))
+    assert make_source(cfg, "train", train=True).protocol.p_keep_choices == (0.5, 0.7)
+    assert make_source(cfg, "test", train=False).protocol.p_keep_choices == ()
+    with pytest.raises(ValueError, match="train_p_keep_choices"):
+        translate(config_with("data.train_p_keep_choices=(0.0,)"))

@@ -98,6 +98,30 @@ def test_logging_validation_best_checkpoint_and_the_resumed_message(tmp_path, ca
     assert 0 < max(jax.tree.leaves(moved)) < 1e-2
 
 
+def test_the_best_checkpoint_follows_train_best_metric(tmp_path):
+    """best_metric = rre_median keeps the lowest median RRE whatever the loss did; a best.json
+    chosen by another figure (or written before best_metric) does not block the new one."""
+    from psreg_jax.trainer import Checkpoints
+
+    (tmp_path / "best.json").write_text(json.dumps({"step": 5, "val_loss": 0.1}))  # an old run's file
+    state = {"w": np.zeros(3, np.float32)}
+    ckpt = Checkpoints(tmp_path, 3, "rre_median")
+    rows = [{"loss": 2.0, "rre_median": 9.0}, {"loss": 1.0, "rre_median": 12.0}, {"loss": 3.0, "rre_median": 4.5}]
+    assert [ckpt.offer_best(s, state, {}, r) for s, r in zip((10, 20, 30), rows)] == [True, False, True]
+    assert json.loads((tmp_path / "best.json").read_text()) == {"step": 30, "metric": "rre_median", "value": 4.5,
+                                                                "val_loss": 3.0}
+    ckpt.close()
+    again = Checkpoints(tmp_path, 3, "rre_median")
+    assert again.best_value == 4.5 and not again.offer_best(40, state, {}, {"loss": 0.5, "rre_median": 5.0})
+    again.close()
+    by_loss = Checkpoints(tmp_path, 3, "loss")  # the rre-chosen best's loss is the bar to beat
+    assert by_loss.best_value == 3.0
+    by_loss.close()
+    with pytest.raises(ValueError, match="train.best_metric"):
+        from psreg_jax.config import config_with, translate
+        translate(config_with("train.best_metric=accuracy"))
+
+
 def test_learning_rate_schedules():
     from psreg_jax.trainer import lr_schedule
 
@@ -129,26 +153,49 @@ def test_a_workdir_written_before_the_typed_configs_still_resumes(tmp_path):
         prepare_workdir(translate(load_config_file(REPO / "configs" / "test.py")), tmp_path)
 
 
-def test_a_resumed_run_loads_its_exported_step_and_trains_as_the_first_run_did(tmp_path, monkeypatch):
+def test_a_resumed_run_loads_its_exported_step_trains_as_the_first_run_did_and_stops_on_sigterm(
+        tmp_path, monkeypatch, capsys):
+    """Cut back to checkpoint 1, the resumed run takes its step from the artifact and repeats the
+    first run's steps; a real SIGTERM to this process at step 2's log point lets step 3 run, saves
+    it and stops the run (not killed), restoring the signal handlers."""
+    import os
     import shutil
+    import signal
 
     import psreg_jax.trainer as trainer
+    from psreg_jax.trainer import Checkpoints, MetricLog
 
     c = load_config_file(REPO / "configs" / "test.py")
     c.model.blocks = ("self", "cross")  # one shape for every pair (configs/test.py), short compiles
-    c.train.num_steps, c.train.ckpt_every, c.train.tensorboard = 3, 1, False
+    c.train.num_steps, c.train.ckpt_every, c.train.log_every, c.train.tensorboard = 4, 1, 2, False
+    c.train.max_to_keep = 4
     first = train_and_evaluate(c, tmp_path, progress=False)
     assert len(list((tmp_path / "compiled").glob("*.jaxexport"))) == 1
-    for step in (2, 3):  # back to checkpoint 1, as if the run had been killed after it
+    for step in (2, 3, 4):  # back to checkpoint 1, as if the run had been killed after it
         shutil.rmtree(tmp_path / "checkpoints" / str(step))
     # the resumed process takes the step from the artifact; tracing the loss would fail the test
     monkeypatch.setattr(trainer, "pair_losses", lambda *a, **k: pytest.fail("the resumed run traced the step"))
+    write = MetricLog.write
+
+    def write_then_signal(self, rows, prefix="train"):
+        write(self, rows, prefix)
+        if rows and rows[-1]["step"] == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(MetricLog, "write", write_then_signal)
+    before = signal.getsignal(signal.SIGTERM)
+    capsys.readouterr()
     resumed = train_and_evaluate(c, tmp_path, progress=False)
-    assert [r["step"] for r in resumed["history"]] == [2, 3]
+    assert [r["step"] for r in resumed["history"]] == [2, 3] and resumed["stopped_early"]
     np.testing.assert_allclose([r["loss"] for r in resumed["history"]],
-                               [r["loss"] for r in first["history"][1:]], rtol=1e-6)
+                               [r["loss"] for r in first["history"][1:3]], rtol=1e-6)
     np.testing.assert_allclose([r["grad_norm"] for r in resumed["history"]],
-                               [r["grad_norm"] for r in first["history"][1:]], rtol=1e-6)
+                               [r["grad_norm"] for r in first["history"][1:3]], rtol=1e-6)
+    assert "SIGTERM: saving a checkpoint" in capsys.readouterr().out
+    assert signal.getsignal(signal.SIGTERM) is before
+    ckpt = Checkpoints(tmp_path, 3)
+    assert ckpt.latest_step() == 3
+    ckpt.close()
 
 
 def test_the_exported_step_computes_what_the_jitted_step_does(tmp_path):

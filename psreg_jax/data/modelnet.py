@@ -30,6 +30,8 @@ class ModelNetProtocol:
 
     name: str = "rpmnet"  # rpmnet | geotransformer
     p_keep: tuple[float, float] = (0.7, 0.7)  # (src, ref); ModelLoNet: (0.5, 0.5)
+    # when set, each pair draws one keep ratio for both clouds from these (training mixes), else p_keep
+    p_keep_choices: tuple[float, ...] = ()
     num_points: int = 717
     rotation_deg: float = 45.0
     translation: float = 0.5
@@ -39,8 +41,15 @@ class ModelNetProtocol:
     def __post_init__(self):
         if self.name not in ("rpmnet", "geotransformer"):
             raise ValueError(f"unknown ModelNet protocol {self.name!r} (rpmnet | geotransformer)")
-        if not all(0.0 < p <= 1.0 for p in self.p_keep):
-            raise ValueError(f"p_keep must lie in (0, 1], got {self.p_keep}")
+        if not all(0.0 < p <= 1.0 for p in (*self.p_keep, *self.p_keep_choices)):
+            raise ValueError(f"p_keep must lie in (0, 1], got {self.p_keep} / choices {self.p_keep_choices}")
+
+    def draw_p_keep(self, rng: np.random.Generator) -> tuple[float, float]:
+        """(src, ref) keep ratios of one pair."""
+        if not self.p_keep_choices:
+            return tuple(self.p_keep)
+        k = float(self.p_keep_choices[rng.integers(len(self.p_keep_choices))])
+        return k, k
 
 
 def read_modelnet_h5(files: Sequence[str | pathlib.Path]) -> dict[str, np.ndarray]:
@@ -129,9 +138,10 @@ def _rigid(r: np.ndarray, t: np.ndarray) -> np.ndarray:
 def make_pair(raw: np.ndarray, protocol: ModelNetProtocol, rng: np.random.Generator) -> dict[str, Any]:
     """One registration sample from a clean shape [N, 3]: ref, src, transform (src -> ref)."""
     raw = np.asarray(raw, np.float64)
+    p_keep = protocol.draw_p_keep(rng)
     if protocol.name == "rpmnet":
-        ref = raw[crop_rpmnet(raw, protocol.p_keep[1], rng)]
-        src = raw[crop_rpmnet(raw, protocol.p_keep[0], rng)]
+        ref = raw[crop_rpmnet(raw, p_keep[1], rng)]
+        src = raw[crop_rpmnet(raw, p_keep[0], rng)]
         ang = rng.uniform(size=3) * np.deg2rad(protocol.rotation_deg)
         r = (Rotation.from_euler("x", ang[0]).as_matrix() @ Rotation.from_euler("y", ang[1]).as_matrix()
              @ Rotation.from_euler("z", ang[2]).as_matrix())
@@ -146,8 +156,8 @@ def make_pair(raw: np.ndarray, protocol: ModelNetProtocol, rng: np.random.Genera
         t = rng.uniform(-protocol.translation, protocol.translation, 3)
         gt = _rigid(r, t)  # T maps src -> ref; src = T^-1 raw
         src_full = (raw - t) @ r
-        ref = raw[crop_geotransformer(raw, protocol.p_keep[1], rng)]
-        src = src_full[crop_geotransformer(src_full, protocol.p_keep[0], rng)]
+        ref = raw[crop_geotransformer(raw, p_keep[1], rng)]
+        src = src_full[crop_geotransformer(src_full, p_keep[0], rng)]
     ref = resample(ref, protocol.num_points, rng)
     src = resample(src, protocol.num_points, rng)
     ref = jitter(ref, protocol.noise_sigma, protocol.noise_clip, rng)

@@ -15,11 +15,13 @@ def _packaged_root(c: Config, part: str) -> pathlib.Path:
     return default_cache_dir() / part
 
 
-def protocol(c: Config):
+def protocol(c: Config, train: bool = False):
+    """The ModelNet protocol of c.data (train: with the training split's keep-ratio mix)."""
     from psreg_jax.data.modelnet import ModelNetProtocol
 
-    return ModelNetProtocol(name=c.data.protocol, p_keep=tuple(c.data.p_keep), num_points=c.data.num_points,
-                            rotation_deg=c.data.rotation_deg)
+    choices = tuple(c.data.train_p_keep_choices) if train else ()
+    return ModelNetProtocol(name=c.data.protocol, p_keep=tuple(c.data.p_keep), p_keep_choices=choices,
+                            num_points=c.data.num_points, rotation_deg=c.data.rotation_deg)
 
 
 def make_source(c: Config, split: str | None = None, train: bool = True):
@@ -47,9 +49,9 @@ def make_source(c: Config, split: str | None = None, train: bool = True):
     if d.dataset == "modelnet":
         from psreg_jax.data.modelnet import modelnet_pairs
 
-        return modelnet_pairs(d.root, split, protocol(c), deterministic=not train)
+        return modelnet_pairs(d.root, split, protocol(c, train), deterministic=not train)
     if d.dataset == "packaged_objects":
         from psreg_jax.data.packaged import packaged_objects
 
-        return packaged_objects(_packaged_root(c, "objects"), split, protocol(c), deterministic=not train)
+        return packaged_objects(_packaged_root(c, "objects"), split, protocol(c, train), deterministic=not train)
     raise ValueError(f"data.dataset must be one of {DATASETS}, got {d.dataset!r}")

@@ -1,0 +1,136 @@
+"""The models shipped with the package, chosen by name: `register(..., model="objects")`.
+
+    objects  the default: the demo architecture trained on real CAD shapes (Sweet Home 3D furniture
+             and pybullet robot links), objects scaled into the unit sphere, ~717-point crops
+    scans    scan fragments in metres, 2.5 cm voxels (configs/scans.py); not in this package yet:
+             asking for it says how to train it
+    demo     `make demo`'s model: 15 minutes on pybullet's procedural blobs (kept for comparison)
+
+Each model's card (`psreg_jax/model/data/<name>.md`) says what it was trained on, how, and what it
+scores against FPFH + RANSAC. `Domain` holds the input statistics measured on its training inputs;
+`domain_warning` compares a cloud to them and names the shipped model that fits it better.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+
+import numpy as np
+
+from psreg_jax.checkpoints import CheckpointError
+
+DATA_DIR = pathlib.Path(__file__).parent / "model" / "data"
+DEFAULT_MODEL = "objects"
+
+
+@dataclasses.dataclass(frozen=True)
+class Domain:
+    """What the training inputs looked like, per cloud: the 1st-99th percentile ranges of
+    `radius` (farthest point from the centroid) and `spacing` (median nearest-neighbour distance),
+    in the model's units."""
+
+    units: str
+    radius: tuple[float, float]
+    spacing: tuple[float, float]
+    radius_slack: float = 2.0  # a warning outside [lo / slack, hi * slack]
+    spacing_slack: float = 3.0
+
+    def mismatch(self, radius: float, spacing: float) -> list[str]:
+        """Why a cloud of this radius and spacing is outside the domain (empty: inside)."""
+        why = []
+        lo, hi = self.radius
+        if radius < lo / self.radius_slack or radius > hi * self.radius_slack:
+            why.append(f"radius {radius:.3g} (trained on {lo:g}-{hi:g})")
+        lo, hi = self.spacing
+        if spacing < lo / self.spacing_slack or spacing > hi * self.spacing_slack:
+            why.append(f"point spacing {spacing:.3g} (trained on {lo:g}-{hi:g})")
+        return why
+
+
+@dataclasses.dataclass(frozen=True)
+class ShippedModel:
+    name: str
+    file: str  # under psreg_jax/model/data/
+    summary: str
+    domain: Domain
+    how_to_get: str = ""  # what to do when the weights are not in the package
+
+    @property
+    def path(self) -> pathlib.Path:
+        return DATA_DIR / self.file
+
+    @property
+    def card(self) -> pathlib.Path:
+        return DATA_DIR / f"{self.name}.md"
+
+
+# Domains measured on the training inputs (experiments/model_domains.py -> experiments/results/model_domains.md):
+# objects: 717-point ModelNet-protocol crops of furniture_train + robots_train at p_keep 0.5 and 0.7;
+# scans: the packaged scan fragments (kinect_tabletop, room_lidar, stereo_mug, table_lms400).
+_OBJECTS = Domain("objects centred and scaled into the unit sphere", radius=(0.56, 1.22), spacing=(0.010, 0.054))
+SHIPPED_MODELS: dict[str, ShippedModel] = {
+    "objects": ShippedModel(
+        "objects", "objects.psreg",
+        "PSReg trained on real CAD shapes (furniture + robot links) in the unit sphere, 717-point crops",
+        _OBJECTS),
+    "scans": ShippedModel(
+        "scans", "scans.psreg",
+        "PSReg for scan fragments in metres at 2.5 cm voxels",
+        Domain("scan fragments in metres, 2.5 cm voxels", radius=(0.36, 14.9), spacing=(0.014, 0.042)),
+        how_to_get="it is not in this version of the package (one training step of configs/scans.py takes "
+                   "12.6 s and 15 GB on a 2-core CPU); train it on a GPU machine with `python -m psreg_jax.train "
+                   "--config=configs/scans.py --workdir=runs/scans` and pass checkpoint='runs/scans', or use "
+                   "converted official GeoTransformer weights for 3DMatch (README)"),
+    "demo": ShippedModel(
+        "demo", "demo_packaged_objects.psreg",
+        "make demo's model: 15 minutes on pybullet's procedural blobs, unit sphere",
+        _OBJECTS),
+}
+
+
+def shipped_model(name: str) -> ShippedModel:
+    """The entry of a shipped model by name; a one-line error for unknown names."""
+    if name not in SHIPPED_MODELS:
+        raise CheckpointError(f"unknown model {name!r}: the shipped models are {', '.join(SHIPPED_MODELS)} "
+                              "(or pass a checkpoint: a training workdir or an export file)")
+    return SHIPPED_MODELS[name]
+
+
+def shipped_model_path(name: str) -> pathlib.Path:
+    """The weights file of a shipped model; CheckpointError saying how to get it if it is absent."""
+    entry = shipped_model(name)
+    if not entry.path.is_file():
+        reason = entry.how_to_get or "the package was installed without it"
+        raise CheckpointError(f"the {name!r} model's weights ({entry.path}) are not available: {reason}")
+    return entry.path
+
+
+def cloud_statistics(points: np.ndarray) -> tuple[float, float]:
+    """(radius, median spacing) of a cloud [N, 3], the two numbers a `Domain` is about."""
+    from psreg_jax.io import median_spacing
+
+    pts = np.asarray(points, np.float64)
+    radius = float(np.linalg.norm(pts - pts.mean(0), axis=1).max())
+    return radius, median_spacing(pts)
+
+
+def domain_warning(points: np.ndarray, name: str, what: str = "cloud") -> str | None:
+    """A warning when a cloud is outside the named shipped model's training domain, naming the
+    shipped model whose domain it fits (None: it fits)."""
+    entry = shipped_model(name)
+    radius, spacing = cloud_statistics(points)
+    why = entry.domain.mismatch(radius, spacing)
+    if not why:
+        return None
+    others = [m for m in SHIPPED_MODELS.values()
+              if m.name not in (name, "demo") and not m.domain.mismatch(radius, spacing)]
+    if others:
+        fit = others[0]
+        hint = f"it fits the {fit.name!r} model ({fit.domain.units}): model={fit.name!r}, --model {fit.name}"
+        if not fit.path.is_file():
+            hint += " (not in this package yet: a trained workdir of its config through checkpoint=)"
+    else:
+        hint = "rescale it (--normalize for an object in any unit) or thin it (--voxel-size / --max-points)"
+    return (f"{what}: {', '.join(why)} is outside what the {name!r} model was trained on "
+            f"({entry.domain.units}); {hint}")

@@ -1,0 +1,113 @@
+"""Shipped models by name: `register(model=...)`, `--model`, and the domain warning."""
+
+import dataclasses
+import subprocess
+import sys
+import warnings
+
+import numpy as np
+import pytest
+
+from psreg_jax import shipped
+from psreg_jax.api import Registrar
+from psreg_jax.checkpoints import CheckpointError
+from psreg_jax.data.synthetic import fragment_pair
+
+
+def _object(seed=0, n=717):
+    """A unit-sphere object crop like the objects model's training inputs (a noisy torus)."""
+    rng = np.random.default_rng(seed)
+    u, v = rng.uniform(0, 2 * np.pi, (2, n))
+    pts = np.stack([(0.7 + 0.25 * np.cos(v)) * np.cos(u), (0.7 + 0.25 * np.cos(v)) * np.sin(u), 0.25 * np.sin(v)], 1)
+    return pts / np.linalg.norm(pts, axis=1).max()
+
+
+def _room(n=6000):
+    """A room-sized scan in metres at ~2.5 cm spacing (a synthetic corner, scaled up)."""
+    ref, _, _ = fragment_pair(n, seed=3)
+    r, s = shipped.cloud_statistics(ref)
+    return ref * (6.0 / r)
+
+
+def test_every_shipped_model_is_described_and_the_default_loads():
+    for m in shipped.SHIPPED_MODELS.values():
+        if m.path.is_file():
+            assert m.card.is_file(), f"{m.name} has weights but no card {m.card}"
+    reg = Registrar.load()
+    assert reg.info["model"] == shipped.DEFAULT_MODEL == "objects"
+    assert reg.info["source"].endswith("objects.psreg")
+
+
+def test_unknown_or_missing_models_are_one_line_errors(monkeypatch, tmp_path):
+    with pytest.raises(CheckpointError, match="unknown model 'nope'.*objects, scans"):
+        Registrar.load(model="nope")
+    absent = dataclasses.replace(shipped.SHIPPED_MODELS["scans"], file="absent.psreg")
+    monkeypatch.setitem(shipped.SHIPPED_MODELS, "scans", absent)
+    with pytest.raises(CheckpointError, match="'scans' model's weights .* not available: .*configs/scans.py"):
+        Registrar.load(model="scans")
+    with pytest.raises(ValueError, match="not both"):
+        Registrar.load(tmp_path / "x.psreg", model="objects")
+
+
+def test_domain_warning_names_the_model_that_fits():
+    obj = _object()
+    assert shipped.domain_warning(obj, "objects") is None
+    room = _room()
+    w = shipped.domain_warning(room, "objects", "source")
+    assert w.startswith("source: radius") and "--model scans" in w, w
+    assert shipped.domain_warning(room, "scans") is None
+    # the same object in millimetres fits neither model: rescale it
+    w = shipped.domain_warning(obj * 1000, "objects")
+    assert "radius 1.03e+03" in w and "point spacing" in w and "--normalize" in w and "--model" not in w, w
+    w = shipped.domain_warning(room * 1e-3, "scans")
+    assert "--normalize" in w, w
+
+
+def test_protocol_crops_of_unit_sphere_shapes_are_inside_the_objects_domain():
+    """What the objects model trains on: ModelNet-protocol crops (p_keep 0.5 / 0.7, 717 points) of
+    a 2048-point shape in the unit sphere."""
+    from psreg_jax.data.modelnet import ModelNetProtocol, make_pair
+
+    rng = np.random.default_rng(1)
+    for keep in (0.5, 0.7):
+        for seed in range(4):
+            pair = make_pair(_object(seed, 2048).astype(np.float32), ModelNetProtocol(p_keep=(keep, keep)), rng)
+            assert len(pair["src_points"]) == 717
+            for pts in (pair["src_points"], pair["ref_points"]):
+                assert shipped.domain_warning(pts, "objects") is None
+
+
+def test_api_and_cli_warn_outside_the_domain(tmp_path):
+    from psreg_jax.api import _domain_warnings
+    from psreg_jax.register import _voxelize_and_warn, build_parser
+
+    reg = Registrar.load(model="objects")
+    room = _room()
+    with pytest.warns(UserWarning, match="--model scans"):
+        _domain_warnings(reg, room, _object())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _domain_warnings(reg, _object(1), _object(2))
+    args = build_parser().parse_args(["a.npy", "b.npy"])
+    import contextlib
+    import io
+
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        _voxelize_and_warn(args, reg, room, _object())
+    assert err.getvalue().count("warning:") == 1 and "source: radius" in err.getvalue()
+
+
+def test_cli_model_flag_errors(tmp_path):
+    np.save(tmp_path / "a.npy", _object(1))
+    np.save(tmp_path / "b.npy", _object(2))
+    run = lambda *a: subprocess.run([sys.executable, "-m", "psreg_jax.register", str(tmp_path / "a.npy"),
+                                     str(tmp_path / "b.npy"), *a], capture_output=True, text=True, timeout=300)
+    res = run("--model", "objects", "--checkpoint", str(tmp_path / "c.psreg"))
+    assert res.returncode == 2 and "--model and --checkpoint" in res.stderr
+    res = run("--model", "planets")
+    assert res.returncode == 2 and "invalid choice: 'planets'" in res.stderr
+    if not shipped.SHIPPED_MODELS["scans"].path.is_file():
+        res = run("--model", "scans")
+        assert res.returncode == 2 and "configs/scans.py" in res.stderr and "Traceback" not in res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1
