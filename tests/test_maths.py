@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from psreg_jax.model.embedding import make_row_embedding
-from psreg_jax.model.kpconv import kpconv
+from psreg_jax.model.kpconv import kpconv, max_pool
 from psreg_jax.model.registration import local_to_global_registration, weighted_procrustes
 from psreg_jax.model.sinkhorn import log_optimal_transport
 
@@ -183,3 +183,29 @@ def test_kpconv_shadow_neighbours_are_inert():
     real[..., h] = (nbrs[..., 0] + 1) % n
     assert not np.allclose(np.asarray(kpconv(q_pts, s_pts, feats, jnp.asarray(real), kernel, w, 0.05)),
                            np.asarray(base), atol=1e-4)
+
+
+def test_max_pool_values_and_first_maximum_gradient():
+    """max_pool gives jnp.max of the gathered rows (the shadow row counting as 0) and sends each
+    output's gradient to the first neighbour holding the maximum, as torch's max(dim) does, even
+    on exact ties; the shadow row receives nothing."""
+    rng = np.random.default_rng(1)
+    n, m, h, c = 9, 7, 4, 3
+    feats = rng.normal(size=(2, n, c)).astype(np.float32)
+    feats[0, 3] = feats[0, 5] = np.abs(feats[0, 5]) + 10.0  # exact ties, larger than every other row
+    nbrs = rng.integers(0, n + 1, (2, m, h)).astype(np.int32)
+    nbrs[0, 0] = [5, 3, n, 3]  # row 5 comes first: it alone takes the gradient
+    nbrs[1, 1] = n  # shadow only: the output is 0
+    feats, nbrs = jnp.asarray(feats), jnp.asarray(nbrs)
+    padded = np.concatenate([np.asarray(feats), np.zeros((2, 1, c), np.float32)], axis=1)
+    gathered = np.stack([padded[b][np.asarray(nbrs[b])] for b in range(2)])  # [2, M, H, C]
+    np.testing.assert_array_equal(np.asarray(max_pool(feats, nbrs)), gathered.max(axis=2))
+    w = rng.normal(size=(2, m, c)).astype(np.float32)
+    grad = np.asarray(jax.grad(lambda f: jnp.sum(max_pool(f, nbrs) * w))(feats))
+    expected = np.zeros((2, n + 1, c), np.float32)
+    first = gathered.argmax(axis=2)  # numpy: the first maximum
+    for b in range(2):
+        for i in range(m):
+            for ch in range(c):
+                expected[b, np.asarray(nbrs)[b, i, first[b, i, ch]], ch] += w[b, i, ch]
+    np.testing.assert_allclose(grad, expected[:, :n], rtol=1e-6, atol=1e-6)

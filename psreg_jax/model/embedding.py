@@ -132,7 +132,9 @@ def make_row_embedding(
         r_a = a_fn(a[..., 0])
         for m in range(1, angle_k):
             nxt = a_fn(a[..., m])
-            r_a = jnp.maximum(r_a, nxt) if reduction_a == "max" else r_a + nxt
+            # the first maximum takes the gradient, as torch's max(dim) does; jnp.maximum would split
+            # ties, and its JVP costs a select and a division per element of [2, R, N, D]
+            r_a = jnp.where(nxt > r_a, nxt, r_a) if reduction_a == "max" else r_a + nxt
         if reduction_a == "mean":
             r_a = r_a / angle_k
         return d_fn(d) + r_a

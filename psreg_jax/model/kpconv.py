@@ -54,8 +54,16 @@ def kpconv(q_points, s_points, s_feats, neighbors, kernel_points, weights, sigma
 
 
 def max_pool(feats, neighbors):
-    """[2, N, C] pooled over [2, M, H] tables (shadow row = 0, as the reference) -> [2, M, C]."""
-    return jnp.max(gather_rows(pad_shadow(feats), neighbors), axis=2)
+    """[2, N, C] pooled over [2, M, H] tables (shadow row = 0, as the reference) -> [2, M, C].
+
+    The maximum is read back through its source row, so the gradient is a scatter of [2, M, C]
+    (not a mask over the gathered [2, M, H, C]) and goes to the first maximum, as torch's max(dim)
+    does (jnp.max would split exact ties). Same values; about 2x faster forward + backward here.
+    """
+    padded = pad_shadow(feats)
+    column = jnp.argmax(gather_rows(jax.lax.stop_gradient(padded), neighbors), axis=2)  # [2, M, C]
+    rows = jax.vmap(jax.vmap(lambda table_row, col: table_row[col]))(neighbors, column)  # [2, M, C]
+    return jnp.take_along_axis(padded, rows, axis=1)
 
 
 def nearest_upsample(feats, upsampling):
