@@ -65,11 +65,13 @@ def index_rows(points, knn_vec, rows, sigma_d: float, sigma_a: float):
     """
     p_rows = points[:, rows]  # [2, R, 3]
     d = jnp.sqrt(pairwise_sq_distances(p_rows, points)) / sigma_d
-    ref_v = knn_vec[:, rows][:, :, None, :, :]  # [2, R, 1, k, 3]
-    anc_v = (points[:, None, :, :] - p_rows[:, :, None, :])[:, :, :, None, :]  # [2, R, N, 1, 3]
-    ref_v, anc_v = jnp.broadcast_arrays(ref_v, anc_v)
-    sin = jnp.linalg.norm(jnp.cross(ref_v, anc_v), axis=-1)
-    cos = jnp.sum(ref_v * anc_v, axis=-1)
+    # per coordinate: reductions over a trailing axis of 3 (cross, norm, dot) are slow on XLA:CPU
+    rx, ry, rz = (knn_vec[:, rows][:, :, None, :, c] for c in range(3))  # [2, R, 1, k]
+    ax, ay, az = ((points[:, None, :, c] - p_rows[:, :, None, c])[..., None] for c in range(3))  # [2, R, N, 1]
+    cx, cy, cz = ry * az - rz * ay, rz * ax - rx * az, rx * ay - ry * ax
+    sin = jnp.sqrt(cx * cx + cy * cy + cz * cz)
+    cos = rx * ax + ry * ay + rz * az
+    cos = jnp.where(cos == 0.0, 0.0, cos)  # +0 as a reduction gives: atan2(0, -0) would be pi, not 0
     a = jnp.arctan2(sin, cos) * (180.0 / (sigma_a * math.pi))
     return d, a
 
