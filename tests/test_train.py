@@ -58,8 +58,7 @@ def test_a_diverging_step_stops_with_step_and_batch_and_keeps_the_last_good_chec
     assert (tmp_path / "checkpoints" / "1").is_dir() and not (tmp_path / "checkpoints" / "2").exists()
 
 
-def test_logging_validation_best_checkpoint_and_the_resumed_message(tmp_path, capsys, monkeypatch):
-    import psreg_jax.trainer as trainer
+def test_logging_validation_and_the_best_checkpoint(tmp_path, capsys):
     from psreg_jax.checkpoints import restore_workdir
 
     c = load_config_file(REPO / "configs" / "test.py")
@@ -84,18 +83,7 @@ def test_logging_validation_best_checkpoint_and_the_resumed_message(tmp_path, ca
     best_step = min(val, key=lambda v: v["loss"])["step"]
     assert json.loads((tmp_path / "best.json").read_text())["step"] == best_step
     assert restore_workdir(tmp_path, best=True)[2] == best_step
-    # a second run on the finished workdir says that it resumed, takes the state's structure from
-    # the checkpoint (no model init) and continues from the saved weights
-    saved = restore_workdir(tmp_path)[0]
-    monkeypatch.setattr(trainer, "initial_state", lambda *a: pytest.fail("a resumed run initialised the model"))
-    c.train.num_steps = 4
-    again = train_and_evaluate(c, tmp_path, progress=False)
-    assert f"resumed from step 3 ({tmp_path.absolute()})" in capsys.readouterr().out
-    assert [r["step"] for r in again["history"]] == [4] and int(again["state"].step) == 4
-    moved = jax.tree.map(lambda a, b: float(np.max(np.abs(np.asarray(a) - np.asarray(b)))),
-                         saved["params"], again["state"].params)
-    # one Adam step (lr 1e-3) from the saved weights; a fresh init would differ by ~0.1 and more
-    assert 0 < max(jax.tree.leaves(moved)) < 1e-2
+    # resuming (the message, no model init, the saved weights): the exported-step test below
 
 
 def test_the_best_checkpoint_follows_train_best_metric(tmp_path):
@@ -173,8 +161,10 @@ def test_a_resumed_run_loads_its_exported_step_trains_as_the_first_run_did_and_s
     assert len(list((tmp_path / "compiled").glob("*.jaxexport"))) == 1
     for step in (2, 3, 4):  # back to checkpoint 1, as if the run had been killed after it
         shutil.rmtree(tmp_path / "checkpoints" / str(step))
-    # the resumed process takes the step from the artifact; tracing the loss would fail the test
+    # the resumed process takes the step from the artifact and the state's structure from the
+    # checkpoint: tracing the loss or initialising the model would fail the test
     monkeypatch.setattr(trainer, "pair_losses", lambda *a, **k: pytest.fail("the resumed run traced the step"))
+    monkeypatch.setattr(trainer, "initial_state", lambda *a: pytest.fail("a resumed run initialised the model"))
     write = MetricLog.write
 
     def write_then_signal(self, rows, prefix="train"):
@@ -191,7 +181,8 @@ def test_a_resumed_run_loads_its_exported_step_trains_as_the_first_run_did_and_s
                                [r["loss"] for r in first["history"][1:3]], rtol=1e-6)
     np.testing.assert_allclose([r["grad_norm"] for r in resumed["history"]],
                                [r["grad_norm"] for r in first["history"][1:3]], rtol=1e-6)
-    assert "SIGTERM: saving a checkpoint" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert f"resumed from step 1 ({tmp_path.absolute()})" in out and "SIGTERM: saving a checkpoint" in out
     assert signal.getsignal(signal.SIGTERM) is before
     ckpt = Checkpoints(tmp_path, 3)
     assert ckpt.latest_step() == 3
