@@ -1,52 +1,53 @@
-"""The scan model: a narrow five-stage PSReg for the packaged real scans (2.5 cm fragments).
+"""The scan model: the object model's narrow architecture fine-tuned on the packaged real scans.
 
-The PCL example scans span rooms and streets, so the 3DMatch model's four stages leave 1.2k
-(median) to 3.8k superpoints per fragment; a fifth stage (0.4 m) brings that to 456 / 1552, and a
-narrow backbone (init_dim 16, 512 channels at the last stage) and 128-wide transformer keep the
-weights small. Neighbour limits calibrated on the 96 training pairs (calibrate_neighbor_limits,
-keep ratio 0.8). Priors: the ground truth perturbed in training (or a random motion 30 % of the
-time), FPFH + RANSAC at evaluation, then the model's own estimate.
-Fetch first: python -m psreg_jax.data.fetch --only scans.
-
-Measured here (`python experiments/bench_train.py --config configs/scans.py --dataset-pair`,
-2 cores, nothing else running): 12.6 s per training step on pair 0 (16.7k points), 14.8 GB peak
-RSS, compile 44 s: too slow to train on this CPU (the structure embedding of ~1k superpoints,
-2 x N x N x 128 floats plus its three angle branches, dominates the memory). No scan model ships
-yet; this config is the starting point for one on a faster machine. Measured the same way (one
-run each, a niced training beside it): this config 14.7 s / 14.7 GB; with a sixth stage (0.8 m,
-neighbour limit 36, no ladder) 4.6 s / 4.8 GB per step on pair 0 (a room_lidar pair; the
-tabletop scenes would keep only ~10-20 superpoints there), compile 53 s.
+The packaged test fragments (Kinect and stereo tabletop views, 2.5 cm voxels) are 0.5-1.4 m across
+their centroid and hold 0.5k-2.5k points, the scale and spacing the shipped object model already
+sees; the training scenes are a tabletop (lms400, ~3.3k points) and a 13 m room lidar scan
+(~16.5k points). Training pairs are therefore cut to a 1 m ball around a random overlap point
+(`data.crop_radius`; the tabletops are barely cut, the room crops hold ~0.9k-3k points) and the
+run starts from the shipped object model (`train.init_from`). Stage 0 stays at the input's
+2.5 cm spacing; the pyramid's coarser stages are the object model's (0.1 and 0.2 m voxels).
+Priors: the ground truth perturbed in training (or a random motion 30 % of the time), FPFH +
+RANSAC at evaluation, then the model's own estimate. Fetch first:
+python -m psreg_jax.data.fetch --only scans --only furniture (the object model ships in the package).
 
     python -m psreg_jax.train --config=configs/scans.py --workdir=runs/scans
+
+Measured here: ~1.4 steps/s on 2 cores (6 compiled shapes); the shipped `scans.psreg` is step
+6460 (85 min, `--config.train.max_seconds=5100`): RR 79.7 % on the 3DMatch-like test pairs and
+37.2 % on the 3DLoMatch-like ones, against 46.1 % / 16.7 % for FPFH + RANSAC
+(experiments/results/scans_vs_fpfh.md). `configs/scans_wide.py` is the five-stage alternative on
+whole fragments (12.6 s per step here).
 """
 
-from psreg_jax.config import psreg_config
+import pathlib
+
+from psreg_jax.config import load_config_file
 
 
 def get_config():
-    c = psreg_config()
+    c = load_config_file(pathlib.Path(__file__).with_name("objects.py"))
     c.name = "scans"
     c.data.dataset = "packaged_scans"
+    c.data.train_split = "train"
+    c.data.val_split = "train"  # no validation split: train.eval_every is off, the last step ships
     c.data.eval_splits = ("3DMatch", "3DLoMatch")
-    c.pyramid.num_stages = 5
-    c.pyramid.neighbor_limits = (14, 23, 28, 32, 35)
-    # python -m psreg_jax.geometry.buckets --config configs/scans.py --sample 0: 17 shapes -> 6,
-    # padding 6.4 % at stage 0 (8.8 % over all stages)
-    c.pyramid.bucket_shapes = ((3776, 1040, 336, 112, 48), (17216, 13168, 6384, 2208, 656),
-                               (17536, 13408, 6928, 2608, 928), (17632, 13712, 7808, 3344, 1216),
-                               (17744, 13776, 8128, 3808, 1552), (17840, 13776, 8208, 4048, 1632))
-    c.pyramid.bucket_growth = 1.25
-    c.model.init_dim = 16
-    c.model.group_norm = 8
-    c.model.backbone_output_dim = 128
-    c.model.transformer_hidden_dim = 128
-    c.model.transformer_output_dim = 128
-    c.model.num_experts = 4
-    c.prior.train_source = "noisy_gt"
-    c.prior.eval_source = "fpfh"
-    c.prior.iterations = 3
-    c.optim.learning_rate = 1e-3
-    c.train.num_steps = 20000
+    c.data.train_p_keep_choices = ()
+    c.data.augment = True  # GeoTransformer's: full rotation of one cloud, 5 mm noise
+    c.data.crop_radius = 1.0
+    c.data.point_limit = 4000
+    c.pyramid.neighbor_limits = (64, 29, 33)  # calibrate_neighbor_limits on 2 crops of every training pair
+    c.pyramid.bucket_multiple = (256, 128, 32)
+    # python -m psreg_jax.geometry.buckets --config configs/scans.py --sample 0 --train-draws 4 --multiple 32:
+    # 84 shapes -> 6 over 384 training draws, padding 39.8 % at stage 0
+    c.pyramid.bucket_shapes = ((192, 128, 96), (3168, 384, 160), (3712, 416, 192), (3776, 480, 192),
+                               (3488, 608, 224), (3872, 704, 256))
+    c.train.init_from = "objects"
+    c.train.eval_every = None
+    c.train.best_metric = "loss"
+    c.optim.learning_rate = 5e-4
+    c.optim.warmup_steps = 100
+    c.train.num_steps = 8000
     c.train.ckpt_every = 250
-    c.train.log_every = 20
+    c.train.max_seconds = 2 * 3600.0
     return c

@@ -3,7 +3,8 @@
     python experiments/model_domains.py [--cache-dir DIR] [--json]
 
 objects: 717-point ModelNet-protocol crops (p_keep 0.5 and 0.7) of every 5th shape of
-furniture_train + robots_train; scans: every packaged scan fragment. Prints, per model, the 1st /
+furniture_train + robots_train; scans: 4 training draws of every packaged training pair through
+configs/scans.py (1 m crops around an overlap point), beside every whole test fragment. Prints, per model, the 1st /
 50th / 99th percentiles of the radius (farthest point from the centroid) and of the median
 nearest-neighbour spacing, beside the ranges `psreg_jax.shipped` uses.
 """
@@ -33,9 +34,26 @@ def object_clouds(root: pathlib.Path, seed: int = 0):
                 yield pair["ref_points"]
 
 
-def scan_clouds(root: pathlib.Path):
+def scan_clouds(root: pathlib.Path, draws: int = 4, seed: int = 0):
+    """What the scans model trains on: configs/scans.py's training draws (crops, point limit)."""
+    from psreg_jax.config import load_config_file, translate
+    from psreg_jax.data.registry import make_source
+
+    c = load_config_file(pathlib.Path(__file__).parents[1] / "configs" / "scans.py")
+    c.data.root = str(root)
+    source = make_source(translate(c), "train", train=True)
+    rng = np.random.default_rng(seed)
+    for _ in range(draws):
+        for i in range(len(source)):
+            s = source.sample(i, rng)
+            yield s["ref_points"]
+            yield s["src_points"]
+
+
+def test_fragments(root: pathlib.Path):
     for path in sorted((root / "data").glob("*/*.npy")):
-        yield np.load(path)
+        if path.parent.name in ("kinect_tabletop", "stereo_mug"):  # the test scenes
+            yield np.load(path)
 
 
 def main(argv=None) -> int:
@@ -48,20 +66,22 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     paths = fetch(args.cache_dir, only="furniture") | fetch(args.cache_dir, only="scans")
     rows = []
-    for name, clouds in (("objects", object_clouds(paths["furniture"])), ("scans", scan_clouds(paths["scans"]))):
+    for name, what, clouds in (("objects", "training crops", object_clouds(paths["furniture"])),
+                               ("scans", "training crops", scan_clouds(paths["scans"])),
+                               ("scans", "test fragments (whole)", test_fragments(paths["scans"]))):
         stats = np.array([cloud_statistics(c) for c in clouds])
         q = np.percentile(stats, [1, 50, 99], axis=0)
         dom = SHIPPED_MODELS[name].domain
-        rows.append({"model": name, "clouds": len(stats), "radius_p1_p50_p99": q[:, 0].round(4).tolist(),
+        rows.append({"model": name, "clouds": what, "count": len(stats), "radius_p1_p50_p99": q[:, 0].round(4).tolist(),
                      "spacing_p1_p50_p99": q[:, 1].round(4).tolist(), "domain_radius": dom.radius,
                      "domain_spacing": dom.spacing})
     if args.json:
         print(json.dumps(rows))
     else:
-        print("| model | clouds | radius p1 / p50 / p99 | spacing p1 / p50 / p99 | Domain radius | Domain spacing |")
-        print("|---|---|---|---|---|---|")
+        print("| model | clouds | count | radius p1 / p50 / p99 | spacing p1 / p50 / p99 | Domain radius | Domain spacing |")
+        print("|---|---|---|---|---|---|---|")
         for r in rows:
-            print(f"| {r['model']} | {r['clouds']} | {' / '.join(map(str, r['radius_p1_p50_p99']))} | "
+            print(f"| {r['model']} | {r['clouds']} | {r['count']} | {' / '.join(map(str, r['radius_p1_p50_p99']))} | "
                   f"{' / '.join(map(str, r['spacing_p1_p50_p99']))} | {r['domain_radius']} | {r['domain_spacing']} |")
     return 0
 

@@ -56,6 +56,9 @@ class DataConfig:
     num_points: int = 717
     rotation_deg: float = 45.0
     point_limit: int = 30000
+    # 3DMatch-format training pairs: both clouds cut to a ball of this radius around a random point
+    # of their overlap (threedmatch.crop_to_overlap_ball); None = whole fragments
+    crop_radius: float | None = None
     synthetic_pairs: int = 64  # dataset = synthetic: number of generated pairs and their size
     synthetic_points: int = 1500
     batch_size: int = 1
@@ -86,6 +89,10 @@ class DataConfig:
         checks.number(w + "rotation", self.rotation, lo=0.0, hi=1.0)
         checks.number(w + "noise", self.noise, lo=0.0)
         checks.positive(w + "matching_radius", self.matching_radius)
+        checks.positive(w + "crop_radius", self.crop_radius, optional=True)
+        if self.crop_radius is not None and self.dataset not in ("3dmatch", "packaged_scans"):
+            checks.fail(w + "crop_radius", self.crop_radius, "applies to 3DMatch-format datasets (3dmatch, "
+                        "packaged_scans); object datasets crop by their protocol")
         checks.fraction(w + "target_overlap", self.target_overlap)
 
     @property
@@ -136,6 +143,9 @@ class TrainConfig:
     # one device: the train step serialized per input shape to WORKDIR/compiled (jax.export), so a
     # resumed run skips tracing it (psreg_jax/exported_step.py)
     export_step: bool = True
+    # a fresh run starts from these weights (a shipped model's name, an export file or a workdir;
+    # same architecture) with a new optimizer; "" = random init. Ignored when resuming.
+    init_from: str = ""
 
     def __post_init__(self):
         w = "train."

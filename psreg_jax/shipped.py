@@ -2,9 +2,10 @@
 
     objects  the default: the demo architecture trained on real CAD shapes (Sweet Home 3D furniture
              and pybullet robot links), objects scaled into the unit sphere, ~717-point crops
-    scans    scan fragments in metres, 2.5 cm voxels (configs/scans.py); not in this package yet:
-             asking for it says how to train it
-    demo     `make demo`'s model: 15 minutes on pybullet's procedural blobs (kept for comparison)
+    scans    tabletop-sized scan fragments in metres, 2.5 cm voxels: the object model fine-tuned on
+             1 m crops of the packaged real scans (configs/scans.py)
+    demo     `make demo`'s model: 15 minutes on pybullet's procedural blobs; not in the package (the
+             weights budget), `make demo` trains it: checkpoint='runs/demo'
 
 Each model's card (`psreg_jax/model/data/<name>.md`) says what it was trained on, how, and what it
 scores against FPFH + RANSAC. `Domain` holds the input statistics measured on its training inputs;
@@ -67,7 +68,7 @@ class ShippedModel:
 
 # Domains measured on the training inputs (experiments/model_domains.py -> experiments/results/model_domains.md):
 # objects: 717-point ModelNet-protocol crops of furniture_train + robots_train at p_keep 0.5 and 0.7;
-# scans: the packaged scan fragments (kinect_tabletop, room_lidar, stereo_mug, table_lms400).
+# scans: configs/scans.py's training draws (1 m crops of room_lidar and table_lms400 pairs).
 _OBJECTS = Domain("objects centred and scaled into the unit sphere", radius=(0.56, 1.22), spacing=(0.010, 0.054))
 SHIPPED_MODELS: dict[str, ShippedModel] = {
     "objects": ShippedModel(
@@ -76,16 +77,18 @@ SHIPPED_MODELS: dict[str, ShippedModel] = {
         _OBJECTS),
     "scans": ShippedModel(
         "scans", "scans.psreg",
-        "PSReg for scan fragments in metres at 2.5 cm voxels",
-        Domain("scan fragments in metres, 2.5 cm voxels", radius=(0.36, 14.9), spacing=(0.014, 0.042)),
-        how_to_get="it is not in this version of the package (one training step of configs/scans.py takes "
-                   "12.6 s and 15 GB on a 2-core CPU); train it on a GPU machine with `python -m psreg_jax.train "
-                   "--config=configs/scans.py --workdir=runs/scans` and pass checkpoint='runs/scans', or use "
-                   "converted official GeoTransformer weights for 3DMatch (README)"),
+        "PSReg for scan fragments in metres at 2.5 cm voxels, fine-tuned from 'objects' on 1 m crops of real scans",
+        Domain("scan fragments in metres, 2.5 cm voxels, about 1-2 m across", radius=(0.67, 1.30),
+               spacing=(0.014, 0.13)),
+        how_to_get="the package was installed without it; train it with `python -m psreg_jax.train "
+                   "--config=configs/scans.py --workdir=runs/scans` (about 1.5 h on 2 CPU cores) and pass "
+                   "checkpoint='runs/scans'"),
     "demo": ShippedModel(
         "demo", "demo_packaged_objects.psreg",
         "make demo's model: 15 minutes on pybullet's procedural blobs, unit sphere",
-        _OBJECTS),
+        _OBJECTS,
+        how_to_get="it is not in the package (the weights budget); `make demo` trains it in 15 minutes: "
+                   "pass checkpoint='runs/demo'"),
 }
 
 
@@ -131,6 +134,7 @@ def domain_warning(points: np.ndarray, name: str, what: str = "cloud") -> str | 
         if not fit.path.is_file():
             hint += " (not in this package yet: a trained workdir of its config through checkpoint=)"
     else:
-        hint = "rescale it (--normalize for an object in any unit) or thin it (--voxel-size / --max-points)"
+        hint = ("rescale it (--normalize for an object in any unit), thin it (--voxel-size / --max-points) or cut "
+                "a larger scene into pieces the size the models were trained on")
     return (f"{what}: {', '.join(why)} is outside what the {name!r} model was trained on "
             f"({entry.domain.units}); {hint}")

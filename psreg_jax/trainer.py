@@ -389,8 +389,29 @@ def _check_finite(rows: list[dict], indices: dict, workdir: pathlib.Path) -> Non
                                      f"the last good checkpoint is kept in {workdir / 'checkpoints'}")
 
 
+def pretrained_variables(source: str, expected: dict) -> dict:
+    """The variables of `source` (a shipped model's name, an export file or a workdir) in place of
+    `expected` (same tree and shapes: CheckpointError otherwise), as float32 host arrays."""
+    from psreg_jax.checkpoints import CheckpointError, check_compatible, load_model
+    from psreg_jax.shipped import SHIPPED_MODELS, shipped_model_path
+
+    path = shipped_model_path(source) if source in SHIPPED_MODELS else pathlib.Path(source)
+    if not path.exists():
+        raise CheckpointError(f"train.init_from: {path} not found (a shipped model name: "
+                              f"{', '.join(SHIPPED_MODELS)}; an export file; or a workdir)")
+    variables, _, _ = load_model(path)
+    check_compatible({"params": variables["params"]}, {"params": expected["params"]}, f"train.init_from {source}")
+    out = dict(expected)
+    out["params"] = jax.tree.map(lambda v, e: np.asarray(v, np.asarray(e).dtype), variables["params"],
+                                 expected["params"])
+    return out
+
+
 def initial_state(cfg: Config, first: LoadedBatch, tx) -> TrainState:
+    """Step 0: fresh variables, or train.init_from's (a fine-tuning start; the optimizer is new)."""
     variables = init_variables(cfg.model, first.batch, seed=cfg.seed)
+    if cfg.train.init_from:
+        variables = pretrained_variables(cfg.train.init_from, variables)
     return TrainState(jnp.zeros((), jnp.int32), variables["params"], variables.get("constants", {}),
                       tx.init(variables["params"]))
 

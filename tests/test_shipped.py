@@ -29,10 +29,22 @@ def _room(n=6000):
     return ref * (6.0 / r)
 
 
+def _sparse_scan():
+    """A 2 m x 2 m piece of floor seen by a lidar far away: metres, 0.2 m between points (the
+    scans model's training crops reach 0.13 m spacing, the objects model's 0.054)."""
+    g = np.linspace(-1.0, 1.0, 11)
+    x, y = np.meshgrid(g, g)
+    return np.stack([x.ravel(), y.ravel(), 0.02 * np.sin(3 * x.ravel())], 1)
+
+
 def test_every_shipped_model_is_described_and_the_default_loads():
     for m in shipped.SHIPPED_MODELS.values():
         if m.path.is_file():
             assert m.card.is_file(), f"{m.name} has weights but no card {m.card}"
+            assert Registrar.load(model=m.name).info["model"] == m.name  # the weights fit their config
+    assert shipped.SHIPPED_MODELS["scans"].path.is_file()
+    weights = sum(f.stat().st_size for f in shipped.DATA_DIR.glob("*.psreg"))
+    assert weights < 20e6, f"{weights / 1e6:.1f} MB of shipped weights (budget ~20 MB)"
     reg = Registrar.load()
     assert reg.info["model"] == shipped.DEFAULT_MODEL == "objects"
     assert reg.info["source"].endswith("objects.psreg")
@@ -52,14 +64,17 @@ def test_unknown_or_missing_models_are_one_line_errors(monkeypatch, tmp_path):
 def test_domain_warning_names_the_model_that_fits():
     obj = _object()
     assert shipped.domain_warning(obj, "objects") is None
-    room = _room()
-    w = shipped.domain_warning(room, "objects", "source")
-    assert w.startswith("source: radius") and "--model scans" in w, w
-    assert shipped.domain_warning(room, "scans") is None
+    sparse = _sparse_scan()
+    w = shipped.domain_warning(sparse, "objects", "source")
+    assert w.startswith("source: point spacing") and "--model scans" in w, w
+    assert shipped.domain_warning(sparse, "scans") is None
+    # a whole room fits neither (both train on pieces about a metre across)
+    w = shipped.domain_warning(_room(), "scans")
+    assert "radius 6" in w and "--model" not in w and "pieces" in w, w
     # the same object in millimetres fits neither model: rescale it
     w = shipped.domain_warning(obj * 1000, "objects")
     assert "radius 1.03e+03" in w and "point spacing" in w and "--normalize" in w and "--model" not in w, w
-    w = shipped.domain_warning(room * 1e-3, "scans")
+    w = shipped.domain_warning(_room() * 1e-3, "scans")
     assert "--normalize" in w, w
 
 
@@ -82,7 +97,7 @@ def test_api_and_cli_warn_outside_the_domain(tmp_path):
     from psreg_jax.register import _voxelize_and_warn, build_parser
 
     reg = Registrar.load(model="objects")
-    room = _room()
+    room = _sparse_scan()
     with pytest.warns(UserWarning, match="--model scans"):
         _domain_warnings(reg, room, _object())
     with warnings.catch_warnings():
@@ -95,7 +110,7 @@ def test_api_and_cli_warn_outside_the_domain(tmp_path):
     err = io.StringIO()
     with contextlib.redirect_stderr(err):
         _voxelize_and_warn(args, reg, room, _object())
-    assert err.getvalue().count("warning:") == 1 and "source: radius" in err.getvalue()
+    assert err.getvalue().count("warning:") == 1 and "source: point spacing" in err.getvalue()
 
 
 def test_cli_model_flag_errors(tmp_path):
@@ -111,3 +126,32 @@ def test_cli_model_flag_errors(tmp_path):
         res = run("--model", "scans")
         assert res.returncode == 2 and "configs/scans.py" in res.stderr and "Traceback" not in res.stderr
         assert len(res.stderr.strip().splitlines()) == 1
+
+
+def test_a_run_can_start_from_a_shipped_model_or_an_export(tmp_path):
+    """train.init_from: the shipped weights become the initial params (by name or by file); another
+    architecture or a missing file is a one-line CheckpointError."""
+    import jax
+
+    from psreg_jax.api import expected_variables
+    from psreg_jax.checkpoints import export_params, import_params
+    from psreg_jax.config import load_config_file, translate
+    from psreg_jax.trainer import pretrained_variables
+
+    cfg = translate(load_config_file("configs/scans.py"))
+    assert cfg.train.init_from == "objects"
+    expected = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), expected_variables(cfg))
+    shipped_vars, _ = import_params(shipped.shipped_model_path("objects"))
+    got = pretrained_variables("objects", expected)
+    leaves = jax.tree.leaves(got["params"])
+    assert all(isinstance(x, np.ndarray) and x.dtype == np.float32 for x in leaves)
+    assert jax.tree.all(jax.tree.map(np.array_equal, got["params"], shipped_vars["params"]))
+    assert any(np.abs(x).sum() > 0 for x in leaves)  # not the zeros it replaced
+    export_params(tmp_path / "a.psreg", shipped_vars, load_config_file("configs/objects.py"))
+    again = pretrained_variables(str(tmp_path / "a.psreg"), expected)
+    assert jax.tree.all(jax.tree.map(np.array_equal, again["params"], got["params"]))
+    with pytest.raises(CheckpointError, match="not found"):
+        pretrained_variables(str(tmp_path / "none.psreg"), expected)
+    other = translate(load_config_file("configs/test.py"))
+    with pytest.raises(CheckpointError, match="does not match"):
+        pretrained_variables("objects", jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), expected_variables(other)))

@@ -118,3 +118,56 @@ def test_point_limit_is_deterministic_per_generator(root):
     c = ds.sample(0, np.random.default_rng(1))["ref_points"]
     assert a.shape == (50, 3) and np.array_equal(a, b) and not np.array_equal(a, c)
     np.testing.assert_array_equal(ds[0]["ref_points"], ds[0]["ref_points"])
+
+
+def test_crop_keeps_a_common_ball_around_an_overlap_point(root):
+    from psreg_jax.data.threedmatch import crop_to_overlap_ball
+
+    full = ThreeDMatchPairs(root, "3DMatch")[0]
+    ref, src, t = full["ref_points"], full["src_points"], full["transform"]
+    ref_c, src_c = crop_to_overlap_ball(ref, src, t, 0.3, np.random.default_rng(3), 0.05)
+    assert 0 < len(ref_c) < len(ref) and 0 < len(src_c) < len(src)
+    src_c_in_ref = src_c @ t[:3, :3].T + t[:3, 3]
+    src_in_ref = src @ t[:3, :3].T + t[:3, 3]
+    # one centre explains both crops: a reference point with a source point within 5 cm ...
+    centres = ref[np.isfinite(cKDTree(src_in_ref).query(ref, distance_upper_bound=0.05)[0])]
+    fits = [c for c in centres
+            if np.all(np.linalg.norm(ref_c - c, axis=1) <= 0.3) and np.all(np.linalg.norm(src_c_in_ref - c, axis=1) <= 0.3)
+            and np.sum(np.linalg.norm(ref - c, axis=1) <= 0.3) == len(ref_c)
+            and np.sum(np.linalg.norm(src_in_ref - c, axis=1) <= 0.3) == len(src_c)]
+    assert fits  # ... and every point of either cloud inside its ball is kept
+    assert np.isfinite(cKDTree(src_c_in_ref).query(ref_c, distance_upper_bound=0.05)[0]).any()  # the crops overlap
+    with pytest.raises(ValueError, match="no overlap"):
+        crop_to_overlap_ball(ref, src + 100.0, t, 0.3, np.random.default_rng(0), 0.05)
+
+
+def test_crop_radius_crops_training_draws_only_and_before_the_point_limit(root):
+    test = ThreeDMatchPairs(root, "3DMatch", crop_radius=0.3)
+    np.testing.assert_array_equal(test[0]["ref_points"], ThreeDMatchPairs(root, "3DMatch")[0]["ref_points"])
+    train = ThreeDMatchPairs(root, "3DMatch", crop_radius=0.3, train=True, point_limit=100)
+    a, b = train.sample(0, np.random.default_rng(1)), train.sample(0, np.random.default_rng(1))
+    np.testing.assert_array_equal(a["ref_points"], b["ref_points"])
+    ref = a["ref_points"]
+    assert 0 < len(ref) <= 100 and np.ptp(ref, axis=0).max() <= 0.6 + 1e-9  # inside one 0.3 m ball
+    assert not np.array_equal(ref, train.sample(0, np.random.default_rng(2))["ref_points"])
+    assert len(ThreeDMatchPairs(root, "3DMatch", train=True, point_limit=100).sample(0, np.random.default_rng(1))
+               ["ref_points"]) == 100
+    bad = ThreeDMatchPairs(root, "3DMatch", crop_radius=0.3, train=True)
+    bad.pairs[0] = bad.pairs[0]._replace(transform=bad.pairs[0].transform @ np.diag([1.0, 1, 1, 1]) + np.array(
+        [[0, 0, 0, 100.0], [0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0]]))
+    with pytest.raises(ValueError, match="pair 0 .*no overlap"):
+        bad.sample(0, np.random.default_rng(0))
+
+
+def test_the_bucket_ladder_can_measure_training_crops(root):
+    from psreg_jax.config import psreg_config, translate
+    from psreg_jax.geometry.buckets import dataset_counts
+
+    c = psreg_config()
+    c.data.root, c.data.crop_radius = str(root), 0.5
+    cfg = translate(c)
+    stored = dataset_counts(cfg, "3DMatch")
+    crops = dataset_counts(cfg, "3DMatch", train_draws=3)
+    assert stored.shape == (3, 4) and crops.shape == (9, 4)
+    assert np.all(crops <= np.repeat(stored, 3, axis=0)) and np.any(crops[:, 0] < np.repeat(stored, 3, axis=0)[:, 0])
+    assert len({tuple(r) for r in crops[:3]}) > 1  # three different crops of pair 0

@@ -40,7 +40,8 @@ def make_source(c: Config, split: str | None = None, train: bool = True):
         if d.dataset == "packaged_scans" and not pathlib.Path(root, "metadata").is_dir():
             raise FileNotFoundError(f"packaged scans not found in {root}; run "
                                     f"`python -m psreg_jax.data.fetch --only scans` (or set data.root)")
-        ds = ThreeDMatchPairs(root, split, point_limit=d.point_limit, train=train, skip_corrupt=d.skip_corrupt)
+        ds = ThreeDMatchPairs(root, split, point_limit=d.point_limit, train=train, skip_corrupt=d.skip_corrupt,
+                              crop_radius=d.crop_radius, overlap_radius=d.matching_radius)
         missing = ds.missing_fragments()
         if missing:
             raise FileNotFoundError(f"{len(missing)} fragment(s) referenced by {root}/metadata/{split}.pkl are "

@@ -20,6 +20,7 @@ import zlib
 from typing import Any, NamedTuple
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from psreg_jax.data.pth import read_pth_points
 
@@ -107,11 +108,14 @@ class ThreeDMatchPairs:
     warning instead of raising.
     point_limit: in training (`train=True`) a cloud with more points is randomly subsampled to it
     (GeoTransformer: 30000); at test all points are kept.
+    crop_radius: in training, both clouds are first cut to a ball of this radius (metres) around a
+    random point of their overlap (`crop_to_overlap_ball`); None = whole fragments.
     """
 
     def __init__(self, root: str | pathlib.Path, split: str, point_limit: int | None = 30000,
                  train: bool | None = None, metadata: str | pathlib.Path | None = None,
-                 skip_corrupt: bool = False):
+                 skip_corrupt: bool = False, crop_radius: float | None = None,
+                 overlap_radius: float = 0.05):
         self.root = pathlib.Path(root)
         if not self.root.is_dir():
             raise FileNotFoundError(f"3DMatch root not found: {self.root} (expected data/ and metadata/ inside)")
@@ -120,6 +124,7 @@ class ThreeDMatchPairs:
         self.split = split
         self.train = (split == "train") if train is None else train
         self.point_limit = point_limit
+        self.crop_radius, self.overlap_radius = crop_radius, overlap_radius
         self.skip_corrupt, self.skipped = skip_corrupt, 0
         self.pairs = load_metadata(metadata or self.root / "metadata" / f"{split}.pkl")
 
@@ -144,9 +149,12 @@ class ThreeDMatchPairs:
                 missing.append(p)
         return missing
 
-    def load_points(self, rel: str, rng: np.random.Generator | None) -> np.ndarray:
+    def load_points(self, rel: str, rng: np.random.Generator | None, limit: bool = True) -> np.ndarray:
         path = self.resolve(rel)
         points = read_npy_points(path) if path.suffix == ".npy" else read_pth_points(path)
+        return self.limit_points(points, rel, rng) if limit else points
+
+    def limit_points(self, points: np.ndarray, rel: str, rng: np.random.Generator | None) -> np.ndarray:
         if self.train and self.point_limit is not None and points.shape[0] > self.point_limit:
             rng = rng or np.random.default_rng(zlib.crc32(rel.encode()))  # deterministic without a generator
             points = points[rng.permutation(points.shape[0])[: self.point_limit]]
@@ -171,8 +179,35 @@ class ThreeDMatchPairs:
 
     def _load(self, index: int, rng: np.random.Generator | None) -> dict[str, Any]:
         p = self.pairs[index]
+        if self.train and self.crop_radius is not None:
+            ref, src = self.load_points(p.ref_path, rng, limit=False), self.load_points(p.src_path, rng, limit=False)
+            crop_rng = rng or np.random.default_rng(zlib.crc32(f"{p.ref_path} {p.src_path}".encode()))
+            try:
+                ref, src = crop_to_overlap_ball(ref, src, p.transform, self.crop_radius, crop_rng, self.overlap_radius)
+            except ValueError as e:
+                raise ValueError(f"pair {index} ({p.ref_path}, {p.src_path}): {e}") from None
+            ref, src = self.limit_points(ref, p.ref_path, rng), self.limit_points(src, p.src_path, rng)
+        else:
+            ref, src = self.load_points(p.ref_path, rng), self.load_points(p.src_path, rng)
         return {
-            "ref_points": self.load_points(p.ref_path, rng), "src_points": self.load_points(p.src_path, rng),
+            "ref_points": ref, "src_points": src,
             "transform": p.transform.copy(), "scene": p.scene, "ref_frame": p.ref_frame,
             "src_frame": p.src_frame, "overlap": p.overlap, "index": index,
         }
+
+
+def crop_to_overlap_ball(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, radius: float,
+                         rng: np.random.Generator, overlap_radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """ref [N, 3], src [M, 3] (transform [4, 4]: src -> ref) cut to the points within `radius` of
+    one centre, in the common frame: a reference point, drawn uniformly among those with a source
+    point within `overlap_radius`, so the crops overlap. Points stay in their own frames."""
+    src_in_ref = src @ transform[:3, :3].T + transform[:3, 3]
+    dist, _ = cKDTree(src_in_ref).query(ref, distance_upper_bound=overlap_radius)
+    overlapping = np.flatnonzero(np.isfinite(dist))
+    if overlapping.size == 0:
+        raise ValueError(f"no overlap to crop around: no reference point has a source point within "
+                         f"{overlap_radius:g} under the ground-truth transform")
+    centre = ref[rng.choice(overlapping)]
+    keep_ref = np.linalg.norm(ref - centre, axis=1) <= radius
+    keep_src = np.linalg.norm(src_in_ref - centre, axis=1) <= radius
+    return ref[keep_ref], src[keep_src]

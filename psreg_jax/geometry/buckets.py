@@ -1,7 +1,10 @@
 """A bucket ladder from a dataset's pyramid sizes: at most K padded shapes for a whole epoch.
 
     python -m psreg_jax.geometry.buckets --config CFG [--config.x=y ...] [--split train]
-        [--max-shapes 6] [--sample 256] [--slack 0.05]
+        [--max-shapes 6] [--sample 256] [--slack 0.05] [--train-draws K]
+
+--train-draws K measures K training draws of every pair (crops, point limits) instead of the
+evaluation samples: for configs whose training pairs differ from the stored ones (data.crop_radius).
 
 Per-stage rounding (`bucket_multiple`) gives a new shape for almost every real fragment, and a
 geometric ladder per stage multiplies shapes across stages (their point ratios vary: a sparse
@@ -78,19 +81,22 @@ def ladder_report(counts, rule: BucketRule) -> dict:
             "padding_all_stages": float(sizes.sum() / counts.sum() - 1.0)}
 
 
-def dataset_counts(cfg, split: str, sample: int | None = None, seed: int = 0) -> np.ndarray:
-    """Pyramid counts of (a sample of) a dataset split, without augmentation (progress on stderr)."""
+def dataset_counts(cfg, split: str, sample: int | None = None, seed: int = 0, train_draws: int = 0) -> np.ndarray:
+    """Pyramid counts of (a sample of) a dataset split, without augmentation (progress on stderr):
+    the evaluation samples, or `train_draws` training draws of each pair (random crops and limits)."""
     from tqdm import tqdm
 
+    from psreg_jax.data.pipeline import load_sample
     from psreg_jax.data.registry import make_source
 
-    source = make_source(cfg, split, train=False)
+    source = make_source(cfg, split, train=train_draws > 0)
     index = np.arange(len(source))
     if sample and sample < len(index):
         index = np.sort(np.random.default_rng(seed).choice(index, sample, replace=False))
+    rng = np.random.default_rng(seed)
     pairs = []
-    for i in tqdm(index, desc=f"pyramids of {split}", file=sys.stderr):
-        s = source[int(i)]
+    for i in tqdm(np.repeat(index, max(train_draws, 1)), desc=f"pyramids of {split}", file=sys.stderr):
+        s = load_sample(source, int(i), rng if train_draws else None)
         pairs.append(build_pair_pyramid(s["ref_points"], s["src_points"], cfg.pyramid))
     return pair_counts(pairs)
 
@@ -103,6 +109,8 @@ def main(argv=None):
     parser.add_argument("--split", default=None, help="dataset split (default: data.train_split)")
     parser.add_argument("--max-shapes", type=int, default=6)
     parser.add_argument("--sample", type=int, default=256, help="pairs to measure (0 = all)")
+    parser.add_argument("--train-draws", type=int, default=0,
+                        help="measure this many training draws per pair (random crops) instead of the stored pairs")
     parser.add_argument("--slack", type=float, default=0.05, help="headroom for augmentation, fraction")
     parser.add_argument("--multiple", type=int, default=16, help="rounding of every stage's size")
 
@@ -110,7 +118,8 @@ def main(argv=None):
 
     def run():
         _, cfg = load_config(args.config, overrides)
-        counts = dataset_counts(cfg, args.split or cfg.data.train_split, args.sample or None)
+        counts = dataset_counts(cfg, args.split or cfg.data.train_split, args.sample or None,
+                                train_draws=args.train_draws)
         shapes = bucket_ladder(counts, args.max_shapes, args.multiple, args.slack)
         report = ladder_report(counts, BucketRule(cfg.bucket.multiple, cfg.bucket.growth, shapes))
         before = ladder_report(counts, BucketRule(cfg.bucket.multiple, cfg.bucket.growth))
