@@ -38,6 +38,7 @@ def get_config():
     c.data.point_limit = 4000
     c.pyramid.neighbor_limits = (64, 29, 33)  # calibrate_neighbor_limits on 2 crops of every training pair
     c.pyramid.bucket_multiple = (256, 128, 32)
+    c.pyramid.bucket_growth = 1.25  # whole fragments beyond the ladder (evaluation, dumps): few shapes
     # python -m psreg_jax.geometry.buckets --config configs/scans.py --sample 0 --train-draws 4 --multiple 32:
     # 84 shapes -> 6 over 384 training draws, padding 39.8 % at stage 0
     c.pyramid.bucket_shapes = ((192, 128, 96), (3168, 384, 160), (3712, 416, 192), (3776, 480, 192),

@@ -8,7 +8,9 @@ prior model), peal (prior anchors + one-way attention, dense FFN), vanilla (+ Sw
 sees tokens only), binary (+ PSMoE, binary coding), ordered (+ PSMoE, ordered coding: PSReg);
 --tau adds ordered_tau01 / ordered_tau03. Every row trains for the same wall-clock budget
 (--budget-min per row and seed; or --max-steps) from the same base config (--config; default
-configs/demo.py for packaged_objects, configs/packaged_scans.py for packaged_scans).
+configs/demo.py for packaged_objects, configs/scans.py for packaged_scans: 1 m overlap crops of
+the training fragments, the whole fragments at test) and from scratch: the base's train.init_from
+is cleared, so no row inherits another model's training (--set train.init_from=... puts it back).
 
 Priors, the paper's two stages: datasets of fixed pairs (3DMatch format) get the geotransformer
 row's estimates dumped once (python -m psreg_jax.priors.dump) and train with prior.train_source =
@@ -37,7 +39,7 @@ import time
 import numpy as np
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-DEFAULT_BASE = {"packaged_objects": REPO / "configs" / "demo.py", "packaged_scans": REPO / "configs" / "packaged_scans.py"}
+DEFAULT_BASE = {"packaged_objects": REPO / "configs" / "demo.py", "packaged_scans": REPO / "configs" / "scans.py"}
 ROWS = {  # row -> model overrides on the base config
     "geotransformer": ["model.moe='none'", "model.one_way_attention=False"],
     "peal": ["model.moe='none'", "model.one_way_attention=True"],
@@ -85,7 +87,8 @@ def row_config(base: pathlib.Path, row: str, seed: int, args, prior: dict | None
     """The typed config of one row: base + row overrides + seed, budget and prior settings."""
     from psreg_jax.config import apply_overrides, load_config_file, translate
 
-    c = apply_overrides(load_config_file(base), [*ROWS[row], f"seed={seed}", f"name='{row}'", *args.set])
+    c = apply_overrides(load_config_file(base), [*ROWS[row], f"seed={seed}", f"name='{row}'",
+                                                      "train.init_from=''", *args.set])
     if args.max_steps is not None:
         c = apply_overrides(c, [f"train.num_steps={args.max_steps}"])
     else:

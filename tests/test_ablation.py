@@ -52,3 +52,22 @@ def test_ablation_flags_are_checked():
         ablation.main(["--out", "x"])  # neither --budget-min nor --max-steps
     budget = ablation.Budget(pathlib.Path("/nonexistent"))
     assert budget.spent == 0.0
+
+
+def test_scan_ablation_rows_train_from_scratch_on_dumped_priors():
+    import argparse
+
+    import ablation
+
+    base = ablation.DEFAULT_BASE["packaged_scans"]
+    args = argparse.Namespace(max_steps=5, set=[])
+    prior = {"kind": "file", "root": "/priors"}
+    cfg = ablation.row_config(base, "ordered", 1, args, prior)
+    assert cfg.train.init_from == ""  # the base fine-tunes the object model; ablation rows do not
+    assert cfg.data.crop_radius == 1.0 and cfg.train.num_steps == 5 and cfg.seed == 1
+    assert (cfg.prior.train_source, cfg.prior.eval_source, cfg.prior.file_root) == ("file", "file", "/priors")
+    assert cfg.model.moe.enabled and cfg.prior.iterations == 7
+    first = ablation.row_config(base, "geotransformer", 1, args, None)
+    assert not first.model.moe.enabled and first.prior.train_source == "none" and first.train.init_from == ""
+    kept = ablation.row_config(base, "peal", 0, argparse.Namespace(max_steps=5, set=["train.init_from='objects'"]), prior)
+    assert kept.train.init_from == "objects"  # --set wins over the row defaults
