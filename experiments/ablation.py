@@ -17,7 +17,8 @@ row's estimates dumped once (python -m psreg_jax.priors.dump) and train with pri
 file; datasets that draw crops per epoch run the geotransformer row on every augmented crop
 (prior.train_source = model). PEAL's safeguard is live in both. Evaluation: the prior model's
 estimate, then 6 updates (prior.iterations = 7), on data.eval_splits (objects: RRE / RTE / CD /
-success for LGR and RANSAC; scans: FMR / IR / RR for LGR and RANSAC at eval.ransac_samples); MoE
+success for LGR and RANSAC; scans: FMR / IR / RR for LGR and RANSAC at eval.ransac_samples, FMR, IR
+and the first RR per scene then averaged over scenes, as the papers report them); MoE
 rows add the routing diagnostic (same-expert fraction of ground-truth superpoint pairs against
 the chance level sum_e load_e^2, averaged over --routing-pairs test pairs).
 
@@ -216,7 +217,8 @@ def markdown(rows: list[dict]) -> str:
     for split in splits:
         lines += [f"\n### {split}\n", "| row | seed | steps | train s | method | " +
                   ("RRE med (deg) | RTE med | CD | success |" if _objects(rows, split) else
-                   "FMR | IR | RR | RRE med (deg) | RTE med |"), "|" + "---|" * (9 if _objects(rows, split) else 10)]
+                   "FMR | IR | RR (scenes) | RR (pairs) | RRE med (deg) | RTE med |"),
+                  "|" + "---|" * (9 if _objects(rows, split) else 11)]
         for r in rows:
             for method, s in r["metrics"].get(split, {}).items():
                 kind = method.split("(", 1)[-1].rstrip(")")
@@ -225,6 +227,7 @@ def markdown(rows: list[dict]) -> str:
                             f"{100 * s['success_rate']:.1f} %"]
                 else:
                     vals = [f"{100 * s.get('fmr', float('nan')):.1f} %", f"{100 * s.get('ir', float('nan')):.1f} %",
+                            f"{100 * s.get('rr_per_scene_mean', float('nan')):.1f} %",
                             f"{100 * s.get('rr', float('nan')):.1f} %", f"{s['rre_median']:.2f}", f"{s['rte_median']:.3f}"]
                 lines.append(f"| {r['row']} | {r['seed']} | {r['steps']} | {r['train_seconds']:.0f} | {kind} | "
                              + " | ".join(vals) + " |")
