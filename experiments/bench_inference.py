@@ -1,13 +1,15 @@
 """Benchmark: jitted inference of the 3DMatch GeoTransformer core (random weights).
 
     python experiments/bench_inference.py [--sizes 5000 20000 40000] [--repeats 5] [--json]
-                                          [--superpoint-scan]
+                                          [--superpoint-scan] [--allocator mimalloc system]
 
 Per size (synthetic 3DMatch-like pair, ~N points per cloud): forward time per pair (median after
 compile, preprocessing excluded), compile time, XLA's peak temporary buffer size of the compiled
 forward, and the peak RSS of a fresh process that ran it. `--superpoint-scan` adds the
 transformer's temporary memory against the number of superpoints (it grows linearly: the
 N x N x D geometric embedding is never materialised, rows are processed in blocks).
+`--allocator`: the malloc of each row's process, one row each (default mimalloc, as the entry
+points run; `system`: glibc's, which faults XLA's per-call buffers in again; psreg_jax/allocator.py).
 
 Reference: the official code on these very pairs (shared/spec/peer_timings.md; torch 2.13 CPU,
 2 threads, random weights): 5k 0.99 s; 20k 6.26-6.79 s (backbone 2.1-2.3 s, transformer 3.7-4.0 s);
@@ -93,26 +95,31 @@ def main(argv=None):
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--json", action="store_true", help="print one JSON list of rows")
     parser.add_argument("--superpoint-scan", action="store_true")
+    parser.add_argument("--allocator", nargs="+", default=["mimalloc"], choices=["mimalloc", "system"],
+                        help="malloc of each row's process (mimalloc: as the entry points run; psreg_jax.allocator)")
     parser.add_argument("--_one", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args._one:
         print(json.dumps(measure(args._one, args.repeats)))
         return
     rows = []
+    from psreg_jax.allocator import process_environment
+
     for n in args.sizes:  # a fresh process per size, so peak RSS belongs to that size alone
-        proc = subprocess.run([sys.executable, __file__, "--_one", str(n), "--repeats", str(args.repeats)],
-                              capture_output=True, text=True, check=True)
-        rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+        for alloc in args.allocator:
+            proc = subprocess.run([sys.executable, __file__, "--_one", str(n), "--repeats", str(args.repeats)],
+                                  capture_output=True, text=True, check=True, env=process_environment(alloc))
+            rows.append({**json.loads(proc.stdout.strip().splitlines()[-1]), "allocator": alloc})
     scan = superpoint_scan() if args.superpoint_scan else None
     if args.json:
         print(json.dumps(rows if scan is None else rows + [{"superpoint_scan": scan}]))
         return
-    print(f"{'points/cloud':>12} {'superpts':>10} {'median ms':>10} {'compile s':>10} {'XLA temp MB':>12} "
+    print(f"{'points/cloud':>12} {'malloc':>8} {'superpts':>10} {'median ms':>10} {'compile s':>10} {'XLA temp MB':>12} "
           f"{'peak RSS MB':>12} {'reference ms':>13} {'speed-up':>9}")
     for r in rows:
         ref = r["reference_ms"]
         speed = f"{ref / r['median_ms']:.1f}x" if ref else "-"
-        print(f"{r['points']:>12} {r['superpoints'][0]:>4}+{r['superpoints'][1]:<5} {r['median_ms']:>10.0f} "
+        print(f"{r['points']:>12} {r['allocator']:>8} {r['superpoints'][0]:>4}+{r['superpoints'][1]:<5} {r['median_ms']:>10.0f} "
               f"{r['compile_s']:>10.1f} {r['xla_temp_mb']:>12.0f} {r['peak_rss_mb']:>12.0f} "
               f"{ref or '-':>13} {speed:>9}")
     if scan:

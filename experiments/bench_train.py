@@ -15,6 +15,8 @@ dataset (packaged data) or over a 3DMatch-like size spread (15k-30k points, synt
 Single given pairs (fragment_pair, --pair) are padded by the bucket multiple, not a config's ladder
 (`pyramid.bucket_shapes`, fitted to a dataset); --epoch-shapes counts with the config's own rule.
 Each row runs in a fresh process, so peak RSS and compile time belong to it alone.
+--allocator mimalloc system: one row per malloc (default mimalloc, as the entry points run: see
+psreg_jax/allocator.py; `system` is glibc's, which re-faults XLA's per-step buffers).
 --devices N ...: one row per device count, a global batch of N copies of the pair (one per
 device; on a CPU-only machine N forced host devices share the same cores, so this shows the
 sharding's overhead, not a speed-up) and `pairs_per_s`; --dtype: model.dtype per row;
@@ -26,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import pathlib
 import resource
 import statistics
@@ -100,6 +101,7 @@ def measure(config_path: str, spec: dict, repeats: int, epoch_shapes: bool) -> d
     from psreg_jax.config import apply_overrides, load_config_file, translate
     from psreg_jax.data.pipeline import collate, preprocess
     from psreg_jax import distributed
+    from psreg_jax.allocator import active_allocator
     from psreg_jax.trainer import data_mesh, initial_state, make_optimizer, make_train_step, put_state
 
     devices = spec.get("devices", 1)
@@ -152,7 +154,8 @@ def measure(config_path: str, spec: dict, repeats: int, epoch_shapes: bool) -> d
            "step_with_pipeline_ms": round(statistics.median(with_pipeline) * 1e3, 1),
            "steps_per_s": round(1.0 / median, 3), "compile_s": round(compile_s, 1),
            "devices": devices, "device_kind": jax.devices()[0].device_kind, "dtype": cfg.model.dtype,
-           "expert_parallel": cfg.mesh.expert_parallel, "pairs_per_s": round(devices / median, 3),
+           "expert_parallel": cfg.mesh.expert_parallel, "allocator": active_allocator(),
+           "pairs_per_s": round(devices / median, 3),
            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
            "loss": float(metrics["loss"]),
            "official_step_ms": OFFICIAL_STEP_MS.get((cfg.name, spec.get("points"))) if devices == 1 else None}
@@ -190,8 +193,12 @@ def main(argv=None):
                         help="device counts (forced host devices on CPU); global batch = one pair per device")
     parser.add_argument("--dtype", nargs="+", default=["float32"], choices=["float32", "bfloat16"])
     parser.add_argument("--expert-parallel", type=int, default=1, help="mesh.expert_parallel of every row")
+    parser.add_argument("--allocator", nargs="+", default=["mimalloc"], choices=["mimalloc", "system"],
+                        help="malloc of each row's process (mimalloc: as the entry points run; psreg_jax.allocator)")
     parser.add_argument("--_one", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    from psreg_jax.allocator import process_environment
+
     if args._one:
         cfg_path, spec = json.loads(args._one)
         print(json.dumps(measure(cfg_path, spec, args.repeats, args.epoch_shapes)))
@@ -205,12 +212,12 @@ def main(argv=None):
     jobs = [(c, s) for c in args.config for s in specs] if args.config else default_rows(args.sizes)
     if args.pair and not args.config:
         jobs = [(str(REPO / "configs" / "geotransformer_3dmatch.py"), specs[0])]
-    jobs = [(c, {**s, "devices": n, "dtype": dt, "expert_parallel": args.expert_parallel})
-            for c, s in jobs for n in args.devices for dt in args.dtype]
+    jobs = [(c, {**s, "devices": n, "dtype": dt, "expert_parallel": args.expert_parallel, "allocator": a})
+            for c, s in jobs for n in args.devices for dt in args.dtype for a in args.allocator]
     rows = []
     for cfg_path, spec in jobs:  # a fresh process per row
         cmd = [sys.executable, __file__, "--_one", json.dumps([cfg_path, spec]), "--repeats", str(args.repeats)]
-        env = dict(os.environ)
+        env = process_environment(spec["allocator"])
         if spec["devices"] > 1 and not _has_gpu():
             env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={spec['devices']}"
         proc = subprocess.run(cmd + (["--epoch-shapes"] if args.epoch_shapes else []), capture_output=True, text=True,
@@ -224,7 +231,7 @@ def main(argv=None):
     if args.json:
         print(json.dumps(rows))
         return
-    print(f"{'config':>24} {'pair':>22} {'points':>7} {'dev':>3} {'dtype':>8} {'step ms':>8} {'pairs/s':>7} "
+    print(f"{'config':>24} {'pair':>22} {'points':>7} {'dev':>3} {'dtype':>8} {'malloc':>8} {'step ms':>8} {'pairs/s':>7} "
           f"{'+pipeline':>10} {'compile s':>9} {'RSS MB':>7} {'official ms':>11} {'ratio':>6}"
           + ("  shapes/epoch  padding" if args.epoch_shapes else ""))
     for r in rows:
@@ -235,7 +242,7 @@ def main(argv=None):
         ratio = f"{off / r['step_ms']:.2f}x" if off else "-"
         extra = f"  {r['epoch_shapes']:>5} of {r['epoch_pairs']:<4} {100 * r['padding_overhead']:>6.1f} %" \
             if args.epoch_shapes else ""
-        print(f"{r['config']:>24} {r['pair']:>22} {r['points']:>7} {r['devices']:>3} {r['dtype']:>8} {r['step_ms']:>8.0f} "
+        print(f"{r['config']:>24} {r['pair']:>22} {r['points']:>7} {r['devices']:>3} {r['dtype']:>8} {r['allocator']:>8} {r['step_ms']:>8.0f} "
               f"{r['pairs_per_s']:>7.2f} {r['step_with_pipeline_ms']:>10.0f} "
               f"{r['compile_s']:>9.1f} {r['peak_rss_mb']:>7.0f} {off or '-':>11} {ratio:>6}{extra}")
 

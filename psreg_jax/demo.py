@@ -113,4 +113,7 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    from psreg_jax.allocator import use_caching_malloc
+
+    use_caching_malloc()  # re-executes once with mimalloc preloaded (PSREG_ALLOCATOR=system: off)
     sys.exit(main())
