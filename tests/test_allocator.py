@@ -49,8 +49,9 @@ def test_entry_point_reexecutes_with_mimalloc_and_stops_refaulting_the_step_buff
     assert cached["allocator"] == "mimalloc" and cached["purge"] == "-1"
     assert system["allocator"] == "system"
     assert cached["value"] == system["value"]  # the allocator changes no result
-    # glibc mmaps and unmaps the ~190 MB buffer per call: ~46k faults (4 KiB pages); mimalloc keeps it
-    assert system["faults_per_call"] > 20_000, system
+    # glibc mmaps and unmaps the ~190 MB buffer per call: 16k-31k faults measured here (some pages
+    # come back huge); mimalloc keeps it mapped: ~20
+    assert system["faults_per_call"] > 5_000, system
     assert cached["faults_per_call"] < 0.05 * system["faults_per_call"], (cached, system)
 
 
