@@ -7,7 +7,7 @@ Rows (names as in PSReg Tab. 3): geotransformer (no prior; trained first, it is 
 prior model), peal (prior anchors + one-way attention, dense FFN), vanilla (+ Switch MoE, router
 sees tokens only), binary (+ PSMoE, binary coding), ordered (+ PSMoE, ordered coding: PSReg);
 --tau adds ordered_tau01 / ordered_tau03. Every row trains for the same wall-clock budget
-(--budget-min per row and seed; or --max-steps) from the same base config (--config; default
+(--budget-min per row and seed, XLA compiles not counted; or --max-steps) from the same base config (--config; default
 configs/demo.py for packaged_objects, configs/scans.py for packaged_scans: 1 m overlap crops of
 the training fragments, the whole fragments at test) and from scratch: the base's train.init_from
 is cleared, so no row inherits another model's training (--set train.init_from=... puts it back).
@@ -54,34 +54,41 @@ PRIOR_MODEL = "geotransformer"
 
 
 class Budget:
-    """Wall seconds a row has trained, kept in WORKDIR/budget.json and updated every `every` s
-    while it trains (so a killed run loses at most that much of its accounting)."""
+    """Seconds a row has trained, XLA compiles left out (a cold compile cache costs minutes per row
+    here), kept in WORKDIR/budget.json and updated every `every` s while it trains (so a killed
+    run loses at most that much of its accounting); compile_s: the compile seconds left out."""
 
     def __init__(self, workdir: pathlib.Path, every: float = 20.0):
         self.path, self.every = workdir / "budget.json", every
-        self.spent = json.loads(self.path.read_text())["spent_s"] if self.path.is_file() else 0.0
+        saved = json.loads(self.path.read_text()) if self.path.is_file() else {}
+        self.spent, self.compile_s = saved.get("spent_s", 0.0), saved.get("compile_s", 0.0)
 
-    def _write(self, spent: float) -> None:
+    def _write(self, spent: float, compile_s: float) -> None:
         tmp = self.path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"spent_s": spent}))
+        tmp.write_text(json.dumps({"spent_s": spent, "compile_s": compile_s}))
         tmp.replace(self.path)
 
     def run(self, fn) -> None:
-        start, base, done = time.perf_counter(), self.spent, threading.Event()
+        from psreg_jax.compile_cache import CompileTimer
 
-        def tick():
-            while not done.wait(self.every):
-                self._write(base + time.perf_counter() - start)
+        start, base, base_c, done = time.perf_counter(), self.spent, self.compile_s, threading.Event()
+        with CompileTimer() as compiles:
+            def now():
+                return base + time.perf_counter() - start - compiles.seconds, base_c + compiles.seconds
 
-        thread = threading.Thread(target=tick, daemon=True)
-        thread.start()
-        try:
-            fn()
-        finally:
-            done.set()
-            thread.join()
-            self.spent = base + time.perf_counter() - start
-            self._write(self.spent)
+            def tick():
+                while not done.wait(self.every):
+                    self._write(*now())
+
+            thread = threading.Thread(target=tick, daemon=True)
+            thread.start()
+            try:
+                fn()
+            finally:
+                done.set()
+                thread.join()
+                self.spent, self.compile_s = now()
+                self._write(self.spent, self.compile_s)
 
 
 def row_config(base: pathlib.Path, row: str, seed: int, args, prior: dict | None):
@@ -115,10 +122,11 @@ def train_row(cfg, workdir: pathlib.Path, budget_s: float | None) -> dict:
     budget = Budget(workdir)
     remaining = None if budget_s is None else budget_s - budget.spent
     if remaining is None or remaining > 1.0:
-        train = dataclasses.replace(cfg.train, max_seconds=remaining)
+        train = dataclasses.replace(cfg.train, max_seconds=remaining, max_seconds_excludes_compile=True)
         budget.run(lambda: train_and_evaluate(dataclasses.replace(cfg, train=train), workdir))
     steps = [json.loads(l)["step"] for l in open(workdir / "metrics.jsonl")] if (workdir / "metrics.jsonl").is_file() else []
-    return {"steps": max(steps, default=0), "train_seconds": round(budget.spent, 1)}
+    return {"steps": max(steps, default=0), "train_seconds": round(budget.spent, 1),
+            "compile_seconds": round(budget.compile_s, 1)}
 
 
 def routing_report(cfg, registrar, split: str, pairs: int) -> dict:
@@ -231,6 +239,8 @@ def markdown(rows: list[dict]) -> str:
                             f"{100 * s.get('rr', float('nan')):.1f} %", f"{s['rre_median']:.2f}", f"{s['rte_median']:.3f}"]
                 lines.append(f"| {r['row']} | {r['seed']} | {r['steps']} | {r['train_seconds']:.0f} | {kind} | "
                              + " | ".join(vals) + " |")
+    if len({r["seed"] for r in rows}) > 1:
+        lines += seed_summary(rows)
     moe = [r for r in rows if r.get("routing")]
     if moe:
         lines += ["\n### routing (same expert: ground-truth pairs / prior pairs / chance, mean over MoE layers)\n",
@@ -241,6 +251,45 @@ def markdown(rows: list[dict]) -> str:
             lines.append(f"| {r['row']} | {r['seed']} | {mean('gt_pairs_same_expert'):.3f} | "
                          f"{mean('prior_pairs_same_expert'):.3f} | {mean('chance_same_expert'):.3f} |")
     return "\n".join(lines).lstrip() + "\n"
+
+
+def seed_summary(rows: list[dict]) -> list[str]:
+    """Markdown lines: every row and method's metrics as mean ± sample std over its seeds."""
+    lines = []
+    by_row: dict[str, list[dict]] = {}
+    for r in rows:
+        by_row.setdefault(r["row"], []).append(r)
+    splits = sorted({s for r in rows for s in r["metrics"]})
+    for split in splits:
+        objects = _objects(rows, split)
+        keys = (["rre_median", "success_rate"] if objects else ["fmr", "ir", "rr_per_scene_mean", "rr"])
+        head = ("RRE med (deg) | success |" if objects else "FMR | IR | RR (scenes) | RR (pairs) |")
+        lines += [f"\n### {split}: mean ± std over seeds\n", "| row | seeds | steps | method | " + head,
+                  "|" + "---|" * (4 + len(keys))]
+        for row, runs in sorted(by_row.items(), key=lambda kv: _row_order(kv[0])):
+            methods = dict.fromkeys(m for r in runs for m in r["metrics"].get(split, {}))
+            for method in methods:
+                got = [r["metrics"][split][method] for r in runs if method in r["metrics"].get(split, {})]
+                cells = []
+                for k in keys:
+                    v = np.array([g.get(k, np.nan) for g in got], float)
+                    scale, unit, fmt = (1.0, "", ".2f") if k == "rre_median" else (100.0, " %", ".1f")
+                    sd = float(np.std(v, ddof=1)) if len(v) > 1 else float("nan")
+                    cells.append(f"{scale * np.mean(v):{fmt}} ± {scale * sd:{fmt}}{unit}")
+                steps = np.mean([r["steps"] for r in runs if method in r["metrics"].get(split, {})])
+                kind = method.split("(", 1)[-1].rstrip(")")
+                lines.append(f"| {row} | {len(got)} | {steps:.0f} | {kind} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def earlier_rows(out: pathlib.Path, seeds) -> list[dict]:
+    """Finished rows of seeds outside `seeds` already in `out` (DIR/<row>_s<seed>/row.json)."""
+    rows = [json.loads(f.read_text()) for f in sorted(out.glob("*_s*/row.json"))]
+    return [r for r in rows if r["seed"] not in seeds]
+
+
+def _row_order(row: str) -> int:
+    return list(ROWS).index(row) if row in ROWS else len(ROWS)
 
 
 def _objects(rows, split) -> bool:
@@ -254,7 +303,9 @@ def main(argv=None) -> int:
     parser.add_argument("--config", help="base config file (default: by --dataset)")
     parser.add_argument("--budget-min", type=float, help="training minutes per row and seed")
     parser.add_argument("--max-steps", type=int, help="or: training steps per row (what the tests use)")
-    parser.add_argument("--seeds", type=int, default=1, help="seeds 0 .. S-1")
+    parser.add_argument("--seeds", type=int, default=1, help="seeds F .. F+S-1")
+    parser.add_argument("--first-seed", type=int, default=0, metavar="F",
+                        help="first seed (add seeds to a finished run: its rows stay in the tables)")
     parser.add_argument("--rows", nargs="+", default=["geotransformer", "peal", "vanilla", "binary", "ordered"],
                         choices=sorted(ROWS))
     parser.add_argument("--tau", action="store_true", help="add the tau_o = 0.1 / 0.3 rows")
@@ -268,6 +319,8 @@ def main(argv=None) -> int:
         parser.error("give exactly one of --budget-min and --max-steps")
     if args.seeds < 1:
         parser.error("--seeds must be >= 1")
+    if args.first_seed < 0:
+        parser.error("--first-seed must be >= 0")
     from absl import logging
 
     from psreg_jax.compile_cache import enable_compile_cache
@@ -280,15 +333,21 @@ def main(argv=None) -> int:
         from psreg_jax.data.fetch import fetch
 
         fetch(only="objects" if args.dataset == "packaged_objects" else "scans")
+        d = row_config(base, PRIOR_MODEL, 0, args, None).data
+        splits = "+".join([d.train_split, d.val_split, *d.eval_splits]).split("+")
+        if args.dataset == "packaged_objects" and any(s.startswith(("furniture", "robots")) for s in splits):
+            fetch(only="furniture")  # the real CAD furniture and robot-link meshes
     rows = [r for r in args.rows if r != PRIOR_MODEL] + (["ordered_tau01", "ordered_tau03"] if args.tau else [])
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    results = []
-    for seed in range(args.seeds):
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
+    results = earlier_rows(out, seeds)
+    for seed in seeds:
         first, prior = prepare_prior(base, seed, args, out)
         results.append(first)
         for row in dict.fromkeys(rows):
             results.append(run_row(base, row, seed, args, prior, out))
+        results.sort(key=lambda r: (r["seed"], _row_order(r["row"])))
         (out / "ablation.json").write_text(json.dumps(results, indent=1))
         (out / "ablation.md").write_text(markdown(results))
     print(json.dumps(results) if args.json else (out / "ablation.md").read_text())

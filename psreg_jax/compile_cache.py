@@ -9,7 +9,9 @@ disk instead of recompiling (tens of seconds per shape on a CPU). Where it lives
   any other string:         that folder
 
 `CacheStats` counts hits and misses of this process (jax.monitoring events), so a run can say
-whether it compiled or loaded.
+whether it compiled or loaded; `CompileTimer` sums the seconds XLA spent compiling (or loading
+from this cache) while it is open, so a time budget can leave compiles out
+(`train.max_seconds_excludes_compile`, the ablation's per-row budgets).
 
 `default_xla_flags()` (called first by `train` and `demo`) turns XLA:CPU's YNNPACK library
 fusions off: their thunks load slowly from the cache (the demo train step: 11.4 s to deserialize
@@ -53,6 +55,32 @@ class CacheStats:
 
         jax.monitoring.register_event_listener(on_event)
         cls._listening = True
+
+
+class CompileTimer:
+    """Seconds of XLA backend compiles (a persistent-cache load included) in this process while
+    open (`with CompileTimer() as t: ...; t.seconds`). Compiles in other processes (grain
+    workers) are not seen; tracing and lowering are not counted (a few seconds per program)."""
+
+    def __init__(self):
+        self.seconds = 0.0
+
+    def _listen(self, event: str, duration: float, **_) -> None:
+        from jax._src.dispatch import BACKEND_COMPILE_EVENT
+
+        if event == BACKEND_COMPILE_EVENT:
+            self.seconds += duration
+
+    def __enter__(self) -> "CompileTimer":
+        import jax
+
+        jax.monitoring.register_event_duration_secs_listener(self._listen)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import jax
+
+        jax.monitoring.unregister_event_duration_listener(self._listen)
 
 
 def default_xla_flags() -> str:

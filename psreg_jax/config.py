@@ -135,6 +135,9 @@ class TrainConfig:
     ckpt_every: int = 1000
     max_to_keep: int = 3
     max_seconds: float | None = None  # stop (and checkpoint) after this wall time
+    # max_seconds leaves out the seconds XLA spends compiling the step's shapes (or loading them from
+    # the compile cache), so a budget buys the same training on a cold cache as on a warm one
+    max_seconds_excludes_compile: bool = False
     tensorboard: bool = True
     eval_every: int | None = None  # validate on data.val_split this often; keeps the best checkpoint
     eval_pairs: int = 32  # validation pairs per evaluation (the first ones of the split)

@@ -31,6 +31,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from psreg_jax import distributed
 from psreg_jax.batch import LoadedBatch, PairBatch
+from psreg_jax.compile_cache import CompileTimer
 from psreg_jax.config import Config, translate
 from psreg_jax.data.pipeline import make_dataset
 from psreg_jax.data.registry import make_source
@@ -576,6 +577,7 @@ class _Loop:
 
             bar = tqdm(total=num_steps, initial=start, desc="train", unit="step", dynamic_ncols=True)
         pending, indices, t0, stopped_early = [], {}, time.perf_counter(), False
+        compiles = CompileTimer().__enter__() if tc.max_seconds_excludes_compile else None
         try:
             for step in range(start + 1, num_steps + 1):
                 loaded = first if first is not None else next(it)
@@ -593,8 +595,8 @@ class _Loop:
                     metrics = {**metrics, "prior_safeguard_rate": replaced}
                 pending.append((step, metrics, float(self.schedule(step - 1))))
                 indices[step] = np.asarray(loaded.index).tolist()
-                out_of_time = (tc.max_seconds is not None and time.perf_counter() - t0 > tc.max_seconds) or \
-                    self.stop.signal is not None
+                spent = time.perf_counter() - t0 - (compiles.seconds if compiles is not None else 0.0)
+                out_of_time = (tc.max_seconds is not None and spent > tc.max_seconds) or self.stop.signal is not None
                 save = step % tc.ckpt_every == 0 or step == num_steps or out_of_time
                 validate = self.validator is not None and (step % tc.eval_every == 0 or step == num_steps)
                 if step % tc.log_every == 0 or save or validate:
@@ -616,8 +618,10 @@ class _Loop:
         finally:
             if bar is not None:
                 bar.close()
+            if compiles is not None:
+                compiles.__exit__(None, None, None)
         return {"state": state, "history": self.history, "validations": self.validations,
-                "stopped_early": stopped_early}
+                "stopped_early": stopped_early, "compile_s": None if compiles is None else compiles.seconds}
 
     def _validate(self, state: TrainState, step: int, it) -> None:
         row = self.validator(state, step)

@@ -71,3 +71,52 @@ def test_scan_ablation_rows_train_from_scratch_on_dumped_priors():
     assert not first.model.moe.enabled and first.prior.train_source == "none" and first.train.init_from == ""
     kept = ablation.row_config(base, "peal", 0, argparse.Namespace(max_steps=5, set=["train.init_from='objects'"]), prior)
     assert kept.train.init_from == "objects"  # --set wins over the row defaults
+
+
+def test_tables_summarise_several_seeds_and_keep_earlier_seeds(tmp_path):
+    import ablation
+
+    def row(name, seed, rre, success, steps=10):
+        return {"row": name, "seed": seed, "steps": steps, "train_seconds": 1.0,
+                "metrics": {"test": {f"{name} (LGR)": {"pairs": 4, "rre_median": rre, "rte_median": 0.1,
+                                                       "success_rate": success}}}}
+
+    rows = [row("geotransformer", 0, 10.0, 0.25), row("ordered", 0, 4.0, 0.5),
+            row("geotransformer", 1, 20.0, 0.75), row("ordered", 1, 6.0, 1.0, steps=20)]
+    md = ablation.markdown(rows)
+    assert "### test: mean ± std over seeds" in md
+    # mean and sample std over the two seeds (std of 10, 20 is 7.07; of 25 %, 75 % or 50 %, 100 % is 35.4 %)
+    assert "| geotransformer | 2 | 10 | LGR | 15.00 ± 7.07 | 50.0 ± 35.4 % |" in md
+    assert "| ordered | 2 | 15 | LGR | 5.00 ± 1.41 | 75.0 ± 35.4 % |" in md
+    assert "mean ± std" not in ablation.markdown(rows[:2])  # one seed: per-seed table only
+    for r in rows:  # seed 0 finished in an earlier run; a run of seed 1 keeps it in its tables
+        d = tmp_path / f"{r['row']}_s{r['seed']}"
+        d.mkdir()
+        (d / "row.json").write_text(json.dumps(r))
+    kept = ablation.earlier_rows(tmp_path, range(1, 2))
+    assert sorted((r["row"], r["seed"]) for r in kept) == [("geotransformer", 0), ("ordered", 0)]
+
+
+def test_the_row_budget_leaves_compiles_out(tmp_path):
+    import time
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import ablation
+
+    salt = float(np.random.default_rng().uniform())
+
+    def work():
+        jax.jit(lambda x: jnp.tanh(x) * salt + jnp.cumsum(x[::-1]))(jnp.arange(9.0)).block_until_ready()
+        time.sleep(0.2)
+
+    budget = ablation.Budget(tmp_path)
+    t0 = time.perf_counter()
+    budget.run(work)
+    wall = time.perf_counter() - t0
+    assert budget.compile_s > 0.0 and 0.2 <= budget.spent
+    assert budget.spent + budget.compile_s == pytest.approx(wall, abs=0.05)
+    again = ablation.Budget(tmp_path)  # kept in budget.json: a rerun continues the accounting
+    assert (again.spent, again.compile_s) == (budget.spent, budget.compile_s)

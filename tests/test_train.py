@@ -86,6 +86,51 @@ def test_logging_validation_and_the_best_checkpoint(tmp_path, capsys):
     # resuming (the message, no model init, the saved weights): the exported-step test below
 
 
+@pytest.mark.slow  # one compile of the training step (~60 s here), then a resume from the cache
+def test_max_seconds_can_leave_compiles_out_and_stops_the_run(tmp_path, monkeypatch):
+    import time
+
+    import psreg_jax.trainer as trainer
+    from psreg_jax.compile_cache import CompileTimer
+
+    class EverythingCompiles(CompileTimer):  # as if every second so far went to XLA compiles
+        def __enter__(self):
+            self.t0 = time.perf_counter()
+            return super().__enter__()
+
+        @property
+        def seconds(self):
+            return time.perf_counter() - self.t0
+
+        @seconds.setter
+        def seconds(self, value):
+            pass
+
+    c = load_config_file(REPO / "configs" / "test.py")
+    c.model.blocks = ("self", "cross")
+    c.train.num_steps, c.train.log_every, c.train.max_seconds = 2, 1, 1e-3
+    c.train.max_seconds_excludes_compile = True
+    with monkeypatch.context() as m:
+        m.setattr(trainer, "CompileTimer", EverythingCompiles)
+        out = train_and_evaluate(c, tmp_path, progress=False)
+    assert [r["step"] for r in out["history"]] == [1, 2] and not out["stopped_early"] and out["compile_s"] > 0
+    c.train.num_steps, c.train.max_seconds_excludes_compile = 5, False  # wall time: out after one step
+    out = train_and_evaluate(c, tmp_path, progress=False)
+    assert [r["step"] for r in out["history"]] == [3] and out["stopped_early"] and out["compile_s"] is None
+
+
+def test_compile_timer_counts_compiles_while_open():
+    from psreg_jax.compile_cache import CompileTimer
+
+    salt = float(np.random.default_rng().uniform())  # a program no cache holds
+    with CompileTimer() as timer:
+        jax.jit(lambda x: jnp.sin(x) * salt + jnp.cumsum(x))(jnp.arange(7.0)).block_until_ready()
+    assert timer.seconds > 0.0
+    seen = timer.seconds
+    jax.jit(lambda x: jnp.cos(x) * salt)(jnp.arange(5.0)).block_until_ready()
+    assert timer.seconds == seen  # closed: no longer listening
+
+
 def test_the_best_checkpoint_follows_train_best_metric(tmp_path):
     """best_metric = rre_median keeps the lowest median RRE whatever the loss did; a best.json
     chosen by another figure (or written before best_metric) does not block the new one."""
