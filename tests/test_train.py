@@ -86,8 +86,8 @@ def test_logging_validation_and_the_best_checkpoint(tmp_path, capsys):
     # resuming (the message, no model init, the saved weights): the exported-step test below
 
 
-@pytest.mark.slow  # one compile of the training step (~60 s here), then a resume from the cache
-def test_max_seconds_can_leave_compiles_out_and_stops_the_run(tmp_path, monkeypatch):
+@pytest.mark.slow  # one compile of the training step, then a resume that loads it
+def test_max_seconds_stops_the_run_and_can_leave_compiles_out(tmp_path, monkeypatch):
     import time
 
     import psreg_jax.trainer as trainer
@@ -108,15 +108,14 @@ def test_max_seconds_can_leave_compiles_out_and_stops_the_run(tmp_path, monkeypa
 
     c = load_config_file(REPO / "configs" / "test.py")
     c.model.blocks = ("self", "cross")
-    c.train.num_steps, c.train.log_every, c.train.max_seconds = 2, 1, 1e-3
-    c.train.max_seconds_excludes_compile = True
+    c.train.num_steps, c.train.log_every, c.train.max_seconds = 3, 1, 1e-3
+    out = train_and_evaluate(c, tmp_path, progress=False)  # wall time: out after one step
+    assert [r["step"] for r in out["history"]] == [1] and out["stopped_early"] and out["compile_s"] is None
+    c.train.max_seconds_excludes_compile = True  # the same step program (a resume loads it)
     with monkeypatch.context() as m:
         m.setattr(trainer, "CompileTimer", EverythingCompiles)
         out = train_and_evaluate(c, tmp_path, progress=False)
-    assert [r["step"] for r in out["history"]] == [1, 2] and not out["stopped_early"] and out["compile_s"] > 0
-    c.train.num_steps, c.train.max_seconds_excludes_compile = 5, False  # wall time: out after one step
-    out = train_and_evaluate(c, tmp_path, progress=False)
-    assert [r["step"] for r in out["history"]] == [3] and out["stopped_early"] and out["compile_s"] is None
+    assert [r["step"] for r in out["history"]] == [2, 3] and not out["stopped_early"] and out["compile_s"] > 0
 
 
 def test_compile_timer_counts_compiles_while_open():
