@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-slow bench clean
+.PHONY: setup demo test test-slow test-heavy bench clean
 
 $(STAMP): pyproject.toml
 	@# open3d needs libusb-1.0 at import time; install it where we may (root + apt).
@@ -30,11 +30,15 @@ demo: $(STAMP)
 # buffers are not faulted in again on every step (~1.5x faster training tests here)
 ALLOC := eval "$$($(BIN)/python -m psreg_jax.allocator 2>/dev/null)";
 test: $(STAMP)
-	$(ALLOC) $(BIN)/python -m pytest -q -m "not slow" -n 2 --dist loadfile
-	$(ALLOC) timeout 900 $(BIN)/python -m pytest -q -m slow -n 2 --dist load
+	$(ALLOC) $(BIN)/python -m pytest -q -m "not slow and not heavy" -n 2 --dist loadfile
+	$(ALLOC) timeout 900 $(BIN)/python -m pytest -q -m "slow and not heavy" -n 2 --dist load
 
 test-slow: $(STAMP)
-	$(ALLOC) $(BIN)/python -m pytest -q -m slow -n 2 --dist load
+	$(ALLOC) $(BIN)/python -m pytest -q -m "slow and not heavy" -n 2 --dist load
+
+# not in CI: the multi-process kill-and-resume run and the expert-parallel gradients (~20 min here)
+test-heavy: $(STAMP)
+	$(ALLOC) $(BIN)/python -m pytest -q -m heavy -n 2 --dist load
 
 bench: $(STAMP)
 	$(BIN)/python experiments/bench_preprocess.py

@@ -6,8 +6,13 @@ from psreg_jax.config import psreg_config
 def get_config():
     c = psreg_config()
     c.name = "test"
+    # three stages and one self/cross pair: the training step compiles in ~40 s here instead of ~180 s
+    # (four stages, six blocks), and the tests compile it many times
+    c.pyramid.num_stages = 3
+    c.pyramid.neighbor_limits = (38, 36, 36)
     c.pyramid.patch_size = 32
-    c.pyramid.bucket_multiple = (1024, 256, 128, 64)  # one shape for all generated training pairs
+    c.pyramid.bucket_multiple = (1024, 256, 128)  # one shape for all generated training pairs
+    c.model.blocks = ("self", "cross")
     c.model.init_dim = 16
     c.model.group_norm = 8
     c.model.backbone_output_dim = 32

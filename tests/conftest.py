@@ -18,6 +18,10 @@ os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(REPO / ".pytest_cache" / 
                                                        os.environ.get("PYTEST_XDIST_WORKER", "main")))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+# The suite is bound by XLA:CPU compiles: without LLVM's expensive passes the tiny test model's
+# training step compiles in ~30 s instead of ~39 s here, and runs as fast. Subprocesses inherit it.
+if "--xla_llvm_disable_expensive_passes" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_llvm_disable_expensive_passes=true").strip()
 SHARED = pathlib.Path(os.environ.get("PSREG_SHARED", REPO.parent / "shared"))
 PARITY_DIR = SHARED / "fixtures" / "geotransformer_parity"
 

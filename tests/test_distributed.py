@@ -26,6 +26,11 @@ TRAIN = [sys.executable, "-m", "psreg_jax.train", f"--config={REPO / 'configs' /
 SMALL = ["--config.model.blocks=('self','cross')", "--config.data.batch_size=4", "--config.train.num_steps=6"]
 
 
+
+def forced_devices(n: int) -> str:
+    """$XLA_FLAGS (the suite's compile flags, tests/conftest.py) plus n forced host devices."""
+    return f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={n}".strip()
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -103,7 +108,7 @@ def test_bad_multi_device_setups_are_one_line_and_exit_2(tmp_path, capsys, args,
 
 
 def test_a_global_batch_not_divisible_by_the_devices_is_one_line_and_exit_2(tmp_path):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = dict(os.environ, XLA_FLAGS=forced_devices(2))
     proc = subprocess.run(TRAIN + [f"--workdir={tmp_path}", "--config.data.batch_size=3"], capture_output=True,
                           text=True, timeout=300, env=env)
     assert proc.returncode == 2, proc.stderr[-2000:]
@@ -150,9 +155,9 @@ print(json.dumps(out))
 """
 
 
-@pytest.mark.slow
+@pytest.mark.heavy  # three 4-device compiles of the training step: ~6 min here (make test-heavy)
 def test_expert_parallel_gradients_equal_the_unsharded_ones():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    env = dict(os.environ, XLA_FLAGS=forced_devices(4))
     proc = subprocess.run([sys.executable, "-c", EXPERT_SCRIPT, str(REPO / "configs" / "test.py")],
                           capture_output=True, text=True, timeout=900, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -182,19 +187,19 @@ def _train_two(workdir, port, env, extra=()):
             for i in (0, 1)]
 
 
-@pytest.mark.slow
+@pytest.mark.heavy  # five training processes, each compiling: ~15 min here (make test-heavy)
 def test_two_processes_train_as_one_resume_after_a_kill_and_load_their_programs_from_the_cache(tmp_path):
     """2 processes x 2 CPU devices (gloo collectives over 127.0.0.1) = 1 process x 4 devices, same
     global batch; SIGKILL of process 1 after checkpoint 2 takes the run down (the coordination
     service stops process 0), and both restarted resume to the same losses, their programs loaded
     from the persistent compile cache the first run wrote."""
     ref_dir, run_dir = tmp_path / "one_process", tmp_path / "two_processes"
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    env = dict(os.environ, XLA_FLAGS=forced_devices(4))
     subprocess.run(TRAIN + SMALL + [f"--workdir={ref_dir}"], check=True, capture_output=True, timeout=900, env=env)
     reference = _losses(ref_dir)
     assert sorted(reference) == list(range(1, 7))
 
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
+    env = dict(os.environ, XLA_FLAGS=forced_devices(2),
                PSREG_COMPILE_CACHE=str(tmp_path / "xla"))
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     procs = _train_two(run_dir, _free_port(), env)

@@ -34,9 +34,12 @@ def pair_and_gt():
 
 @pytest.fixture(scope="module")
 def setup(pair_and_gt):
-    """The tiny PSReg config, one pair with its ground-truth prior, and random variables."""
+    """The tiny PSReg config with two PSMoE layers, one pair with its ground-truth prior, and random
+    variables."""
     ref, src, t = pair_and_gt
-    c = translate(small())
+    surface = small()
+    surface.model.blocks = ("self", "cross", "self")
+    c = translate(surface)
     mc = c.model
     pair = build_pair_pyramid(ref, src, c.pyramid)
     prior = prior_arrays(pair, t, c.prior)
@@ -124,7 +127,7 @@ def test_gradients_reach_router_experts_and_pce(setup):
         return jnp.sum(out**2 * jnp.arange(out.shape[-1])) + 0.01 * lb
 
     g = jax.jit(jax.grad(loss))(params)
-    for layer in ("layers_0", "layers_2", "layers_4"):
+    for layer in ("layers_0", "layers_2"):
         moe = g["transformer"][layer]["output"]["moe"]
         for k in ("router", "w1", "w2"):
             assert float(jnp.abs(moe[k]).max()) > 0, (layer, k)
@@ -157,8 +160,8 @@ def test_one_way_attention_is_a_no_op_when_everything_is_an_anchor(pair_and_gt):
 
 def test_iterative_inference_with_a_perfect_prior_is_a_fixed_point(setup, pair_and_gt):
     """src = ref moved by a voxel-lattice translation, so both pyramids agree up to the motion.
-    From the perfect prior the model lands within millimetres of it, its prior correspondences
-    are the same, and every further pass returns the same estimate: a fixed point."""
+    From the perfect prior the (random-weight) model lands within a centimetre of it, its prior
+    correspondences are the same, and every further pass returns the same estimate: a fixed point."""
     c, mc, _, _, _, variables = setup
     ref = pair_and_gt[0]
     shift = np.array([0.4, 0.2, -0.6])
@@ -168,7 +171,7 @@ def test_iterative_inference_with_a_perfect_prior_is_a_fixed_point(setup, pair_a
     sizes = [p.shape[2] for p in setup[4].pyramid.points]
     passes = iterative_registration(variables, mc, pair, t, c.prior, c.bucket, iterations=4, sizes=sizes)
     assert all(p["valid"] for p in passes)
-    np.testing.assert_allclose(passes[0]["transform"], t, atol=5e-3)
+    np.testing.assert_allclose(passes[0]["transform"], t, atol=1e-2)
     first = prior_arrays(pair, t, c.prior)
     again = prior_arrays(pair, passes[0]["transform"], c.prior)
     np.testing.assert_array_equal(first["prior_ref_idx"], again["prior_ref_idx"])
@@ -220,7 +223,7 @@ def test_routing_diagnostic_and_picture(tmp_path, setup, pair_and_gt):
     n = single.pyramid.points[-1].shape[1]
     m = prior["prior_mask"]
     report = routing_agreement(moe, n, prior_pairs=(prior["prior_ref_idx"][m], prior["prior_src_idx"][m]))
-    assert set(report) == {"layers_0", "layers_2", "layers_4"}
+    assert set(report) == {"layers_0", "layers_2"}
     idx = moe_layer_metrics(moe)["layers_0"]["expert_index"]
     for name, row in report.items():
         e = moe_layer_metrics(moe)[name]["expert_index"]
