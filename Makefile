@@ -36,7 +36,8 @@ test: $(STAMP)
 test-slow: $(STAMP)
 	$(ALLOC) $(BIN)/python -m pytest -q -m "slow and not heavy" -n 2 --dist load
 
-# not in CI: the multi-process kill-and-resume run and the expert-parallel gradients (~20 min here)
+# not in CI: the multi-process kill-and-resume run, the expert-parallel gradients, the tiny ablation and
+# two notebooks (~20 min here)
 test-heavy: $(STAMP)
 	$(ALLOC) $(BIN)/python -m pytest -q -m heavy -n 2 --dist load
 

@@ -12,7 +12,7 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "experiments"))
 
 
-@pytest.mark.slow
+@pytest.mark.heavy  # two rows trained, dumped, evaluated and rerun: ~5 min here (make test-heavy)
 def test_ablation_runs_at_a_tiny_budget_and_resumes(tmp_path, capsys):
     import ablation
 
