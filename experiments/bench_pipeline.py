@@ -1,7 +1,7 @@
-"""Benchmark: input-pipeline throughput (pairs/s) with 0, 1, 2 grain workers.
+"""Benchmark: input-pipeline throughput (pairs/s) with 0, 1, 2 grain workers and reader options.
 
     python experiments/bench_pipeline.py [--workers 0 1 2] [--batches 12] [--settings ...]
-        [--prior-model random|EXPORT] [--json]
+        [--prior-model random|EXPORT] [--read-options 1:2 16:500] [--json]
 
 Settings: "3dmatch" = ~20k-point synthetic fragment pairs with the 3DMatch pyramid (the real
 3DMatch training pairs are capped at 30k points); "modelnet" = 717-point pairs with the ModelNet
@@ -14,13 +14,23 @@ prior.train_source = model (the first model registers every augmented pair in th
 PEAL's safeguard): an export of a prior model, or `random` = a GeoTransformer of the setting's own
 config with random weights (the cost is the same). Rows: `points` = points per cloud, `prior` (gt
 or model), `median_ms` = milliseconds per pair.
+
+--read-options THREADS:PREFETCH ...: one row per grain reader setting (data.read_threads,
+data.prefetch; default 1:2, the configs' default; grain's own default is 16:500). Each row runs in
+a fresh process and also gives `first_batch_s` (iterator start to the first batch), `contention`
+(a fixed pure-Python workload on the main thread right after the first batch, as tracing a step
+would be, relative to the same workload before the pipeline started) and `rss_mb` (resident size
+2 s later), measured in a second process: the costs of reading far ahead that a training loop pays.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import pathlib
+import subprocess
+import sys
 import time
 
 from psreg_jax.config import config_with
@@ -71,7 +81,22 @@ def random_prior_model(cfg, source, out) -> str:
     return str(export_params(out, variables, surface, "random-weight prior model (benchmark)"))
 
 
-def measure(setting: str, workers: int, batches: int, prior_model: str | None = None) -> dict:
+def _python_workload() -> float:
+    """Seconds of a fixed pure-Python loop (holds the GIL, as tracing does)."""
+    t0 = time.perf_counter()
+    x = 0
+    for i in range(2_000_000):
+        x += i % 7
+    return time.perf_counter() - t0
+
+
+def _rss_mb() -> int:
+    with open("/proc/self/status") as f:
+        return int(f.read().split("VmRSS:")[1].split()[0]) // 1024
+
+
+def measure(setting: str, workers: int, batches: int, prior_model: str | None = None,
+            read_options: str = "1:2", mode: str = "throughput") -> dict:
     if setting in ("objects", "demo", "scans"):
         source, points, cfg = _packaged(setting, workers)
     else:
@@ -87,16 +112,41 @@ def measure(setting: str, workers: int, batches: int, prior_model: str | None = 
             prior_model = random_prior_model(cfg, source, pathlib.Path(tempfile.mkdtemp()) / "prior.psreg")
         cfg = config_with("prior.train_source='model'", f"prior.model_checkpoint='{prior_model}'",
                           base=cfg.surface())
-    it = iter(make_dataset(source, cfg))
-    next(it)  # start-up (workers, numba kernels)
+    threads, prefetch = (int(v) for v in read_options.split(":"))
+    cfg = config_with(f"data.read_threads={threads}", f"data.prefetch={prefetch}", base=cfg.surface())
+    row = {"setting": setting, "workers": workers, "read_options": read_options, "points": points,
+           "prior": "gt" if prior_model is None else "model"}
+    if mode == "contention":  # what reading ahead costs the main thread and memory
+        alone = _python_workload()
+        t0 = time.perf_counter()
+        it = iter(make_dataset(source, cfg))
+        next(it)
+        row["first_batch_s"] = round(time.perf_counter() - t0, 2)
+        row["contention"] = round(_python_workload() / alone, 2)
+        time.sleep(2.0)
+        row["rss_mb"] = _rss_mb()
+        return row
+    # numba kernels compiled (and the prior model loaded) in this process first; then timed from
+    # the iterator's start: parallel readers prepare later pairs while the first one is prepared,
+    # so timing from the first batch would flatter them
+    list(itertools.islice(iter(make_dataset(source, config_with("data.read_threads=0", base=cfg.surface()))), 1))
     t0 = time.perf_counter()
+    it = iter(make_dataset(source, cfg))
     for _ in range(batches):
         next(it)
     dt = time.perf_counter() - t0
-    if hasattr(it, "close"):
-        it.close()
-    return {"setting": setting, "workers": workers, "points": points, "prior": "gt" if prior_model is None else "model",
-            "pairs_per_s": round(batches / dt, 2), "median_ms": round(dt / batches * 1e3, 1)}
+    return {**row, "pairs_per_s": round(batches / dt, 2), "median_ms": round(dt / batches * 1e3, 1)}
+
+
+def _measure_in_subprocess(*args) -> dict:
+    """One row: throughput and contention, each in a fresh process (threads, buffers and resident
+    size of its own; a buffer filled during the contention probe would inflate the throughput)."""
+    row = {}
+    for mode in ("throughput", "contention"):
+        out = subprocess.run([sys.executable, __file__, "--_row", json.dumps([*args, mode])], check=True,
+                             capture_output=True, text=True).stdout
+        row.update(json.loads(out.strip().splitlines()[-1]))
+    return row
 
 
 def main(argv=None):
@@ -105,17 +155,29 @@ def main(argv=None):
     parser.add_argument("--batches", type=int, default=12)
     parser.add_argument("--settings", nargs="+", default=[*SETTINGS, "objects", "scans"])
     parser.add_argument("--prior-model", help="also time prior.train_source=model: an export, or 'random'")
+    parser.add_argument("--read-options", nargs="+", default=["1:2"], metavar="THREADS:PREFETCH",
+                        help="grain reader threads and prefetched batches per row (grain's default: 16:500)")
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--_row", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    if args._row:
+        print(json.dumps(measure(*json.loads(args._row))))
+        return
+    for r in args.read_options:
+        if len(r.split(":")) != 2 or not all(v.isdigit() for v in r.split(":")):
+            parser.error(f"--read-options {r!r}: expected THREADS:PREFETCH, e.g. 1:2")
     priors = [None] + ([args.prior_model] if args.prior_model else [])
-    rows = [measure(s, w, args.batches, p) for s in args.settings for w in args.workers for p in priors]
+    rows = [_measure_in_subprocess(s, w, args.batches, p, r) for s in args.settings for w in args.workers
+            for p in priors for r in args.read_options]
     if args.json:
         print(json.dumps(rows))
         return
-    print(f"{'setting':>9} {'workers':>8} {'points':>7} {'prior':>6} {'pairs/s':>8} {'ms/pair':>8}")
+    print(f"{'setting':>9} {'workers':>8} {'read':>7} {'points':>7} {'prior':>6} {'pairs/s':>8} {'ms/pair':>8} "
+          f"{'first s':>8} {'contention':>10} {'RSS MB':>7}")
     for r in rows:
-        print(f"{r['setting']:>9} {r['workers']:>8} {r['points']:>7} {r['prior']:>6} {r['pairs_per_s']:>8.2f} "
-              f"{r['median_ms']:>8.1f}")
+        print(f"{r['setting']:>9} {r['workers']:>8} {r['read_options']:>7} {r['points']:>7} {r['prior']:>6} "
+              f"{r['pairs_per_s']:>8.2f} {r['median_ms']:>8.1f} {r['first_batch_s']:>8.2f} {r['contention']:>10.2f} "
+              f"{r['rss_mb']:>7}")
 
 
 if __name__ == "__main__":

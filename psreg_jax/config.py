@@ -62,7 +62,11 @@ class DataConfig:
     synthetic_pairs: int = 64  # dataset = synthetic: number of generated pairs and their size
     synthetic_points: int = 1500
     batch_size: int = 1
-    workers: int = 0
+    workers: int = 0  # grain worker processes (0: this process prepares the batches)
+    # reader threads per process and batches prepared ahead: grain's defaults (16 threads, 500
+    # elements) would preprocess hundreds of pairs ahead, contending with the step for the cores
+    read_threads: int = 1
+    prefetch: int = 2
     augment: bool = True
     rotation: float = 1.0  # GeoTransformer's augmentation_rotation (1 = full range)
     noise: float = 0.005  # uniform noise of this total width on every coordinate
@@ -85,6 +89,8 @@ class DataConfig:
                      "max_gt_correspondences", "num_targets"):
             checks.integer_at_least(w + name, getattr(self, name), 1)
         checks.integer_at_least(w + "workers", self.workers, 0)
+        checks.integer_at_least(w + "read_threads", self.read_threads, 0)
+        checks.integer_at_least(w + "prefetch", self.prefetch, 0)
         checks.number(w + "rotation_deg", self.rotation_deg, lo=0.0, hi=180.0)
         checks.number(w + "rotation", self.rotation, lo=0.0, hi=1.0)
         checks.number(w + "noise", self.noise, lo=0.0)

@@ -13,6 +13,7 @@ Metrics stay on the device between log points: they are fetched every `train.log
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 import pathlib
@@ -347,7 +348,7 @@ class Validator:
         if n == 0:
             raise ValueError(f"data.val_split {cfg.data.val_split!r} has no pairs to validate on")
         one = dataclass_replace(cfg, batch_size=1)
-        self.batches = list(make_dataset(source, one, train=False))[:n]
+        self.batches = list(itertools.islice(make_dataset(source, one, train=False), n))
         self.gts = [np.asarray(b.batch.targets.transform[0], np.float64) for b in self.batches]
         self.step_fn = make_eval_step(one, mesh)
         self.mesh = mesh
@@ -413,8 +414,9 @@ def initial_state(cfg: Config, first: LoadedBatch, tx) -> TrainState:
     variables = init_variables(cfg.model, first.batch, seed=cfg.seed)
     if cfg.train.init_from:
         variables = pretrained_variables(cfg.train.init_from, variables)
+    # jitted: eagerly, each optimizer-state leaf would be a small compile of its own
     return TrainState(jnp.zeros((), jnp.int32), variables["params"], variables.get("constants", {}),
-                      tx.init(variables["params"]))
+                      jax.jit(tx.init)(variables["params"]))
 
 
 def put_state(state: TrainState, shardings) -> TrainState:
@@ -460,6 +462,8 @@ def _train_step(cfg: Config, tx, mesh: Mesh, state: TrainState, workdir: pathlib
     surface = cfg.surface()
     salt = {k: v for k, v in json.loads(surface.to_json_best_effort()).items() if k not in ("train", "compile_cache")}
     salt["train.num_steps"] = cfg.train.num_steps  # the schedule's length is part of the program
+    for key in ("read_threads", "prefetch"):  # how batches are read is not (salts stay those of older workdirs)
+        salt["data"].pop(key, None)
     return ExportedStep(step, workdir / "compiled", json.dumps(salt, sort_keys=True, default=str))
 
 

@@ -63,3 +63,38 @@ def test_augmentation_keeps_the_ground_truth_consistent():
         np.testing.assert_allclose(after, before @ r_aug.T, atol=1e-6)
     else:
         np.testing.assert_allclose(after, before, atol=1e-6)
+
+
+class _CountingPairs(SyntheticPairs):
+    """Counts the pairs the pipeline has read (from any reader thread)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.reads = 0
+
+    def __getitem__(self, i):
+        self.reads += 1
+        return super().__getitem__(i)
+
+
+def test_the_pipeline_reads_only_data_prefetch_batches_ahead():
+    """grain's own defaults (16 threads, 500 elements) would preprocess the whole epoch ahead here,
+    contending with the training step for the cores and holding every batch in memory."""
+    import time
+
+    for threads, prefetch in ((1, 2), (0, 0)):
+        src = _CountingPairs(40, points=800)
+        cfg = config_with(*PYR, "data.batch_size=1", "seed=0", "prior.train_source='gt'",
+                          f"data.read_threads={threads}", f"data.prefetch={prefetch}")
+        it = iter(make_dataset(src, cfg))
+        _take(it, 3)
+        time.sleep(1.0)  # time for reader threads to run ahead if they were allowed to
+        assert 3 <= src.reads <= 3 + prefetch + threads, (threads, prefetch, src.reads)
+    wide = _CountingPairs(40, points=800)
+    it = iter(make_dataset(wide, config_with(*PYR, "data.batch_size=1", "seed=0", "prior.train_source='gt'",
+                                             "data.read_threads=2", "data.prefetch=12")))
+    _take(it, 1)
+    deadline = time.time() + 30
+    while wide.reads < 10 and time.time() < deadline:  # and the setting is what bounds it
+        time.sleep(0.1)
+    assert 10 <= wide.reads <= 1 + 12 + 2

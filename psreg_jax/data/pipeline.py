@@ -202,7 +202,7 @@ def make_dataset(source, cfg: Config, train: bool = True, shuffle: bool = True,
     if count > 1:
         ds = ds[index::count]
     ds = ds.batch(d.batch_size // count, drop_remainder=train, batch_fn=lambda els: collate(els, cfg.bucket))
-    it = ds.to_iter_dataset()
+    it = ds.to_iter_dataset(grain.ReadOptions(num_threads=d.read_threads, prefetch_buffer_size=d.prefetch))
     if d.workers > 0:
         it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=d.workers))
     return it
