@@ -45,7 +45,7 @@ def _run(cfg, pair, variables, dtype, grads=True):
     return float(total), out, inter, metrics, g
 
 
-@pytest.mark.heavy  # a bf16 training-step compile: ~75 s here (make test-heavy), to keep CI in 25 min
+@pytest.mark.slow  # a bf16 training-step compile: ~65 s here
 def test_bfloat16_computes_in_bf16_and_keeps_float32_where_it_must(setup):
     cfg, pair, variables = setup
     f32 = _run(cfg, pair, variables, "float32", grads=False)
