@@ -33,6 +33,8 @@ def get_config():
     c.data.val_split = "train"  # no validation split: train.eval_every is off, the last step ships
     c.data.eval_splits = ("3DMatch", "3DLoMatch")
     c.data.train_p_keep_choices = ()
+    c.prior.eval_source = "fpfh"  # the object model's first model is not a scan model
+    c.prior.model_checkpoint = ""
     c.data.augment = True  # GeoTransformer's: full rotation of one cloud, 5 mm noise
     c.data.crop_radius = 1.0
     c.data.point_limit = 4000

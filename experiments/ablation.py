@@ -187,7 +187,7 @@ def run_row(base, row, seed, args, prior, out: pathlib.Path) -> dict:
     import dataclasses
 
     eval_cfg = dataclasses.replace(registrar.config, prior=cfg.prior, data=cfg.data)
-    registrar = Registrar(registrar.variables, eval_cfg, registrar.info)
+    registrar = registrar.with_config(eval_cfg)
     results = run_evaluation(eval_cfg, registrar, workdir / "eval", methods=("model",), max_pairs=args.eval_pairs,
                              progress=False)
     metrics = {split: res["summary"] for split, res in results["splits"].items()}

@@ -96,6 +96,17 @@ class Registrar:
         reg.check()
         return reg
 
+    def with_config(self, config) -> "Registrar":
+        """The same weights under another config of the same model (an evaluation's priors, passes,
+        buckets): CheckpointError if its architecture differs."""
+        cfg = translate(config)
+        if cfg.model.resolved() != self.config.model.resolved():
+            raise CheckpointError(f"{self.info.get('source', 'this model')} holds a model of another configuration "
+                                  f"than {cfg.name!r}")
+        if cfg == self.config:
+            return self
+        return Registrar(self.variables, cfg, dict(self.info))
+
     def domain_warnings(self, clouds: dict[str, np.ndarray]) -> list[str]:
         """Warnings for clouds ({what: [N, 3]}) outside the training domain of a shipped model (by
         its measured radius / spacing, naming the model that fits); for other checkpoints, when the
@@ -207,7 +218,8 @@ def register(source, target, *, model: str | None = None, checkpoint=None, param
     params/config: in-memory variables and their config (surface ConfigDict or typed Config)
     instead of a checkpoint.
     scale_check: warn (`warnings.warn`) when a cloud is outside the shipped model's training domain.
-    prior: 'fpfh' | 'identity' | a [4, 4] array (default: the config's prior.eval_source).
+    prior: 'model' (the config's prior model) | 'fpfh' | 'identity' | a [4, 4] array (default: the
+    config's prior.eval_source; for 'objects' its first model, 'objects_geotransformer').
     iterations: prior-guided passes (default: the config's prior.iterations).
     """
     from psreg_jax.io import load_points

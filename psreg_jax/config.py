@@ -155,6 +155,10 @@ class TrainConfig:
     # a fresh run starts from these weights (a shipped model's name, an export file or a workdir;
     # same architecture) with a new optimizer; "" = random init. Ignored when resuming.
     init_from: str = ""
+    # take only init_from's parameters whose path and shape this model shares (e.g. a GeoTransformer
+    # or PEAL model from a PSReg one: all but the FFNs / MoEs and the prior embedding); the others
+    # keep their fresh init, and WORKDIR/init_from.json lists both
+    init_from_partial: bool = False
 
     def __post_init__(self):
         w = "train."

@@ -289,8 +289,11 @@ def benchmark_split_dir(c: Config, split: str) -> pathlib.Path | None:
 
 def run_evaluation(c: Config, registrar, out_dir: str | pathlib.Path, splits=None,
                    methods=None, max_pairs=None, progress: bool = True) -> dict[str, Any]:
-    """Evaluate every split of a typed config; writes results.json, results.md and PNG plots."""
+    """Evaluate every split of a typed config; writes results.json, results.md and PNG plots. The
+    model runs under `c` (its priors, passes and buckets), not the config stored with its weights."""
     c = translate(c)
+    if registrar is not None:
+        registrar = registrar.with_config(c)
     out_dir = pathlib.Path(out_dir)
     splits = tuple(splits or c.data.eval_splits)
     methods = tuple(methods or c.eval.methods)

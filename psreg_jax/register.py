@@ -1,7 +1,7 @@
 """Register two point clouds from the command line.
 
     python -m psreg_jax.register SOURCE TARGET [--model objects|scans | --checkpoint CKPT]
-        [--prior fpfh|identity|FILE] [--iterations N] [--out result.json] [--plot result.png]
+        [--prior model|fpfh|identity|FILE] [--iterations N] [--out result.json] [--plot result.png]
         [--save-aligned aligned.ply]
 
 SOURCE and TARGET are .ply .pcd .xyz .txt .npy or .pth files; the estimated transform maps SOURCE
@@ -35,8 +35,9 @@ def build_parser():
                         + " (default: objects)")
     p.add_argument("--checkpoint", help="a training workdir or an export file instead of a shipped model")
     p.add_argument("--prior", default=None,
-                   help="prior transform for prior-guided models: 'fpfh' (FPFH + RANSAC), 'identity', or a "
-                        "file holding a 4x4 matrix (.npy or text); default: the model config's prior")
+                   help="prior transform for prior-guided models: 'model' (the config's prior model; the "
+                        "'objects' model's default), 'fpfh' (FPFH + RANSAC), 'identity', or a file holding a "
+                        "4x4 matrix (.npy or text); default: the model config's prior")
     p.add_argument("--iterations", type=int, default=None,
                    help="prior-guided passes, each using the previous estimate as prior (default: config)")
     p.add_argument("--voxel-size", type=float, default=None,
@@ -61,13 +62,13 @@ def build_parser():
 
 
 def _prior(arg):
-    if arg is None or arg in ("fpfh", "identity", "none"):
+    if arg is None or arg in ("model", "fpfh", "identity", "none"):
         return arg
     import numpy as np
 
     path = pathlib.Path(arg)
     if not path.is_file():
-        raise ValueError(f"--prior: {arg!r} is neither fpfh / identity nor an existing file")
+        raise ValueError(f"--prior: {arg!r} is neither model / fpfh / identity nor an existing file")
     t = np.load(path) if path.suffix == ".npy" else np.loadtxt(path)
     t = np.asarray(t, np.float64)
     if t.shape != (4, 4):

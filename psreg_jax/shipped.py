@@ -1,9 +1,11 @@
 """The models shipped with the package, chosen by name: `register(..., model="objects")`.
 
     objects  the default: the demo architecture trained on real CAD shapes (Sweet Home 3D furniture
-             and pybullet robot links), objects scaled into the unit sphere, ~717-point crops
+             and pybullet robot links), objects scaled into the unit sphere, ~717-point crops; its
+             prior is the estimate of objects_geotransformer (the paper's two stages)
     scans    tabletop-sized scan fragments in metres, 2.5 cm voxels: the object model fine-tuned on
              1 m crops of the packaged real scans (configs/scans.py)
+    objects_geotransformer  the first model: GeoTransformer (no prior) on the same shapes
     demo     `make demo`'s model: 15 minutes on pybullet's procedural blobs; not in the package (the
              weights budget), `make demo` trains it: checkpoint='runs/demo'
 
@@ -83,6 +85,10 @@ SHIPPED_MODELS: dict[str, ShippedModel] = {
         how_to_get="the package was installed without it; train it with `python -m psreg_jax.train "
                    "--config=configs/scans.py --workdir=runs/scans` (about 1.5 h on 2 CPU cores) and pass "
                    "checkpoint='runs/scans'"),
+    "objects_geotransformer": ShippedModel(
+        "objects_geotransformer", "objects_geotransformer.psreg",
+        "GeoTransformer (no prior) on the same real CAD shapes: the first model, whose estimate is the "
+        "'objects' model's prior", _OBJECTS),
     "demo": ShippedModel(
         "demo", "demo_packaged_objects.psreg",
         "make demo's model: 15 minutes on pybullet's procedural blobs, unit sphere",

@@ -391,9 +391,11 @@ def _check_finite(rows: list[dict], indices: dict, workdir: pathlib.Path) -> Non
                                      f"the last good checkpoint is kept in {workdir / 'checkpoints'}")
 
 
-def pretrained_variables(source: str, expected: dict) -> dict:
+def pretrained_variables(source: str, expected: dict, partial: bool = False) -> tuple[dict, dict]:
     """The variables of `source` (a shipped model's name, an export file or a workdir) in place of
-    `expected` (same tree and shapes: CheckpointError otherwise), as float32 host arrays."""
+    `expected` (same tree and shapes: CheckpointError otherwise), as float32 host arrays; with
+    `partial`, only the parameters whose path and shape both share, the rest as in `expected`.
+    Returns (variables, report {copied, fresh, ignored: [paths], copied_fraction})."""
     from psreg_jax.checkpoints import CheckpointError, check_compatible, load_model
     from psreg_jax.shipped import SHIPPED_MODELS, shipped_model_path
 
@@ -402,18 +404,43 @@ def pretrained_variables(source: str, expected: dict) -> dict:
         raise CheckpointError(f"train.init_from: {path} not found (a shipped model name: "
                               f"{', '.join(SHIPPED_MODELS)}; an export file; or a workdir)")
     variables, _, _ = load_model(path)
-    check_compatible({"params": variables["params"]}, {"params": expected["params"]}, f"train.init_from {source}")
+    keystr = jax.tree_util.keystr
+    if not partial:
+        check_compatible({"params": variables["params"]}, {"params": expected["params"]}, f"train.init_from {source}")
+    got = {keystr(k): v for k, v in jax.tree_util.tree_flatten_with_path(variables["params"])[0]}
+    want, treedef = jax.tree_util.tree_flatten_with_path(expected["params"])
+    leaves, copied, fresh, size, total = [], [], [], 0, 0
+    for k, e in want:
+        name, v = keystr(k), got.get(keystr(k))
+        total += int(np.size(e))
+        if v is not None and np.shape(v) == np.shape(e):
+            leaves.append(np.asarray(v, np.asarray(e).dtype))
+            copied.append(name)
+            size += int(np.size(e))
+        else:
+            leaves.append(e)
+            fresh.append(name)
+    if not copied:
+        raise CheckpointError(f"train.init_from {source} shares no parameter (path and shape) with this model")
     out = dict(expected)
-    out["params"] = jax.tree.map(lambda v, e: np.asarray(v, np.asarray(e).dtype), variables["params"],
-                                 expected["params"])
-    return out
+    out["params"] = jax.tree_util.tree_unflatten(treedef, leaves)
+    ignored = sorted(set(got) - set(copied))
+    return out, {"source": str(path), "copied": copied, "fresh": fresh, "ignored": ignored,
+                 "copied_fraction": size / max(total, 1)}
 
 
-def initial_state(cfg: Config, first: LoadedBatch, tx) -> TrainState:
-    """Step 0: fresh variables, or train.init_from's (a fine-tuning start; the optimizer is new)."""
+def initial_state(cfg: Config, first: LoadedBatch, tx, workdir: pathlib.Path | None = None) -> TrainState:
+    """Step 0: fresh variables, or train.init_from's (a fine-tuning start; the optimizer is new;
+    with train.init_from_partial, what was copied goes to WORKDIR/init_from.json)."""
     variables = init_variables(cfg.model, first.batch, seed=cfg.seed)
     if cfg.train.init_from:
-        variables = pretrained_variables(cfg.train.init_from, variables)
+        variables, report = pretrained_variables(cfg.train.init_from, variables, cfg.train.init_from_partial)
+        if cfg.train.init_from_partial and _is_writer():
+            print(f"train.init_from {cfg.train.init_from}: {len(report['copied'])} parameter arrays copied "
+                  f"({100 * report['copied_fraction']:.1f} % of the parameters), {len(report['fresh'])} fresh, "
+                  f"{len(report['ignored'])} of the source unused", flush=True)
+            if workdir is not None:
+                (workdir / "init_from.json").write_text(json.dumps(report, indent=1))
     # jitted: eagerly, each optimizer-state leaf would be a small compile of its own
     return TrainState(jnp.zeros((), jnp.int32), variables["params"], variables.get("constants", {}),
                       jax.jit(tx.init)(variables["params"]))
@@ -486,7 +513,7 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, progress: bool = Tru
     first = None
     if state is None:
         first = next(it)
-        state = initial_state(cfg, first, tx)
+        state = initial_state(cfg, first, tx, workdir)
     shardings = distributed.state_shardings(state, mesh)
     restored = ckpt.restore(state, shardings)
     if restored is not None:

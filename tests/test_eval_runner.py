@@ -114,6 +114,40 @@ def test_scan_evaluation_with_a_model_and_ransac_rows(tmp_path):
     assert "test (RANSAC, 16)" in markdown_table(res)
 
 
+def test_the_model_runs_under_the_evaluation_config_not_the_one_stored_with_it(tmp_path):
+    """evaluate --config / --set decide the priors and passes: weights stored with a config whose
+    prior model is not set evaluate with the prior model the evaluation config names (an error
+    before), and another architecture is refused by name."""
+    import dataclasses
+
+    import jax
+
+    from tests.test_surface import _real_init
+    from psreg_jax.api import Registrar
+    from psreg_jax.checkpoints import CheckpointError, export_params
+    from psreg_jax.config import translate
+
+    first = load_config_file(REPO / "configs" / "test.py")  # the prior model: no prior of its own
+    first.model.moe, first.model.one_way_attention = "none", False
+    first.prior.train_source, first.prior.eval_source, first.prior.iterations = "none", "none", 1
+    export_params(tmp_path / "first.psreg", jax.tree.map(np.asarray, _real_init(first)), first)
+    c = load_config_file(REPO / "configs" / "test.py")
+    c.prior.eval_source, c.prior.model_checkpoint, c.prior.iterations = "model", str(tmp_path / "first.psreg"), 2
+    stored = load_config_file(REPO / "configs" / "test.py")
+    stored.prior.eval_source, stored.prior.model_checkpoint, stored.prior.iterations = "model", "", 1
+    reg = Registrar(jax.tree.map(np.asarray, _real_init(c)), stored)
+    with pytest.raises(ValueError, match="prior.model_checkpoint"):
+        reg.prior_source(None)
+    res = run_evaluation(c, reg, tmp_path / "eval", splits=("val",), methods=("model",), max_pairs=1, progress=False)
+    assert res["splits"]["val"]["summary"]["test (LGR)"]["pairs"] == 1
+    moved = reg.with_config(c)
+    assert moved.config.prior.iterations == 2 and moved.variables is reg.variables and reg.config.prior.iterations == 1
+    cfg = translate(c)
+    other = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, num_heads=1))
+    with pytest.raises(CheckpointError, match="another configuration"):
+        reg.with_config(other)
+
+
 def test_evaluate_cli_baselines_only(modelnet_root, tmp_path):
     res = subprocess.run([sys.executable, "-m", "psreg_jax.evaluate", "--config", str(REPO / "configs" / "modelnet.py"),
                           "--set", f"data.root={modelnet_root}", "--methods", "fpfh_ransac", "--max-pairs", "2",

@@ -44,10 +44,25 @@ def test_every_shipped_model_is_described_and_the_default_loads():
             assert Registrar.load(model=m.name).info["model"] == m.name  # the weights fit their config
     assert shipped.SHIPPED_MODELS["scans"].path.is_file()
     weights = sum(f.stat().st_size for f in shipped.DATA_DIR.glob("*.psreg"))
-    assert weights < 20e6, f"{weights / 1e6:.1f} MB of shipped weights (budget ~20 MB)"
+    # ~20 MB: objects and scans (7.8 MB each) and the objects model's first model (5.3 MB)
+    assert weights < 21e6, f"{weights / 1e6:.1f} MB of shipped weights (budget ~20 MB)"
     reg = Registrar.load()
     assert reg.info["model"] == shipped.DEFAULT_MODEL == "objects"
     assert reg.info["source"].endswith("objects.psreg")
+
+
+def test_the_object_model_takes_its_prior_from_the_shipped_first_model():
+    """The paper's two stages at inference: 'objects' (PSReg) starts from the estimate of
+    'objects_geotransformer' (no prior of its own), found by its shipped name."""
+    from psreg_jax.priors.sources import ModelPrior
+
+    reg = Registrar.load(model="objects")
+    assert reg.config.prior.eval_source == "model"
+    assert reg.config.prior.model_checkpoint == "objects_geotransformer"
+    prior = reg.prior_source(None)
+    assert isinstance(prior, ModelPrior) and prior.registrar.info["model"] == "objects_geotransformer"
+    assert not prior.registrar.config.model.needs_prior
+    assert ModelPrior.load("objects_geotransformer").registrar.info["model"] == "objects_geotransformer"
 
 
 def test_unknown_or_missing_models_are_one_line_errors(monkeypatch, tmp_path):
@@ -142,16 +157,51 @@ def test_a_run_can_start_from_a_shipped_model_or_an_export(tmp_path):
     assert cfg.train.init_from == "objects"
     expected = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), expected_variables(cfg))
     shipped_vars, _ = import_params(shipped.shipped_model_path("objects"))
-    got = pretrained_variables("objects", expected)
+    got, report = pretrained_variables("objects", expected)
+    assert not report["fresh"] and not report["ignored"] and report["copied_fraction"] == 1.0
     leaves = jax.tree.leaves(got["params"])
     assert all(isinstance(x, np.ndarray) and x.dtype == np.float32 for x in leaves)
     assert jax.tree.all(jax.tree.map(np.array_equal, got["params"], shipped_vars["params"]))
     assert any(np.abs(x).sum() > 0 for x in leaves)  # not the zeros it replaced
     export_params(tmp_path / "a.psreg", shipped_vars, load_config_file("configs/objects.py"))
-    again = pretrained_variables(str(tmp_path / "a.psreg"), expected)
+    again, _ = pretrained_variables(str(tmp_path / "a.psreg"), expected)
     assert jax.tree.all(jax.tree.map(np.array_equal, again["params"], got["params"]))
     with pytest.raises(CheckpointError, match="not found"):
         pretrained_variables(str(tmp_path / "none.psreg"), expected)
     other = translate(load_config_file("configs/test.py"))
     with pytest.raises(CheckpointError, match="does not match"):
         pretrained_variables("objects", jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), expected_variables(other)))
+
+
+def test_a_geotransformer_model_can_start_from_the_psreg_weights_it_shares():
+    """train.init_from_partial: a GeoTransformer (dense FFN, no prior embedding) from the shipped
+    PSReg object model takes every parameter with the same path and shape and keeps its own FFNs;
+    nothing shared is an error, and without the flag the mismatch is still refused."""
+    import jax
+
+    from psreg_jax.api import expected_variables
+    from psreg_jax.checkpoints import import_params
+    from psreg_jax.config import apply_overrides, load_config_file, translate
+    from psreg_jax.trainer import pretrained_variables
+
+    surface = apply_overrides(load_config_file("configs/objects.py"),
+                              ["model.moe='none'", "model.one_way_attention=False", "prior.train_source='none'",
+                               "prior.eval_source='none'", "prior.iterations=1"])
+    expected = jax.tree.map(lambda s: np.full(s.shape, 7.0, s.dtype), expected_variables(translate(surface)))
+    with pytest.raises(CheckpointError, match="does not match"):
+        pretrained_variables("objects", expected)
+    got, report = pretrained_variables("objects", expected, partial=True)
+    shipped_vars, _ = import_params(shipped.shipped_model_path("objects"))
+    source = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_flatten_with_path(shipped_vars["params"])[0]}
+    flat = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_flatten_with_path(got["params"])[0]}
+    assert set(report["copied"]) | set(report["fresh"]) == set(flat)
+    assert report["fresh"] and all("output" in k for k in report["fresh"])  # the dense FFNs
+    assert any("backbone" in k for k in report["copied"]) and any("moe" in k for k in report["ignored"])
+    assert any("pce" in k for k in report["ignored"])  # the prior embedding
+    assert all(np.array_equal(flat[k], source[k]) for k in report["copied"])
+    assert all(np.all(flat[k] == 7.0) for k in report["fresh"])
+    assert 0.5 < report["copied_fraction"] < 1.0
+    other = translate(load_config_file("configs/test.py"))
+    unrelated = jax.tree.map(lambda s: np.zeros((3, 3, 3, 3, 3), s.dtype), expected_variables(other))
+    with pytest.raises(CheckpointError, match="shares no parameter"):
+        pretrained_variables("objects", unrelated, partial=True)

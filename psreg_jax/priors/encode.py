@@ -54,7 +54,7 @@ class PriorConfig:
     noise_outlier: float = 0.3
     eval_source: str = "none"  # none | identity | gt | file | model | fpfh
     file_root: str = ""  # folder of <scene>/<i>_<j>.npz with estimated_transform (source = file)
-    model_checkpoint: str = ""  # a psreg-jax export or workdir of the prior model (source = model)
+    model_checkpoint: str = ""  # the prior model (source = model): an export, a workdir or a shipped model's name
     iterations: int = 1  # passes at evaluation; PEAL/PSReg: 7 (the prior + 6 updates)
     safeguard_min_points: int = 50  # training: fewer prior point matches -> use the ground truth
     safeguard_radius: float = 0.0375

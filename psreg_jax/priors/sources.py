@@ -91,8 +91,12 @@ class ModelPrior:
 
     @classmethod
     def load(cls, checkpoint) -> "ModelPrior":
+        """From a workdir, an export file or a shipped model's name (e.g. 'objects_geotransformer')."""
         from psreg_jax.api import Registrar
+        from psreg_jax.shipped import SHIPPED_MODELS
 
+        if str(checkpoint) in SHIPPED_MODELS:
+            return cls(Registrar.load(model=str(checkpoint)))
         return cls(Registrar.load(checkpoint))
 
     def __call__(self, ref, src, **_):
