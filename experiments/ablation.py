@@ -95,8 +95,10 @@ def row_config(base: pathlib.Path, row: str, seed: int, args, prior: dict | None
     """The typed config of one row: base + row overrides + seed, budget and prior settings."""
     from psreg_jax.config import apply_overrides, load_config_file, translate
 
+    # train.prewarm_step off: a resumed row then waits for its step's load on the main thread, where
+    # Budget's CompileTimer sees it, so the budget leaves out exactly what it always did
     c = apply_overrides(load_config_file(base), [*ROWS[row], f"seed={seed}", f"name='{row}'",
-                                                      "train.init_from=''", *args.set])
+                                                      "train.init_from=''", "train.prewarm_step=False", *args.set])
     if args.max_steps is not None:
         c = apply_overrides(c, [f"train.num_steps={args.max_steps}"])
     else:

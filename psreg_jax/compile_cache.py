@@ -30,6 +30,7 @@ import pathlib
 # XLA:CPU flags of our entry points (flag name, value)
 ENTRY_POINT_XLA_FLAGS = (("--xla_cpu_experimental_ynn_fusion_type", ""),)
 
+PREWARM_THREAD = "psreg-step-prewarm"  # thread-name prefix of exported_step.StepPrewarmer
 _HITS = "/jax/compilation_cache/cache_hits"
 _MISSES = "/jax/compilation_cache/cache_misses"
 
@@ -59,16 +60,20 @@ class CacheStats:
 
 class CompileTimer:
     """Seconds of XLA backend compiles (a persistent-cache load included) in this process while
-    open (`with CompileTimer() as t: ...; t.seconds`). Compiles in other processes (grain
-    workers) are not seen; tracing and lowering are not counted (a few seconds per program)."""
+    open (`with CompileTimer() as t: ...; t.seconds`), except the step prewarmer's. Compiles in other
+    processes (grain workers) are not seen; tracing and lowering are not counted (a few seconds per program)."""
 
     def __init__(self):
         self.seconds = 0.0
 
     def _listen(self, event: str, duration: float, **_) -> None:
+        import threading
+
         from jax._src.dispatch import BACKEND_COMPILE_EVENT
 
-        if event == BACKEND_COMPILE_EVENT:
+        # the step prewarmer loads programs while steps run: only the time a step waits for it
+        # (ExportedStep.prewarm_wait_seconds) holds the run up
+        if event == BACKEND_COMPILE_EVENT and not threading.current_thread().name.startswith(PREWARM_THREAD):
             self.seconds += duration
 
     def __enter__(self) -> "CompileTimer":

@@ -152,6 +152,9 @@ class TrainConfig:
     # one device: the train step serialized per input shape to WORKDIR/compiled (jax.export), so a
     # resumed run skips tracing it (psreg_jax/exported_step.py)
     export_step: bool = True
+    # a resumed run loads those programs on a background thread from its start, while it restores
+    # the state and reads its first batch (exported_step.StepPrewarmer)
+    prewarm_step: bool = True
     # a fresh run starts from these weights (a shipped model's name, an export file or a workdir;
     # same architecture) with a new optimizer; "" = random init. Ignored when resuming.
     init_from: str = ""

@@ -478,20 +478,29 @@ class DeviceBatches:
         return distributed.global_batch(batch, self.sharding), rate
 
 
-def _train_step(cfg: Config, tx, mesh: Mesh, state: TrainState, workdir: pathlib.Path):
-    """The jitted step; on one device (train.export_step) wrapped so that each input shape's program
-    is traced once per workdir and deserialised by later runs."""
-    step = make_train_step(cfg, tx, mesh, state)
-    if not cfg.train.export_step or jax.process_count() > 1 or jax.device_count() > 1:
-        return step
-    from psreg_jax.exported_step import ExportedStep
+def _exports_step(cfg: Config) -> bool:
+    return cfg.train.export_step and jax.process_count() == 1 and jax.device_count() == 1
 
+
+def _step_salt(cfg: Config) -> str:
+    """The resolved config as far as it shapes the train step's program (the exported step's salt)."""
     surface = cfg.surface()
     salt = {k: v for k, v in json.loads(surface.to_json_best_effort()).items() if k not in ("train", "compile_cache")}
     salt["train.num_steps"] = cfg.train.num_steps  # the schedule's length is part of the program
     for key in ("read_threads", "prefetch"):  # how batches are read is not (salts stay those of older workdirs)
         salt["data"].pop(key, None)
-    return ExportedStep(step, workdir / "compiled", json.dumps(salt, sort_keys=True, default=str))
+    return json.dumps(salt, sort_keys=True, default=str)
+
+
+def _train_step(cfg: Config, tx, mesh: Mesh, state: TrainState, workdir: pathlib.Path, prewarmer=None):
+    """The jitted step; on one device (train.export_step) wrapped so that each input shape's program
+    is traced once per workdir and deserialised by later runs (loaded ahead by `prewarmer`)."""
+    step = make_train_step(cfg, tx, mesh, state)
+    if not _exports_step(cfg):
+        return step
+    from psreg_jax.exported_step import ExportedStep
+
+    return ExportedStep(step, workdir / "compiled", _step_salt(cfg), prewarmer)
 
 
 def train_and_evaluate(config, workdir: str | pathlib.Path, progress: bool = True) -> dict:
@@ -502,6 +511,21 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, progress: bool = Tru
     t_start = time.perf_counter()
     mesh = data_mesh(cfg.data.batch_size, cfg.mesh.expert_parallel, cfg.model.moe.num_experts)
     workdir = prepare_workdir(cfg, workdir)
+    prewarmer = None
+    if _exports_step(cfg) and cfg.train.prewarm_step and (workdir / "compiled").is_dir():
+        # a resumed run: XLA loads its compiled steps while the state is restored and data read
+        from psreg_jax.exported_step import StepPrewarmer
+
+        prewarmer = StepPrewarmer(workdir / "compiled", _step_salt(cfg))
+    try:
+        return _train_and_evaluate(cfg, workdir, progress, t_start, mesh, prewarmer)
+    finally:
+        if prewarmer is not None:
+            prewarmer.close()
+
+
+def _train_and_evaluate(cfg: Config, workdir: pathlib.Path, progress: bool, t_start: float, mesh: Mesh,
+                        prewarmer) -> dict:
     source = make_source(cfg)
     dataset = make_dataset(source, cfg, train=True, shard=(jax.process_index(), jax.process_count()))
     steps_per_epoch = cfg.optim.steps_per_epoch or math.ceil(len(source) / cfg.data.batch_size)
@@ -525,7 +549,8 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, progress: bool = Tru
             print(f"resumed from step {latest} ({workdir})", flush=True)
     # commit the state to the mesh up front, so step 2 sees the same input signature as step 1
     state = put_state(state, shardings)
-    loop = _Loop(cfg, workdir, _train_step(cfg, tx, mesh, state, workdir), lr_schedule(cfg, steps_per_epoch), ckpt,
+    step = _train_step(cfg, tx, mesh, state, workdir, prewarmer)
+    loop = _Loop(cfg, workdir, step, lr_schedule(cfg, steps_per_epoch), ckpt,
                  MetricLog(workdir, cfg.train.tensorboard), Validator(cfg, mesh) if cfg.train.eval_every else None,
                  DeviceBatches(cfg, mesh))
     loop.t_start = t_start
@@ -579,15 +604,19 @@ class _Loop:
         self.t_start = time.perf_counter()
         self.stop = StopRequest()
 
-    def _first_step_done(self, metrics) -> None:
-        """Say how long the run took to its first step, and whether it compiled or loaded."""
+    def _first_step_done(self, metrics, t_data: float) -> None:
+        """Say how long the run took to its first step (from the start and from its first batch being
+        ready), and whether it compiled or loaded."""
         from psreg_jax.compile_cache import CacheStats
 
         jax.block_until_ready(metrics)
         if not _is_writer():
             return
-        print(f"first step {time.perf_counter() - self.t_start:.1f} s after start (compile cache: "
-              f"{CacheStats.hits} hits, {CacheStats.misses} misses)", flush=True)
+        now = time.perf_counter()
+        ahead = getattr(self.train_step, "prewarmed", 0)
+        print(f"first step {now - self.t_start:.1f} s after start, {now - t_data:.1f} s after its batch was "
+              f"ready (compile cache: {CacheStats.hits} hits, {CacheStats.misses} misses"
+              f"{'; step program loaded ahead' if ahead else ''})", flush=True)
 
     def _flush(self, pending: list, indices: dict, start: int, t0: float) -> None:
         rows = _fetch(pending)
@@ -614,19 +643,22 @@ class _Loop:
                 loaded = first if first is not None else next(it)
                 first = None
                 batch, replaced = self.device_batches(loaded)
+                t_data = time.perf_counter() if step == start + 1 else None
                 if step == start + 1 and jax.process_count() > 1:
                     # compile first (the jit call below reuses it), then meet: see distributed.synchronize
                     self.train_step.lower(state, batch).compile()
                     distributed.synchronize("first step", self.device_batches.sharding.mesh)
                 state, metrics = self.train_step(state, batch)
                 if step == start + 1:
-                    self._first_step_done(metrics)
+                    self._first_step_done(metrics, t_data)
                 if replaced is not None and self.cfg.prior.train_source != "none":
                     # a host fact: the share of this batch whose prior PEAL's safeguard replaced by the truth
                     metrics = {**metrics, "prior_safeguard_rate": replaced}
                 pending.append((step, metrics, float(self.schedule(step - 1))))
                 indices[step] = np.asarray(loaded.index).tolist()
-                spent = time.perf_counter() - t0 - (compiles.seconds if compiles is not None else 0.0)
+                held_up = 0.0 if compiles is None else (
+                    compiles.seconds + getattr(self.train_step, "prewarm_wait_seconds", 0.0))
+                spent = time.perf_counter() - t0 - held_up
                 out_of_time = (tc.max_seconds is not None and spent > tc.max_seconds) or self.stop.signal is not None
                 save = step % tc.ckpt_every == 0 or step == num_steps or out_of_time
                 validate = self.validator is not None and (step % tc.eval_every == 0 or step == num_steps)

@@ -227,6 +227,7 @@ def test_a_resumed_run_loads_its_exported_step_trains_as_the_first_run_did_and_s
                                [r["grad_norm"] for r in first["history"][1:3]], rtol=1e-6)
     out = capsys.readouterr().out
     assert f"resumed from step 1 ({tmp_path.absolute()})" in out and "SIGTERM: saving a checkpoint" in out
+    assert "step program loaded ahead" in out  # XLA loaded it while the run restored its state
     assert signal.getsignal(signal.SIGTERM) is before
     ckpt = Checkpoints(tmp_path, 3)
     assert ckpt.latest_step() == 3
@@ -259,3 +260,41 @@ def test_the_exported_step_computes_what_the_jitted_step_does(tmp_path):
     other(jax.tree.map(jnp.copy, state), batch)
     other(jax.tree.map(jnp.copy, state), {"x": jnp.ones((5, 3))})
     assert other.loaded == 0 and len(list(tmp_path.glob("*.jaxexport"))) == 3
+
+
+def test_the_prewarmer_loads_the_steps_of_its_config_ahead_and_they_compute_the_same(tmp_path):
+    import json
+
+    from psreg_jax.exported_step import ExportedStep, StepPrewarmer, artifact_prefix
+
+    def step(state, batch):
+        new = {"w": state["w"] * batch["x"].mean(), "n": state["n"] + 1}
+        return new, {"loss": jnp.sum(new["w"])}
+
+    jitted = jax.jit(step, donate_argnums=0)
+    state = {"w": jnp.arange(3.0) + 1, "n": jnp.zeros((), jnp.int32)}
+    batches = [{"x": jnp.full((4, 3), 2.0)}, {"x": jnp.full((6, 3), 3.0)}]
+    first = ExportedStep(jitted, tmp_path, salt="a")
+    want = [first(jax.tree.map(jnp.copy, state), b) for b in batches]
+    ExportedStep(jitted, tmp_path, salt="b")(jax.tree.map(jnp.copy, state), batches[0])
+    # an artifact written before the sidecar said its config: loaded when asked, never ahead
+    old = ExportedStep(jitted, tmp_path, salt="c")
+    old(jax.tree.map(jnp.copy, state), batches[0])
+    old_key = next(p.stem for p in tmp_path.glob("*.json") if json.loads(p.read_text())["prefix"] == artifact_prefix("c"))
+    (tmp_path / f"{old_key}.json").write_text(json.dumps(["loss"]))
+
+    warm = StepPrewarmer(tmp_path, "a")
+    assert len(warm.keys) == 2  # both shapes of config a, nothing of b or c
+    warm.wait()  # (a step that comes before the thread starts on its key loads it itself)
+    again = ExportedStep(jitted, tmp_path, salt="a", prewarmer=warm)
+    for b, (want_state, want_metrics) in zip(batches, want):
+        got_state, got_metrics = again(jax.tree.map(jnp.copy, state), b)
+        for x, y in zip(jax.tree.leaves((got_state, got_metrics)), jax.tree.leaves((want_state, want_metrics))):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert again.loaded == again.prewarmed == 2
+    warm.close()
+    assert StepPrewarmer(tmp_path, "c").keys == []
+    legacy = ExportedStep(jitted, tmp_path, salt="c", prewarmer=StepPrewarmer(tmp_path, "c"))
+    legacy(jax.tree.map(jnp.copy, state), batches[0])
+    assert legacy.loaded == 1 and legacy.prewarmed == 0
+    assert StepPrewarmer(tmp_path / "missing", "a").keys == []
