@@ -281,7 +281,7 @@ def _sinkhorn_stages(run: "_ParityRun") -> dict[str, dict]:
         nf = scores.shape[0]
         rm, cm = outputs["ref_node_corr_knn_masks"][:nf], outputs["src_node_corr_knn_masks"][:nf]
         la = np.asarray(log_optimal_transport(jnp.asarray(scores), jnp.asarray(rm), jnp.asarray(cm), alpha,
-                                              cfg.num_sinkhorn_iterations))
+                                              cfg.num_sinkhorn_iterations, domain=cfg.sinkhorn_domain))
         ref_la = outputs["matching_scores"][:nf]
         finite = ref_la > tol["masked_max"]
         e = _rel(la[finite], ref_la[finite])
@@ -340,8 +340,10 @@ def _final_stages(run: "_ParityRun") -> dict[str, dict]:
     err = max((abs(float(ours_corr[k]) - float(fix_corr[k])) for k in common), default=0.0)
     stages["corr_scores"] = _entry(err, tol["prob_abs"], "max_abs", {"compared": len(common)})
     t_ours, t_ref = out["transform"].astype(np.float64), outputs["estimated_transform"].astype(np.float64)
-    rel_rot = t_ours[:3, :3].T @ t_ref[:3, :3]
-    rot_err = math.degrees(math.acos(np.clip((np.trace(rel_rot) - 1) / 2, -1.0, 1.0)))
+    # the angle between two rotations from their chordal distance, |R1 - R2|_F = 2 sqrt(2) sin(theta / 2):
+    # acos of the trace cannot resolve angles below ~0.02 deg from float32 matrices (1 - 6e-8)
+    chord = float(np.linalg.norm(t_ours[:3, :3] - t_ref[:3, :3]))
+    rot_err = math.degrees(2.0 * math.asin(min(chord / (2.0 * math.sqrt(2.0)), 1.0)))
     stages["estimated_transform/rotation"] = _entry(rot_err, tol["rotation_deg"], "error_deg")
     stages["estimated_transform/translation"] = _entry(
         float(np.linalg.norm(t_ours[:3, 3] - t_ref[:3, 3])), tol["translation_m"], "error_m")

@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 from psreg_jax.model.embedding import make_row_embedding
 from psreg_jax.model.kpconv import kpconv, max_pool
 from psreg_jax.model.registration import local_to_global_registration, weighted_procrustes
-from psreg_jax.model.sinkhorn import log_optimal_transport
+from psreg_jax.model.sinkhorn import _marginals, log_optimal_transport
 
 
 # ---------------------------------------------------------------- Sinkhorn
@@ -46,10 +46,10 @@ def test_sinkhorn_prefers_the_high_scores():
     assert np.all(np.argmax(p[:4, :4], axis=1) == np.arange(4)) and np.diag(p)[:4].min() > 0.9
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _sinkhorn_loss_grads(backward, scores, rows, cols, weights, alpha):
+@functools.partial(jax.jit, static_argnums=(0, 6, 7))
+def _sinkhorn_loss_grads(backward, scores, rows, cols, weights, alpha, domain="log", iterations=30):
     def loss(s, a):
-        out = log_optimal_transport(s, rows, cols, a, 30, backward=backward)
+        out = log_optimal_transport(s, rows, cols, a, iterations, backward=backward, domain=domain)
         valid = jnp.pad(rows, ((0, 0), (0, 1)), constant_values=True)[:, :, None] \
             & jnp.pad(cols, ((0, 0), (0, 1)), constant_values=True)[:, None, :]
         return jnp.sum(jnp.where(valid, out * weights, 0.0))  # the losses read valid slots only
@@ -60,8 +60,9 @@ def _sinkhorn_loss_grads(backward, scores, rows, cols, weights, alpha):
 @settings(max_examples=8, deadline=None)
 @given(seed=st.integers(0, 10**6), scale=st.sampled_from([0.5, 3.0, 10.0]))
 def test_sinkhorn_custom_vjp_equals_autodiff(seed, scale):
-    """The hand-written backward gives reverse mode's gradients (scores and the dustbin score)
-    on padded patches, including one with no valid row; padded scores get none."""
+    """Both domains' hand-written backwards (and reverse mode through the scaling iterations)
+    give the log domain's reverse-mode gradients (scores and the dustbin score) on padded
+    patches, including one with no valid row; padded scores get none."""
     rng = np.random.default_rng(seed)
     p, k = 4, 7
     scores = jnp.asarray(rng.normal(size=(p, k, k)) * scale, jnp.float32)
@@ -70,9 +71,11 @@ def test_sinkhorn_custom_vjp_equals_autodiff(seed, scale):
     weights = jnp.asarray(rng.normal(size=(p, k + 1, k + 1)), jnp.float32)
     alpha = jnp.float32(rng.normal())
     (ref_loss, (ref_ds, ref_da)) = _sinkhorn_loss_grads("autodiff", scores, rows, cols, weights, alpha)
-    for backward in ("custom", "remat"):
-        loss, (ds, da) = _sinkhorn_loss_grads(backward, scores, rows, cols, weights, alpha)
-        assert float(loss) == pytest.approx(float(ref_loss), rel=1e-6, abs=1e-5)
+    # 30 iterations span a full absorption block and a partial one in the scaling domain
+    for backward, domain in (("custom", "log"), ("remat", "log"), ("custom", "scaling"), ("autodiff", "scaling")):
+        loss, (ds, da) = _sinkhorn_loss_grads(backward, scores, rows, cols, weights, alpha, domain)
+        # the scaling domain rounds differently (same iterations): loss within 1e-5 relative
+        assert float(loss) == pytest.approx(float(ref_loss), rel=1e-6 if domain == "log" else 1e-5, abs=1e-5)
         tol = 1e-5 * max(float(jnp.max(jnp.abs(ref_ds))), 1.0)
         np.testing.assert_allclose(np.asarray(ds), np.asarray(ref_ds), rtol=0, atol=tol)
         assert float(da) == pytest.approx(float(ref_da), rel=1e-4, abs=1e-4)
@@ -84,6 +87,50 @@ def test_sinkhorn_rejects_an_unknown_backward():
     ones = jnp.ones((1, 2), bool)
     with pytest.raises(ValueError, match="backward = 'fast'"):
         log_optimal_transport(jnp.zeros((1, 2, 2)), ones, ones, 1.0, 3, backward="fast")
+    with pytest.raises(ValueError, match="domain = 'exp'"):
+        log_optimal_transport(jnp.zeros((1, 2, 2)), ones, ones, 1.0, 3, domain="exp")
+
+
+def _sinkhorn_float64(scores, rows, cols, alpha, iterations):
+    """The log-domain iterations in float64 NumPy (the reference both float32 domains approximate)."""
+    from scipy.special import logsumexp
+
+    log_mu, log_nu, norm, pad_row, pad_col = (np.asarray(x, np.float64) for x in
+                                              _marginals(jnp.asarray(rows), jnp.asarray(cols)))
+    p, m, n = scores.shape
+    z = np.concatenate([scores.astype(np.float64), np.full((p, m, 1), alpha)], 2)
+    z = np.concatenate([z, np.full((p, 1, n + 1), alpha)], 1)
+    z = np.where(pad_row[:, :, None].astype(bool) | pad_col[:, None, :].astype(bool), -1e12, z)
+    u, v = np.zeros_like(log_mu), np.zeros_like(log_nu)
+    for _ in range(iterations):
+        u = log_mu - logsumexp(z + v[:, None, :], axis=2)
+        v = log_nu - logsumexp(z + u[:, :, None], axis=1)
+    return z + u[:, :, None] + v[:, None, :] - norm[:, None, None]
+
+
+@pytest.mark.parametrize("scale,alpha", [(1.0, 1.0), (10.0, -5.0), (30.0, 20.0), (300.0, 1.0)])
+def test_sinkhorn_scaling_domain_matches_a_float64_reference(scale, alpha):
+    """The scaling domain (mat-vecs on an absorbed kernel) stays as close to float64 as the
+    float32 log domain, on score ranges far beyond a trained model's (|scores| up to ~1000, so
+    the first kernel spans e^-2000), with padded rows, an empty patch and a patch with 4 valid
+    columns; its log-assignment is finite and padded slots stay at -1e12."""
+    rng = np.random.default_rng(int(scale))
+    p, k, iterations = 6, 24, 100
+    scores = (rng.normal(size=(p, k, k)) * scale).astype(np.float32)
+    rows, cols = rng.random((p, k)) < 0.85, rng.random((p, k)) < 0.85
+    rows[0], cols[0], cols[2, 4:] = False, False, False
+    exact = _sinkhorn_float64(scores, rows, cols, alpha, iterations)
+    valid = np.pad(rows, ((0, 0), (0, 1)), constant_values=True)[:, :, None] \
+        & np.pad(cols, ((0, 0), (0, 1)), constant_values=True)[:, None, :]
+    significant = valid & (exact > -30.0)
+    err = {}
+    for domain in ("log", "scaling"):
+        out = np.asarray(log_optimal_transport(jnp.asarray(scores), jnp.asarray(rows), jnp.asarray(cols), alpha,
+                                               iterations, domain=domain), np.float64)
+        assert np.all(np.isfinite(out)) and np.all(out[~valid] < -1e11)
+        err[domain] = np.abs(out - exact)[significant].max()
+        np.testing.assert_allclose(np.exp(out)[valid], np.exp(exact)[valid], rtol=0, atol=5e-4)
+    assert err["scaling"] <= max(2.0 * err["log"], 1e-4), err
 
 
 # ---------------------------------------------------------------- Procrustes and LGR

@@ -197,9 +197,9 @@ def test_parity_tool_passes_on_shared_fixture(parity_fixture_dir):
     report = json.loads(out)
     assert report["ok"] and not report["failed"]
     assert report["stages"]["correspondences"]["fraction_identical"] == 1.0
-    # 0.0147 deg on this 2-core machine (the same before and after the typed-config renovation; the
-    # earlier 0.01 bound held on another CPU): float32 summation order in LGR, well inside the tool's 0.05
-    assert report["stages"]["estimated_transform/rotation"]["error_deg"] < 0.02
+    # measured from the chordal distance (acos of the trace bottomed out at ~0.015-0.02 deg, the
+    # float32 resolution of the trace): float32 summation order in LGR, far inside the tool's 0.05
+    assert report["stages"]["estimated_transform/rotation"]["error_deg"] < 0.002
 
 
 @pytest.mark.slow

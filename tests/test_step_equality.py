@@ -1,15 +1,13 @@
 """The fast training step computes the same loss and gradients as the straightforward one.
 
-Fast: the structure embedding built once and shared by the self blocks, Sinkhorn through its
-hand-written VJP. Blocked: the embedding recomputed per row block under
+Fast: the structure embedding built once and shared by the self blocks, Sinkhorn in the scaling
+domain through its hand-written VJP. Blocked: the embedding recomputed per row block under
 jax.checkpoint (large clouds). Straightforward: the embedding recomputed by every self block, all
-rows at once, and reverse mode through the stored Sinkhorn iterations. One fixed batch of the
+rows at once, and reverse mode through the stored log-domain Sinkhorn iterations. One fixed batch of the
 test config (PSMoE with a prior), compared within float32 noise.
 """
 
 from __future__ import annotations
-
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -65,7 +63,10 @@ def test_fast_step_equals_the_straightforward_step(fixed_batch, monkeypatch):
     assert n_coarse > 16, "the blocked variant must really use several row blocks"
     fast = _loss_and_grads(_config(), batch, state)
     blocked = _loss_and_grads(_config("model.embedding_memory_mb=0"), batch, state)
-    monkeypatch.setattr(geotransformer, "log_optimal_transport", functools.partial(log_optimal_transport, backward="autodiff"))
+    def plain_sinkhorn(*args, domain=None, **kwargs):  # log domain, reverse mode through its iterations
+        return log_optimal_transport(*args, **kwargs, backward="autodiff", domain="log")
+
+    monkeypatch.setattr(geotransformer, "log_optimal_transport", plain_sinkhorn)
     plain = _loss_and_grads(_config("model.embedding_memory_mb=0", f"model.attention_block_rows={n_coarse}"),
                             batch, state)
 

@@ -87,7 +87,8 @@ def fine_matching(cfg: ModelConfig, pyramid: PyramidArrays, points_f, feats_f, r
     ref_kpts, src_kpts = pad_shadow(points_f[0])[ref_knn], pad_shadow(points_f[1])[src_knn]
     ref_kfeat, src_kfeat = pad_shadow(feats_f[0])[ref_knn], pad_shadow(feats_f[1])[src_knn]
     patch_scores = jnp.einsum("pkc,plc->pkl", ref_kfeat, src_kfeat) / jnp.sqrt(jnp.float32(feats_f.shape[-1]))
-    log_assign = log_optimal_transport(patch_scores, ref_kmask, src_kmask, alpha, cfg.num_sinkhorn_iterations)
+    log_assign = log_optimal_transport(patch_scores, ref_kmask, src_kmask, alpha, cfg.num_sinkhorn_iterations,
+                                       domain=cfg.sinkhorn_domain)
 
     probs = jnp.exp(jax.lax.stop_gradient(log_assign[:, :-1, :-1]))
     cand, keep = mutual_topk_candidates(probs, ref_kmask, src_kmask, cfg.fine_topk, cfg.confidence_threshold,

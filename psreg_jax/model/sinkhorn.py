@@ -1,14 +1,25 @@
-"""Log-domain Sinkhorn with a learnable dustbin (SuperGlue / GeoTransformer style), in float32.
+"""Sinkhorn with a learnable dustbin (SuperGlue / GeoTransformer style), in float32.
 
 scores [P, M, N] with row/col masks -> log-assignment [P, M+1, N+1] (dustbin row and column last).
 Invalid rows/cols are filled with -1e12; marginals are 1/(m+n) per valid slot, n/(m+n) and
 m/(m+n) for the dustbins (m, n the valid counts of each patch).
 
-`backward` picks how reverse mode goes through the iterations (same gradients, float32 noise):
-"custom" (default) a hand-written VJP that keeps only the per-iteration log-normalisers
+`domain` picks how the iterations are computed; both run the same iterations of the same dual
+potentials (u, v) and return z + u + v - norm, so they agree within float32 rounding:
+"scaling" (default) iterates Sinkhorn's matrix-scaling form a = mu / (K b), b = nu / (K^T a) on
+K = exp(z + u0 + v0), absorbing the potentials into K every `ABSORB_EVERY` iterations (log-
+stabilised scaling, Schmitzer 2016): two batched mat-vecs per iteration instead of two
+log-sum-exps over every element. K starts row-stabilised and is the transport plan itself after
+the first absorption (entries <= 1); every valid row and column meets the dustbin's constant
+entry, so no sum underflows. Against a float64 log-domain run it is as accurate as the float32
+log domain, or more (tests/test_maths.py). Its hand-written VJP walks each block back with
+mat-vecs and adds the block's rank-2S outer products to the score gradient in one contraction.
+"log" computes each iteration with log-sum-exps; `backward` then picks how reverse mode goes
+through them: "custom" a hand-written VJP that keeps only the per-iteration log-normalisers
 ([T, P, M+1] and [T, P, N+1]) and walks them back, two exps per element per iteration;
 "remat" recomputes each iteration under jax.checkpoint and differentiates it; "autodiff" stores
-every iteration's softmax residuals ([T, P, M+1, N+1]).
+every iteration's softmax residuals ([T, P, M+1, N+1]). In the scaling domain "custom" is its
+VJP and "autodiff" / "remat" differentiate its iterations directly.
 """
 
 from __future__ import annotations
@@ -20,6 +31,8 @@ import jax.numpy as jnp
 
 INF = 1e12
 BACKWARDS = ("custom", "remat", "autodiff")
+DOMAINS = ("scaling", "log")
+ABSORB_EVERY = 20  # iterations between absorptions of the potentials into K (scaling domain)
 
 
 def _marginals(row_masks, col_masks):
@@ -108,10 +121,88 @@ def _scaled_bwd(num_iterations, residuals, cotangents):
 _scaled.defvjp(_scaled_fwd, _scaled_bwd)
 
 
+def _absorb_blocks(num_iterations: int) -> tuple[int, ...]:
+    return (ABSORB_EVERY,) * (num_iterations // ABSORB_EVERY) + (() if num_iterations % ABSORB_EVERY == 0
+                                                                 else (num_iterations % ABSORB_EVERY,))
+
+
+def _kernel(z, u0, v0):
+    return jnp.exp(z + u0[:, :, None] + v0[:, None, :])  # -INF slots -> 0
+
+
+def _scaling_iterate(z, log_mu, log_nu, num_iterations):
+    """Final (u, v) and, per block, (u0, v0, a [S, P, M+1], b [S + 1, P, N+1]) for the VJP."""
+    row_ok, col_ok = log_mu > -INF / 2, log_nu > -INF / 2
+    mu, nu = jnp.where(row_ok, jnp.exp(log_mu), 0.0), jnp.where(col_ok, jnp.exp(log_nu), 0.0)
+    # first kernel row-stabilised (each valid row's largest entry is 1); v starts at 0 as in "log"
+    u0 = jnp.where(row_ok, -jnp.max(jnp.where(col_ok[:, None, :], z, -jnp.inf), axis=2), 0.0)
+    v0 = jnp.zeros_like(log_nu)
+    blocks = []
+    for size in _absorb_blocks(num_iterations):
+        k = _kernel(z, u0, v0)
+
+        def body(b, _, k=k):
+            # padded rows / columns have empty sums: divide them by 1 so reverse mode stays finite
+            a = jnp.where(row_ok, mu / jnp.where(row_ok, jnp.einsum("pij,pj->pi", k, b), 1.0), 0.0)
+            b = jnp.where(col_ok, nu / jnp.where(col_ok, jnp.einsum("pij,pi->pj", k, a), 1.0), 0.0)
+            return b, (a, b)
+
+        b_start = col_ok.astype(z.dtype)  # exp(v - v0) = 1 right after an absorption
+        _, (a, b) = jax.lax.scan(body, b_start, None, length=size)
+        blocks.append((u0, v0, a, jnp.concatenate([b_start[None], b], axis=0)))
+        u0 = jnp.where(row_ok, u0 + jnp.log(jnp.where(row_ok, a[-1], 1.0)), 0.0)
+        v0 = jnp.where(col_ok, v0 + jnp.log(jnp.where(col_ok, b[-1], 1.0)), 0.0)
+    if not blocks:  # no iteration: the log domain's starting potentials
+        u0 = jnp.zeros_like(log_mu)
+    return (u0, v0), blocks
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _scaling(z, log_mu, log_nu, num_iterations):
+    return _scaling_iterate(z, log_mu, log_nu, num_iterations)[0]
+
+
+def _scaling_fwd(z, log_mu, log_nu, num_iterations):
+    uv, blocks = _scaling_iterate(z, log_mu, log_nu, num_iterations)
+    return uv, (z, log_mu, log_nu, blocks)
+
+
+def _scaling_bwd(num_iterations, residuals, cotangents):
+    # The log domain's backward (see _scaled_bwd) with its two softmaxes written through the
+    # block's kernel: col_soft = K a_t b_t^T / nu and row_soft = K a_t b_{t-1}^T / mu, so u_bar and
+    # v_bar are walked back with mat-vecs and z_bar gains -K * (sum_t outer products) per block.
+    z, log_mu, log_nu, blocks = residuals
+    row_ok, col_ok = log_mu > -INF / 2, log_nu > -INF / 2
+    mu, nu = jnp.where(row_ok, jnp.exp(log_mu), 1.0), jnp.where(col_ok, jnp.exp(log_nu), 1.0)
+    u_bar, v_bar = (jnp.where(ok, c, 0.0) for ok, c in zip((row_ok, col_ok), cotangents))
+    z_bar = jnp.zeros_like(z)
+    for u0, v0, a, b in reversed(blocks):
+        k = _kernel(z, u0, v0)
+
+        def body(carry, xs, k=k):
+            u_bar, v_bar = carry
+            a_t, b_t, b_before = xs
+            beta = v_bar * b_t / nu
+            u_bar = u_bar - a_t * jnp.einsum("pij,pj->pi", k, beta)
+            gamma = u_bar * a_t / mu
+            v_before_bar = -b_before * jnp.einsum("pij,pi->pj", k, gamma)
+            return (jnp.zeros_like(u_bar), v_before_bar), (beta, gamma)
+
+        (u_bar, v_bar), (beta, gamma) = jax.lax.scan(body, (u_bar, v_bar), (a, b[1:], b[:-1]), reverse=True)
+        left, right = jnp.concatenate([a, gamma], axis=0), jnp.concatenate([beta, b[:-1]], axis=0)
+        z_bar = z_bar - k * jnp.einsum("spi,spj->pij", left, right)
+    return z_bar, jnp.zeros_like(log_mu), jnp.zeros_like(log_nu)
+
+
+_scaling.defvjp(_scaling_fwd, _scaling_bwd)
+
+
 def log_optimal_transport(scores, row_masks, col_masks, alpha, num_iterations: int = 100,
-                          backward: str = "custom"):
+                          backward: str = "custom", domain: str = "scaling"):
     if backward not in BACKWARDS:
         raise ValueError(f"log_optimal_transport: backward = {backward!r}, expected one of {BACKWARDS}")
+    if domain not in DOMAINS:
+        raise ValueError(f"log_optimal_transport: domain = {domain!r}, expected one of {DOMAINS}")
     p, m, n = scores.shape
     scores = scores.astype(jnp.float32)
     alpha = jnp.asarray(alpha, jnp.float32)
@@ -119,7 +210,12 @@ def log_optimal_transport(scores, row_masks, col_masks, alpha, num_iterations: i
     z = jnp.concatenate([scores, jnp.broadcast_to(alpha, (p, m, 1))], axis=2)
     z = jnp.concatenate([z, jnp.broadcast_to(alpha, (p, 1, n + 1))], axis=1)
     z = jnp.where(pad_row[:, :, None] | pad_col[:, None, :], -INF, z)
-    if backward == "custom":
+    if domain == "scaling":
+        if backward == "custom":
+            u, v = _scaling(z, log_mu, log_nu, num_iterations)
+        else:
+            u, v = _scaling_iterate(z, log_mu, log_nu, num_iterations)[0]
+    elif backward == "custom":
         u, v = _scaled(z, log_mu, log_nu, num_iterations)
     else:
         u, v = _iterate(z, log_mu, log_nu, num_iterations, remat=backward == "remat")
