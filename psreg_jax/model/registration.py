@@ -63,13 +63,18 @@ def local_to_global_registration(ref_pts, src_pts, scores, valid, *, acceptance_
         flat_ref, flat_src, flat_w, flat_valid = flat_ref[keep], flat_src[keep], flat_w[keep], flat_valid[keep]
         overflow = num_valid > max_correspondences
 
-    def inliers(t):  # t [4, 4] -> [C]
-        res = jnp.linalg.norm(flat_ref - apply_transform(t, flat_src), axis=-1)
-        return (res < acceptance_radius) & flat_valid
+    def inliers(t):  # t [..., 4, 4] -> [..., C]
+        # written per coordinate: XLA:CPU's dot and norm over a trailing axis of 3 made the
+        # [P, C] hypothesis test 16x slower (54 vs 3.4 ms at P 256, C 8192)
+        sq = 0.0
+        for i in range(3):
+            moved = sum(t[..., i, j, None] * flat_src[:, j] for j in range(3)) + t[..., i, 3, None]
+            sq = sq + (flat_ref[:, i] - moved) ** 2
+        return (jnp.sqrt(sq) < acceptance_radius) & flat_valid
 
     has_hyp = jnp.sum(valid, axis=1) >= correspondence_threshold
     hypotheses = weighted_procrustes(src_pts, ref_pts, w)  # [P, 4, 4]
-    num_inliers = jnp.sum(jax.vmap(inliers)(hypotheses), axis=1)
+    num_inliers = jnp.sum(inliers(hypotheses), axis=1)
     best = jnp.argmax(jnp.where(has_hyp, num_inliers, -1))
 
     def refine(_, t):
