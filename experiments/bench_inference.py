@@ -59,6 +59,7 @@ def measure(points: int, repeats: int) -> dict:
         "ref_points": int(ref.shape[0]), "src_points": int(src.shape[0]),
         "superpoints": [int(x) for x in np.asarray(batch.pyramid.lengths)[0, :, -1]],
         "median_ms": round(statistics.median(times[1:]) * 1e3, 1),
+        "min_ms": round(min(times[1:]) * 1e3, 1),  # on a noisy machine the least disturbed run
         "compile_s": round(compile_s, 2),
         "xla_temp_mb": round(temp / 2**20, 1),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),

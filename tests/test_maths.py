@@ -2,6 +2,9 @@
 row, LGR. Each property is checked on small generated inputs (hypothesis where it ranges)."""
 
 import functools
+import json
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -11,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from conftest import REPO
 from psreg_jax.model.embedding import make_row_embedding
 from psreg_jax.model.kpconv import kpconv, max_pool
 from psreg_jax.model.registration import local_to_global_registration, weighted_procrustes
@@ -256,3 +260,14 @@ def test_max_pool_values_and_first_maximum_gradient():
             for ch in range(c):
                 expected[b, np.asarray(nbrs)[b, i, first[b, i, ch]], ch] += w[b, i, ch]
     np.testing.assert_allclose(grad, expected[:, :n], rtol=1e-6, atol=1e-6)
+
+
+def test_the_sinkhorn_benchmark_times_both_domains():
+    proc = subprocess.run([sys.executable, str(REPO / "experiments" / "bench_sinkhorn.py"), "--patches", "2",
+                           "--iterations", "3", "--repeats", "1", "--rounds", "1", "--json"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert {(r["domain"], r["mode"]) for r in rows} == {(d, m) for d in ("scaling", "log")
+                                                        for m in ("forward", "forward+backward")}
+    assert all(r["patches"] == 2 and 0 < r["min_ms"] <= r["median_ms"] for r in rows)
