@@ -43,6 +43,23 @@ def test_sinkhorn_marginals_with_padding(m, n, seed):
     assert np.all(p[m:k] == 0.0) and np.all(p[:, n:k] == 0.0)  # padding is inert
 
 
+@settings(max_examples=10, deadline=None)
+@given(m=st.integers(1, 6), n=st.integers(1, 6), seed=st.integers(0, 10**6), domain=st.sampled_from(["scaling", "log"]))
+def test_sinkhorn_padding_does_not_change_the_valid_slots(m, n, seed, domain):
+    """An m x n patch alone and padded to 8 x 8 (garbage in the padded scores) give the same
+    log-assignment on its valid slots and dustbins."""
+    rng = np.random.default_rng(seed)
+    small = rng.normal(size=(1, m, n)).astype(np.float32) * 3
+    big = rng.normal(size=(1, 8, 8)).astype(np.float32) * 50
+    big[:, :m, :n] = small
+    alone = np.asarray(log_optimal_transport(jnp.asarray(small), jnp.ones((1, m), bool), jnp.ones((1, n), bool),
+                                             0.5, 50, domain=domain))[0]
+    padded = np.asarray(log_optimal_transport(jnp.asarray(big), jnp.arange(8)[None] < m, jnp.arange(8)[None] < n,
+                                              0.5, 50, domain=domain))[0]
+    rows, cols = list(range(m)) + [8], list(range(n)) + [8]
+    np.testing.assert_allclose(padded[np.ix_(rows, cols)], alone, rtol=0, atol=2e-5)
+
+
 def test_sinkhorn_prefers_the_high_scores():
     scores = jnp.asarray(np.eye(4) * 10.0, jnp.float32)[None]
     ones = jnp.ones((1, 4), bool)
