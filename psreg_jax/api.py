@@ -100,7 +100,7 @@ class Registrar:
         """The same weights under another config of the same model (an evaluation's priors, passes,
         buckets): CheckpointError if its architecture differs."""
         cfg = translate(config)
-        if cfg.model.resolved() != self.config.model.resolved():
+        if cfg.model.network() != self.config.model.network():
             raise CheckpointError(f"{self.info.get('source', 'this model')} holds a model of another configuration "
                                   f"than {cfg.name!r}")
         if cfg == self.config:

@@ -92,7 +92,7 @@ def evaluate_model(args, overrides) -> int:
                                   "model), or --methods without 'model'")
         registrar = Registrar.load(source, model=args.model)
         source = source or f"the shipped {args.model!r} model"
-        if registrar.config.model.resolved() != cfg.model.resolved():
+        if registrar.config.model.network() != cfg.model.network():
             raise CheckpointError(f"{source} holds a model of another configuration than {args.config}")
     out = pathlib.Path(args.out or (pathlib.Path(args.workdir) / "eval" if args.workdir else "eval"))
     splits = tuple(args.splits.split(",")) if args.splits else None

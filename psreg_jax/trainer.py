@@ -183,7 +183,7 @@ def _same_model(signature: str, cfg: Config) -> bool:
         old = translate(config_from_json(signature, base=cfg.surface()))
     except (ValueError, TypeError):
         return False
-    return old.model.resolved().replace(dtype=cfg.model.dtype) == cfg.model.resolved() and old.bucket == cfg.bucket
+    return old.model.network().replace(dtype=cfg.model.dtype) == cfg.model.network() and old.bucket == cfg.bucket
 
 
 def prepare_workdir(cfg: Config, workdir) -> pathlib.Path:

@@ -146,6 +146,9 @@ def test_the_model_runs_under_the_evaluation_config_not_the_one_stored_with_it(t
     other = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, num_heads=1))
     with pytest.raises(CheckpointError, match="another configuration"):
         reg.with_config(other)
+    # how the model is computed is not another model: the same weights under the log-domain Sinkhorn
+    computed = reg.with_config(dataclasses.replace(cfg, model=cfg.model.replace(sinkhorn_domain="log")))
+    assert computed.config.model.sinkhorn_domain == "log" and computed.variables is reg.variables
 
 
 def test_evaluate_cli_baselines_only(modelnet_root, tmp_path):

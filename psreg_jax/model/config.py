@@ -66,6 +66,10 @@ class MoEConfig:
         return self.capacity_factor_train if train else self.capacity_factor_eval
 
 
+# how the model is computed, not which model it is (ModelConfig.network)
+COMPUTATION_FIELDS = ("sinkhorn_domain", "attention_block_rows", "embedding_memory_mb")
+
+
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     """The registration model. Shared geometry comes from `geometry`; MoE numbers from `moe`."""
@@ -181,6 +185,13 @@ class ModelConfig:
 
     def replace(self, **kw) -> "ModelConfig":
         return dataclasses.replace(self, **kw)
+
+    def network(self) -> "ModelConfig":
+        """resolved(), with the fields that only choose how the model is computed (same weights,
+        results within float32 rounding) at their defaults: a checkpoint or workdir of one config
+        accepts any other with the same network() form."""
+        defaults = {f: getattr(ModelConfig, f) for f in COMPUTATION_FIELDS}
+        return self.resolved().replace(**defaults)
 
     def resolved(self) -> "ModelConfig":
         """The same model with derived values written out (radius, sigma), for comparisons:
