@@ -34,6 +34,7 @@ import warnings
 import jax
 import jaxlib
 
+from psreg_jax import kernels
 from psreg_jax.compile_cache import PREWARM_THREAD
 
 _PACKAGE = pathlib.Path(__file__).resolve().parent
@@ -43,7 +44,7 @@ _PACKAGE = pathlib.Path(__file__).resolve().parent
 def code_fingerprint() -> str:
     """sha256 over every psreg_jax source file and the jax / jaxlib versions."""
     h = hashlib.sha256(f"{jax.__version__}|{jaxlib.__version__}".encode())
-    for path in sorted(_PACKAGE.rglob("*.py")):
+    for path in sorted([*_PACKAGE.rglob("*.py"), *_PACKAGE.rglob("*.cc")]):
         h.update(str(path.relative_to(_PACKAGE)).encode())
         h.update(path.read_bytes())
     return h.hexdigest()
@@ -63,6 +64,7 @@ def _read_names(path: pathlib.Path) -> dict:
 
 def _deserialize(blob: pathlib.Path, names: dict):
     """(jitted callable over flat leaves, metric names) of one artifact."""
+    kernels.kernels_available()  # the program may call the CPU kernels: register them before compiling
     exported = jax.export.deserialize(bytearray(blob.read_bytes()))
     metric_names = names["metrics"]
     n_state = names.get("state_leaves", len(exported.out_avals) - len(metric_names))
@@ -171,7 +173,7 @@ class ExportedStep:
                 return (*jax.tree.leaves(state), *(metrics[k] for k in metric_names))
 
             specs = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
-            exported = jax.export.export(jax.jit(flat_step))(*specs)
+            exported = jax.export.export(jax.jit(flat_step), disabled_checks=kernels.export_checks())(*specs)
             self.folder.mkdir(parents=True, exist_ok=True)
             meta = {"metrics": metric_names, "prefix": artifact_prefix(self.salt), "state_leaves": n_state}
             for path, data in ((names, json.dumps(meta).encode()), (blob, bytes(exported.serialize()))):

@@ -1,9 +1,9 @@
 """The fast training step computes the same loss and gradients as the straightforward one.
 
 Fast: the structure embedding built once and shared by the self blocks, Sinkhorn in the scaling
-domain through its hand-written VJP. Blocked: the embedding recomputed per row block under
+domain through its hand-written VJP, KPConv's weighting and the max pools in the CPU kernels. Blocked: the embedding recomputed per row block under
 jax.checkpoint (large clouds). Straightforward: the embedding recomputed by every self block, all
-rows at once, and reverse mode through the stored log-domain Sinkhorn iterations. One fixed batch of the
+rows at once, reverse mode through the stored log-domain Sinkhorn iterations, the XLA KPConv. One fixed batch of the
 test config (PSMoE with a prior), compared within float32 noise.
 """
 
@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import psreg_jax.model.geotransformer as geotransformer
+import psreg_jax.model.kpconv as kpconv_module
 from psreg_jax.config import apply_overrides, load_config_file, translate
 from psreg_jax.data.pipeline import collate, preprocess
 from psreg_jax.data.synthetic import fragment_pair
@@ -51,12 +52,26 @@ def _loss_and_grads(cfg, batch, state):
     return float(total), {k: float(v) for k, v in metrics.items()}, grads
 
 
+def _kpconv_other_order(q_points, s_points, s_feats, neighbors, kernel_points, weights, sigma, impl="xla"):
+    """kpconv with the influence laid out [H, K]: the same products, summed in another order."""
+    s_points, s_feats = kpconv_module.pad_shadow(s_points, kpconv_module.SHADOW_COORDINATE), kpconv_module.pad_shadow(s_feats)
+    rel = kpconv_module.gather_rows(s_points, neighbors) - q_points[:, :, None, :]
+    sq = sum((rel[:, :, :, None, c] - kernel_points[:, c]) ** 2 for c in range(3))  # [2, M, H, K]
+    influence = jnp.maximum(1.0 - jnp.sqrt(sq) / sigma, 0.0)
+    nfeats = kpconv_module.gather_rows(s_feats, neighbors)
+    weighted = jnp.einsum("bmhk,bmhc->bmkc", influence, nfeats)
+    b, m, k, c = weighted.shape
+    out = jnp.dot(weighted.reshape(b, m, k * c), weights.reshape(k * c, -1))
+    count = jnp.sum(jnp.sum(nfeats, axis=-1) > 0.0, axis=-1)
+    return out / jnp.maximum(count, 1)[..., None]
+
+
 def _leaves(grads):
     flat = jax.tree_util.tree_flatten_with_path(grads)[0]
     return {jax.tree_util.keystr(k): np.asarray(v) for k, v in flat}
 
 
-@pytest.mark.slow  # three compiles of the training loss (~100 s)
+@pytest.mark.slow  # four compiles of the training loss (~130 s)
 def test_fast_step_equals_the_straightforward_step(fixed_batch, monkeypatch):
     batch, state = fixed_batch
     n_coarse = batch.pyramid.points[-1].shape[2]
@@ -67,8 +82,14 @@ def test_fast_step_equals_the_straightforward_step(fixed_batch, monkeypatch):
         return log_optimal_transport(*args, **kwargs, backward="autodiff", domain="log")
 
     monkeypatch.setattr(geotransformer, "log_optimal_transport", plain_sinkhorn)
-    plain = _loss_and_grads(_config("model.embedding_memory_mb=0", f"model.attention_block_rows={n_coarse}"),
-                            batch, state)
+    plain_cfg = _config("model.embedding_memory_mb=0", f"model.attention_block_rows={n_coarse}", "model.kpconv_impl=xla")
+    plain = _loss_and_grads(plain_cfg, batch, state)
+    # the reference's own float32 noise: the same straightforward step, KPConv's sums in another
+    # (equally exact) order. Leaves fed through GroupNorms are differences of large terms; there a
+    # reordering alone moves them by up to ~1.5e-3 of their scale, while other leaves stay ~1e-6.
+    monkeypatch.setattr(kpconv_module, "kpconv", _kpconv_other_order)
+    noise = _leaves(_loss_and_grads(plain_cfg, batch, state)[2])
+    monkeypatch.undo()
 
     ref_total, ref_metrics, ref_grads = plain
     ref_leaves = _leaves(ref_grads)
@@ -85,7 +106,9 @@ def test_fast_step_equals_the_straightforward_step(fixed_batch, monkeypatch):
         for name in ref_leaves:  # every leaf within float32 noise of its own scale (or, for leaves whose
             # gradient is itself noise, such as biases in front of a LayerNorm, of the whole gradient's)
             scale = max(float(np.max(np.abs(ref_leaves[name]))), 1e-3 * ref_norm)
-            np.testing.assert_allclose(leaves[name], ref_leaves[name], rtol=0, atol=1e-4 * scale, err_msg=name)
+            floor = float(np.max(np.abs(noise[name] - ref_leaves[name])))
+            np.testing.assert_allclose(leaves[name], ref_leaves[name], rtol=0, atol=1e-4 * scale + 2 * floor,
+                                       err_msg=name)
     # the leaves this change touches carry real gradient
     emb = [k for k in ref_leaves if "embedding" in k and "proj_d" in k and "kernel" in k]
     assert emb and np.max(np.abs(ref_leaves[emb[0]])) > 0

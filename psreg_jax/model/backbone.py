@@ -12,7 +12,8 @@ import jax.numpy as jnp
 
 from psreg_jax.batch import PyramidArrays
 from psreg_jax.model.config import ModelConfig
-from psreg_jax.model.kpconv import ConvBlock, LastUnaryBlock, ResidualBlock, UnaryBlock, nearest_upsample
+from psreg_jax.model.kpconv import (ConvBlock, LastUnaryBlock, ResidualBlock, UnaryBlock, nearest_upsample,
+                                    resolve_impl)
 
 
 class KPConvFPN(nn.Module):
@@ -25,21 +26,22 @@ class KPConvFPN(nn.Module):
         r = [cfg.init_radius * 2**s for s in range(cfg.num_stages)]
         sg = [cfg.kernel_sigma * 2**s for s in range(cfg.num_stages)]
         gn, ks, d0 = cfg.group_norm, cfg.kernel_size, cfg.init_dim
+        impl = resolve_impl(cfg.kpconv_impl, cfg.dtype)
         x = masks[0][..., None].astype(cfg.dtype)  # input feature: ones on real points (sets the compute dtype)
-        x = ConvBlock(d0, r[0], sg[0], gn, ks, name="encoder1_1")(pts[0], pts[0], x, nbrs[0], masks[0])
+        x = ConvBlock(d0, r[0], sg[0], gn, ks, impl, name="encoder1_1")(pts[0], pts[0], x, nbrs[0], masks[0])
         self.sow("intermediates", "out:encoder1_1", x)
-        x = ResidualBlock(2 * d0, r[0], sg[0], gn, ks, name="encoder1_2")(pts[0], pts[0], x, nbrs[0], masks[0],
+        x = ResidualBlock(2 * d0, r[0], sg[0], gn, ks, impl=impl, name="encoder1_2")(pts[0], pts[0], x, nbrs[0], masks[0],
                                                                           masks[0])
         self.sow("intermediates", "out:encoder1_2", x)
         feats = [x]
         for s in range(1, cfg.num_stages):
             c = d0 * 2**s
-            x = ResidualBlock(c, r[s - 1], sg[s - 1], gn, ks, strided=True, name=f"encoder{s + 1}_1")(
+            x = ResidualBlock(c, r[s - 1], sg[s - 1], gn, ks, strided=True, impl=impl, name=f"encoder{s + 1}_1")(
                 pts[s], pts[s - 1], x, pyramid.subsampling[s - 1], masks[s], masks[s - 1]
             )
             self.sow("intermediates", f"out:encoder{s + 1}_1", x)
             for j in (2, 3):
-                x = ResidualBlock(2 * c, r[s], sg[s], gn, ks, name=f"encoder{s + 1}_{j}")(
+                x = ResidualBlock(2 * c, r[s], sg[s], gn, ks, impl=impl, name=f"encoder{s + 1}_{j}")(
                     pts[s], pts[s], x, nbrs[s], masks[s], masks[s]
                 )
                 self.sow("intermediates", f"out:encoder{s + 1}_{j}", x)

@@ -67,7 +67,7 @@ class MoEConfig:
 
 
 # how the model is computed, not which model it is (ModelConfig.network)
-COMPUTATION_FIELDS = ("sinkhorn_domain", "attention_block_rows", "embedding_memory_mb")
+COMPUTATION_FIELDS = ("sinkhorn_domain", "attention_block_rows", "embedding_memory_mb", "kpconv_impl")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,6 +81,9 @@ class ModelConfig:
     kernel_size: int = 15
     init_sigma: float | None = None  # KPConv influence sigma at stage 0; None = 2.0 x voxel
     group_norm: int = 32
+    # KPConv's neighbour weighting: "kernel" = the CPU kernel (psreg_jax/kernels; float32 on CPU),
+    # "xla" = gathers + a batched product, "auto" = the kernel where it applies and builds
+    kpconv_impl: str = "auto"
     # geometric transformer
     transformer_hidden_dim: int = 256
     transformer_output_dim: int = 256
@@ -136,6 +139,7 @@ class ModelConfig:
         checks.choice(w + "embedding_mode", self.embedding_mode, ("table", "exact"))
         checks.choice(w + "dtype", self.dtype, ("float32", "bfloat16"))
         checks.choice(w + "sinkhorn_domain", self.sinkhorn_domain, ("scaling", "log"))
+        checks.choice(w + "kpconv_impl", self.kpconv_impl, ("auto", "kernel", "xla"))
         for b in self.blocks:
             checks.choice(w + "blocks", b, ("self", "cross"))
         if self.init_dim % 2 or (self.init_dim // 2) % self.group_norm:  # narrowest block: init_dim / 2

@@ -11,6 +11,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from psreg_jax import kernels
 from psreg_jax.model.kernel_points import init_kernel_points
 from psreg_jax.model.layers import GroupNorm, Linear, leaky_relu, torch_uniform
 
@@ -28,16 +29,29 @@ def gather_rows(x, index):
     return jax.vmap(lambda a, i: a[i])(x, index)
 
 
-def kpconv(q_points, s_points, s_feats, neighbors, kernel_points, weights, sigma: float):
+def resolve_impl(impl: str, dtype) -> str:
+    """"auto" -> "kernel" on CPU for float32 activations when the kernel builds here, else "xla"."""
+    if impl == "xla" or (impl == "auto" and (jnp.dtype(dtype) != jnp.float32 or jax.default_backend() != "cpu")):
+        return "xla"
+    if impl == "kernel" and jax.default_backend() != "cpu":
+        raise ValueError(f"model.kpconv_impl='kernel' runs on CPU only (backend here: {jax.default_backend()})")
+    if impl == "kernel" or kernels.kernels_available():
+        return "kernel"
+    return "xla"
+
+
+def kpconv(q_points, s_points, s_feats, neighbors, kernel_points, weights, sigma: float, impl: str = "xla"):
     """Rigid KPConv with linear influence and the reference's neighbour-count normalisation.
 
     Args:
       q_points: [2, M, 3]; s_points: [2, N, 3]; s_feats: [2, N, C]; neighbors: [2, M, H].
       kernel_points: [K, 3]; weights: [K, C, O].
+      impl: "xla" or "kernel" (the CPU kernel for the neighbour weighting; float32), or "auto".
 
     Returns:
       [2, M, O], divided by the number of neighbours whose feature sum is > 0 (at least 1).
     """
+    impl = resolve_impl(impl, s_feats.dtype)
     s_points = pad_shadow(s_points, SHADOW_COORDINATE)
     s_feats = pad_shadow(s_feats)
     rel = gather_rows(s_points, neighbors) - q_points[:, :, None, :]  # [2, M, H, 3]
@@ -46,6 +60,13 @@ def kpconv(q_points, s_points, s_feats, neighbors, kernel_points, weights, sigma
     # than the [H, K] layout's transposed one on XLA:CPU, its backward the same
     sq = sum((rel[:, :, None, :, c] - kernel_points[:, c, None]) ** 2 for c in range(3))  # [2, M, K, H]
     influence = jnp.maximum(1.0 - jnp.sqrt(sq) / sigma, 0.0)
+    if impl == "kernel":
+        weighted = kernels.kpconv_weighting(influence, neighbors, s_feats)  # [2, M, K, C], no [2, M, H, C]
+        b, m, k, c = weighted.shape
+        out = jnp.dot(weighted.reshape(b, m, k * c), weights.reshape(k * c, -1))
+        # the same count from per-row sums (the shadow row sums to 0)
+        count = jnp.sum(gather_rows(jnp.sum(s_feats, axis=-1)[..., None], neighbors)[..., 0] > 0.0, axis=-1)
+        return out / jnp.maximum(count, 1)[..., None].astype(out.dtype)
     nfeats = gather_rows(s_feats, neighbors)  # [2, M, H, C]
     weighted = jnp.einsum("bmkh,bmhc->bmkc", influence.astype(nfeats.dtype), nfeats)  # geometry in float32
     b, m, k, c = weighted.shape
@@ -54,14 +75,17 @@ def kpconv(q_points, s_points, s_feats, neighbors, kernel_points, weights, sigma
     return out / jnp.maximum(count, 1)[..., None].astype(out.dtype)
 
 
-def max_pool(feats, neighbors):
+def max_pool(feats, neighbors, impl: str = "xla"):
     """[2, N, C] pooled over [2, M, H] tables (shadow row = 0, as the reference) -> [2, M, C].
 
-    The maximum is read back through its source row, so the gradient is a scatter of [2, M, C]
-    (not a mask over the gathered [2, M, H, C]) and goes to the first maximum, as torch's max(dim)
-    does (jnp.max would split exact ties). Same values; about 2x faster forward + backward here.
+    The gradient goes to the first maximum, as torch's max(dim) does (jnp.max would split exact
+    ties). "xla": the maximum is read back through its source row, so the gradient is a scatter of
+    [2, M, C] (not a mask over the gathered [2, M, H, C]); "kernel": the CPU kernel (~5x faster
+    forward + backward here: XLA:CPU's argmax is a slow variadic reduce).
     """
     padded = pad_shadow(feats)
+    if resolve_impl(impl, feats.dtype) == "kernel":
+        return kernels.max_pool(padded, neighbors).astype(feats.dtype)
     column = jnp.argmax(gather_rows(jax.lax.stop_gradient(padded), neighbors), axis=2)  # [2, M, C]
     rows = jax.vmap(jax.vmap(lambda table_row, col: table_row[col]))(neighbors, column)  # [2, M, C]
     return jnp.take_along_axis(padded, rows, axis=1)
@@ -77,6 +101,7 @@ class KPConv(nn.Module):
     radius: float
     sigma: float
     kernel_size: int = 15
+    impl: str = "xla"
 
     @nn.compact
     def __call__(self, q_points, s_points, s_feats, neighbors):
@@ -91,7 +116,7 @@ class KPConv(nn.Module):
             "weights", torch_uniform(c_in * self.out_channels), (self.kernel_size, c_in, self.out_channels)
         )
         bias = self.param("bias", nn.initializers.zeros, (self.out_channels,))
-        out = kpconv(q_points, s_points, s_feats, neighbors, kernel_points, weights, self.sigma)
+        out = kpconv(q_points, s_points, s_feats, neighbors, kernel_points, weights, self.sigma, self.impl)
         return out + bias.astype(out.dtype)
 
 
@@ -125,10 +150,11 @@ class ConvBlock(nn.Module):
     sigma: float
     group_norm: int
     kernel_size: int = 15
+    impl: str = "xla"
 
     @nn.compact
     def __call__(self, q_points, s_points, s_feats, neighbors, q_mask):
-        x = KPConv(self.out_channels, self.radius, self.sigma, self.kernel_size, name="KPConv")(
+        x = KPConv(self.out_channels, self.radius, self.sigma, self.kernel_size, self.impl, name="KPConv")(
             q_points, s_points, s_feats, neighbors
         )
         self.sow("intermediates", "out:KPConv", x)
@@ -144,6 +170,7 @@ class ResidualBlock(nn.Module):
     group_norm: int
     kernel_size: int = 15
     strided: bool = False
+    impl: str = "xla"
 
     @nn.compact
     def __call__(self, q_points, s_points, s_feats, neighbors, q_mask, s_mask):
@@ -154,10 +181,10 @@ class ResidualBlock(nn.Module):
             x = UnaryBlock(mid, self.group_norm, name="unary1")(s_feats, s_mask)
         else:
             x = s_feats
-        x = KPConv(mid, self.radius, self.sigma, self.kernel_size, name="KPConv")(q_points, s_points, x, neighbors)
+        x = KPConv(mid, self.radius, self.sigma, self.kernel_size, self.impl, name="KPConv")(q_points, s_points, x, neighbors)
         x = leaky_relu(GroupNorm(self.group_norm, name="norm_conv")(x, q_mask))
         x = UnaryBlock(self.out_channels, self.group_norm, activation=False, name="unary2")(x, q_mask)
-        shortcut = max_pool(s_feats, neighbors) if self.strided else s_feats
+        shortcut = max_pool(s_feats, neighbors, self.impl) if self.strided else s_feats
         if c_in != self.out_channels:
             shortcut = UnaryBlock(
                 self.out_channels, self.group_norm, activation=False, name="unary_shortcut"
