@@ -88,7 +88,7 @@ def test_max_pool_kernel_equals_the_xla_pool_values_and_first_max_gradients():
         return lambda f: jnp.sum(jnp.sin(kp.max_pool(f, neighbors, impl)) * w)
 
     for impl in ("xla", "kernel"):
-        assert kp.resolve_impl(impl, jnp.float32) == impl
+        assert kp.resolve_impl(impl, jnp.float32) == impl  # noqa
     np.testing.assert_array_equal(kp.max_pool(feats, neighbors, "kernel"), kp.max_pool(feats, neighbors, "xla"))
     np.testing.assert_array_equal(jax.jit(jax.grad(loss("kernel")))(feats), jax.jit(jax.grad(loss("xla")))(feats))
     batched = jax.vmap(lambda f, n: kp.max_pool(f, n, "kernel"))(jnp.stack([feats, feats * 2]), jnp.stack([neighbors] * 2))
@@ -131,3 +131,52 @@ def test_auto_falls_back_to_xla_when_the_kernels_are_off():
     first, second = out.stdout.splitlines()[:2]
     assert first == "xla xla PSREG_KERNELS=0"
     assert second.startswith("error: psreg_jax CPU kernels unavailable")
+
+
+def test_embedding_lookup_gradient_equals_autodiff_of_the_lookups():
+    rng = np.random.default_rng(5)
+    t, d, e = 50, 20, 300
+    table_d = jnp.asarray(rng.normal(size=(t, d)).astype(np.float32))
+    table_a = jnp.asarray(rng.normal(size=(t, d)).astype(np.float32))
+    pos_d = rng.uniform(0, t - 1, size=e).astype(np.float32)
+    pos_d[:3] = [0.0, t - 1.0, 7.0]  # both ends and an exact grid point
+    pos_a = rng.uniform(0, t - 1, size=(e, 3)).astype(np.float32)
+    pos_a[:20, 2] = pos_a[:20, 0]  # exact ties between angles: the first takes the gradient
+    pos_d, pos_a = jnp.asarray(pos_d), jnp.asarray(pos_a)
+    cot = jnp.asarray(rng.normal(size=(e, d)).astype(np.float32))
+
+    def loss(fn):
+        return lambda a, b: jnp.sum(fn(a, b, pos_d, pos_a) * cot)
+
+    np.testing.assert_array_equal(kernels.embedding_lookup(table_d, table_a, pos_d, pos_a),
+                                  kernels.lookup_reference(table_d, table_a, pos_d, pos_a))
+    got = jax.jit(jax.grad(loss(kernels.embedding_lookup), argnums=(0, 1)))(table_d, table_a)
+    want = jax.grad(loss(kernels.lookup_reference), argnums=(0, 1))(table_d, table_a)
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-5)
+    batched = jax.vmap(jax.grad(loss(kernels.embedding_lookup), argnums=(0, 1)))(table_d[None], table_a[None])
+    np.testing.assert_allclose(batched[1][0], want[1], rtol=1e-5, atol=1e-5)
+
+
+def test_structure_embedding_rows_with_the_kernel_equal_the_xla_rows():
+    from psreg_jax.model.embedding import make_row_embedding
+
+    rng = np.random.default_rng(6)
+    pts = jnp.asarray(rng.uniform(0, 2, size=(2, 24, 3)).astype(np.float32))
+    mask = jnp.asarray(np.arange(24)[None].repeat(2, 0) < np.array([[20], [17]]))
+    proj = [(jnp.asarray(rng.normal(size=(16, 16)).astype(np.float32) / 4), jnp.asarray(rng.normal(size=16).astype(np.float32)))
+            for _ in range(2)]
+    cot = jnp.asarray(rng.normal(size=(2, 24, 24, 16)).astype(np.float32))
+
+    def rows(use_kernel):
+        def f(pd, pa):
+            fn = make_row_embedding(pts, mask, pd, pa, hidden_dim=16, sigma_d=0.2, sigma_a=15.0, angle_k=3,
+                                    table_size=256, use_kernel=use_kernel)
+            return fn(jnp.arange(24))
+        return f
+
+    np.testing.assert_allclose(rows(True)(*proj), rows(False)(*proj), rtol=1e-5, atol=1e-5)
+    g_k = jax.grad(lambda a, b: jnp.sum(rows(True)(a, b) * cot), argnums=(0, 1))(*proj)
+    g_x = jax.grad(lambda a, b: jnp.sum(rows(False)(a, b) * cot), argnums=(0, 1))(*proj)
+    for a, b in zip(jax.tree.leaves(g_k), jax.tree.leaves(g_x)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))

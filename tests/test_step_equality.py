@@ -82,7 +82,7 @@ def test_fast_step_equals_the_straightforward_step(fixed_batch, monkeypatch):
         return log_optimal_transport(*args, **kwargs, backward="autodiff", domain="log")
 
     monkeypatch.setattr(geotransformer, "log_optimal_transport", plain_sinkhorn)
-    plain_cfg = _config("model.embedding_memory_mb=0", f"model.attention_block_rows={n_coarse}", "model.kpconv_impl=xla")
+    plain_cfg = _config("model.embedding_memory_mb=0", f"model.attention_block_rows={n_coarse}", "model.cpu_kernels=off")
     plain = _loss_and_grads(plain_cfg, batch, state)
     # the reference's own float32 noise: the same straightforward step, KPConv's sums in another
     # (equally exact) order. Leaves fed through GroupNorms are differences of large terms; there a

@@ -2,8 +2,11 @@
 
 `kpconv_weighting(influence [.., M, K, H], neighbors [.., M, H], feats [.., N, C]) -> [.., M, K, C]`
 is KPConv's neighbour weighting (psreg_jax/kernels/kpconv_cpu.cc) with its own VJP.
+`max_pool(padded [.., N, C], neighbors [.., M, H])` is the strided blocks' max pool and
+`embedding_lookup(table_d, table_a, pos_d, pos_a)` the structure embedding's interpolated table
+lookups with the maximum over angles (forward in XLA, gradient in the kernel); all with own VJPs.
 `kernels_available()` says whether the library built and loaded here; callers fall back to the
-XLA formulation when it did not (`model.kpconv_impl="auto"`).
+XLA formulation when it did not (`model.cpu_kernels="auto"`).
 
 The shared library is cached under $PSREG_KERNEL_CACHE (default ~/.cache/psreg_jax/kernels), one
 file per source, jaxlib version, compiler flags and CPU, so a fresh machine compiles once (~3 s).
@@ -30,7 +33,8 @@ SOURCE = pathlib.Path(__file__).with_name("kpconv_cpu.cc")
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC")
 TARGETS = {"psreg_kpconv_weighting_forward": "PsregKpconvWeightingForward",
            "psreg_kpconv_weighting_backward": "PsregKpconvWeightingBackward",
-           "psreg_max_pool_forward": "PsregMaxPoolForward", "psreg_max_pool_backward": "PsregMaxPoolBackward"}
+           "psreg_max_pool_forward": "PsregMaxPoolForward", "psreg_max_pool_backward": "PsregMaxPoolBackward",
+           "psreg_embedding_lookup_backward": "PsregEmbeddingLookupBackward"}
 _lock = threading.Lock()
 _state: dict = {}
 
@@ -199,3 +203,57 @@ def max_pool(padded, neighbors):
     if padded.ndim != neighbors.ndim:
         raise ValueError(f"max_pool: shapes {padded.shape}, {neighbors.shape} are not [.., N, C], [.., M, H]")
     return _max_pool(padded.astype(jnp.float32), neighbors.astype(jnp.int32))
+
+
+def _lerp(table, pos):
+    t = table.shape[-2]
+    i0 = jnp.minimum(jnp.floor(pos).astype(jnp.int32), t - 2)
+    frac = (pos - i0)[..., None]
+    return jnp.take(table, i0, axis=-2) * (1.0 - frac) + jnp.take(table, i0 + 1, axis=-2) * frac
+
+
+def lookup_reference(table_d, table_a, pos_d, pos_a):
+    """The lookups in XLA (tables [T, D]): the forward of `embedding_lookup` (XLA fuses these gathers
+    well: faster than the kernel's forward here); only the gradient runs in the kernel."""
+    best = _lerp(table_a, pos_a[..., 0])
+    for m in range(1, pos_a.shape[-1]):
+        cand = _lerp(table_a, pos_a[..., m])
+        best = jnp.where(cand > best, cand, best)  # strict: the first maximum
+    return _lerp(table_d, pos_d) + best
+
+
+@jax.custom_vjp
+def _lookup(table_d, table_a, pos_d, pos_a):
+    return lookup_reference(table_d, table_a, pos_d, pos_a)
+
+
+def _lookup_fwd(table_d, table_a, pos_d, pos_a):
+    return lookup_reference(table_d, table_a, pos_d, pos_a), (table_a, pos_d, pos_a)
+
+
+def _lookup_bwd(residuals, g):
+    table_a, pos_d, pos_a = residuals
+    spec = jax.ShapeDtypeStruct(table_a.shape, jnp.float32)
+    g_d, g_a = jax.ffi.ffi_call("psreg_embedding_lookup_backward", (spec, spec), vmap_method="broadcast_all")(
+        table_a, pos_d, pos_a, g.astype(jnp.float32))
+    # positions come from the geometry, which the reference computes without gradient
+    return g_d, g_a, jnp.zeros_like(pos_d), jnp.zeros_like(pos_a)
+
+
+_lookup.defvjp(_lookup_fwd, _lookup_bwd)
+
+
+def embedding_lookup(table_d, table_a, pos_d, pos_a):
+    """lerp(table_d, pos_d) + max_m lerp(table_a, pos_a[:, m]) -> [E, D], float32 (vmap for a batch).
+
+    tables [T, D] sampled at 0, 1, .., T - 1; pos_d [E] and pos_a [E, A] positions in
+    table steps, clipped to [0, T - 1]; lerp(t, p) = t[i] (1 - f) + t[i + 1] f, i = min(floor p, T - 2).
+    The maximum over angles is per channel; its gradient goes to the first maximum. Differentiable
+    in the tables; the positions get no gradient (the reference computes them under no_grad).
+    """
+    _require()
+    if table_d.ndim != 2 or table_d.shape != table_a.shape or pos_a.shape[:-1] != pos_d.shape or pos_d.ndim != 1:
+        raise ValueError(f"embedding_lookup: shapes {table_d.shape}, {table_a.shape}, {pos_d.shape}, {pos_a.shape} "
+                         "are not [T, D] x 2, [E], [E, A]")
+    f32 = lambda x: x.astype(jnp.float32)
+    return _lookup(f32(table_d), f32(table_a), jax.lax.stop_gradient(f32(pos_d)), jax.lax.stop_gradient(f32(pos_a)))

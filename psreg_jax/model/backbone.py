@@ -12,8 +12,7 @@ import jax.numpy as jnp
 
 from psreg_jax.batch import PyramidArrays
 from psreg_jax.model.config import ModelConfig
-from psreg_jax.model.kpconv import (ConvBlock, LastUnaryBlock, ResidualBlock, UnaryBlock, nearest_upsample,
-                                    resolve_impl)
+from psreg_jax.model.kpconv import ConvBlock, LastUnaryBlock, ResidualBlock, UnaryBlock, nearest_upsample
 
 
 class KPConvFPN(nn.Module):
@@ -26,7 +25,7 @@ class KPConvFPN(nn.Module):
         r = [cfg.init_radius * 2**s for s in range(cfg.num_stages)]
         sg = [cfg.kernel_sigma * 2**s for s in range(cfg.num_stages)]
         gn, ks, d0 = cfg.group_norm, cfg.kernel_size, cfg.init_dim
-        impl = resolve_impl(cfg.kpconv_impl, cfg.dtype)
+        impl = cfg.kernel_impl()
         x = masks[0][..., None].astype(cfg.dtype)  # input feature: ones on real points (sets the compute dtype)
         x = ConvBlock(d0, r[0], sg[0], gn, ks, impl, name="encoder1_1")(pts[0], pts[0], x, nbrs[0], masks[0])
         self.sow("intermediates", "out:encoder1_1", x)

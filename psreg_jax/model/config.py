@@ -67,7 +67,7 @@ class MoEConfig:
 
 
 # how the model is computed, not which model it is (ModelConfig.network)
-COMPUTATION_FIELDS = ("sinkhorn_domain", "attention_block_rows", "embedding_memory_mb", "kpconv_impl")
+COMPUTATION_FIELDS = ("sinkhorn_domain", "attention_block_rows", "embedding_memory_mb", "cpu_kernels")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,9 +81,10 @@ class ModelConfig:
     kernel_size: int = 15
     init_sigma: float | None = None  # KPConv influence sigma at stage 0; None = 2.0 x voxel
     group_norm: int = 32
-    # KPConv's neighbour weighting: "kernel" = the CPU kernel (psreg_jax/kernels; float32 on CPU),
-    # "xla" = gathers + a batched product, "auto" = the kernel where it applies and builds
-    kpconv_impl: str = "auto"
+    # the CPU kernels (psreg_jax/kernels: KPConv's neighbour weighting, the max pools, the structure
+    # embedding's lookups): "on", "off" (the XLA formulations), "auto" = on where they apply (CPU,
+    # float32 backbone) and build here
+    cpu_kernels: str = "auto"
     # geometric transformer
     transformer_hidden_dim: int = 256
     transformer_output_dim: int = 256
@@ -139,7 +140,7 @@ class ModelConfig:
         checks.choice(w + "embedding_mode", self.embedding_mode, ("table", "exact"))
         checks.choice(w + "dtype", self.dtype, ("float32", "bfloat16"))
         checks.choice(w + "sinkhorn_domain", self.sinkhorn_domain, ("scaling", "log"))
-        checks.choice(w + "kpconv_impl", self.kpconv_impl, ("auto", "kernel", "xla"))
+        checks.choice(w + "cpu_kernels", self.cpu_kernels, ("auto", "on", "off"))
         for b in self.blocks:
             checks.choice(w + "blocks", b, ("self", "cross"))
         if self.init_dim % 2 or (self.init_dim // 2) % self.group_norm:  # narrowest block: init_dim / 2
@@ -152,6 +153,12 @@ class ModelConfig:
         for i in self.moe.layers or ():
             if not (0 <= i < len(self.blocks) and self.blocks[i] == "self"):
                 checks.fail(w + "moe_layers", self.moe.layers, "must index self blocks of model.blocks")
+
+    def kernel_impl(self, dtype=None) -> str:
+        """"kernel" or "xla": what cpu_kernels resolves to here for activations of `dtype`."""
+        from psreg_jax.model.kpconv import resolve_impl
+
+        return resolve_impl({"on": "kernel", "off": "xla"}.get(self.cpu_kernels, "auto"), dtype or self.dtype)
 
     # geometry shared with the pyramid, derived as the reference derives it
     @property

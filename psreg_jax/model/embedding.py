@@ -98,10 +98,13 @@ def make_row_embedding(
     reduction_a: str = "max",
     mode: str = "table",
     table_size: int = 8192,
+    use_kernel: bool = False,
 ) -> Callable:
     """Build `rows -> r[2, R, N, D]` for the clouds `points` [2, N, 3] (mask [2, N]).
 
     proj_d / proj_a: (kernel [D, D], bias [D]) of the two linear maps.
+    use_kernel: table mode with the max over angles through the CPU kernel
+    (psreg_jax.kernels.embedding_lookup: the same lookups, ~3x faster forward + backward here).
     """
     if mode not in ("table", "exact"):
         raise ValueError(f"embedding mode must be 'table' or 'exact', got {mode!r}")
@@ -128,6 +131,18 @@ def make_row_embedding(
         table_a = lin(proj_a, sinusoidal(jnp.arange(table_size) * step_a, hidden_dim))
         d_fn = lambda d: interpolate(table_d, step_d, d)
         a_fn = lambda a: interpolate(table_a, step_a, a)
+
+    if use_kernel and mode == "table" and reduction_a == "max":
+        from psreg_jax import kernels
+
+        def rows_fn(rows):
+            d, a = index_rows(points, knn_vec, rows, sigma_d, sigma_a)
+            pos_d = jnp.clip(d / step_d, 0.0, table_size - 1.0)
+            pos_a = jnp.clip(a / step_a, 0.0, table_size - 1.0)
+            out = kernels.embedding_lookup(table_d, table_a, pos_d.reshape(-1), pos_a.reshape(-1, angle_k))
+            return out.reshape(d.shape + (hidden_dim,))
+
+        return rows_fn
 
     def rows_fn(rows):
         d, a = index_rows(points, knn_vec, rows, sigma_d, sigma_a)

@@ -34,7 +34,7 @@ def resolve_impl(impl: str, dtype) -> str:
     if impl == "xla" or (impl == "auto" and (jnp.dtype(dtype) != jnp.float32 or jax.default_backend() != "cpu")):
         return "xla"
     if impl == "kernel" and jax.default_backend() != "cpu":
-        raise ValueError(f"model.kpconv_impl='kernel' runs on CPU only (backend here: {jax.default_backend()})")
+        raise ValueError(f"model.cpu_kernels='on' runs on CPU only (backend here: {jax.default_backend()})")
     if impl == "kernel" or kernels.kernels_available():
         return "kernel"
     return "xla"

@@ -32,6 +32,7 @@ class GeometricStructureEmbedding(nn.Module):
             LinearWeights(d, d, name="proj_a")(),
             hidden_dim=d, sigma_d=cfg.sigma_d, sigma_a=cfg.sigma_a, angle_k=cfg.angle_k,
             reduction_a=cfg.reduction_a, mode=cfg.embedding_mode, table_size=cfg.embedding_table_size,
+            use_kernel=cfg.kernel_impl(jnp.float32) == "kernel",  # the embedding's geometry is float32
         )
         n = points.shape[1]
         itemsize = jnp.dtype(cfg.dtype).itemsize  # stored in the compute dtype (bf16: half the memory)
