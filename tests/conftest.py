@@ -7,6 +7,13 @@ import pathlib
 
 import numpy as np
 import pytest
+from hypothesis import settings
+
+# property tests draw the same examples on every run (a suite that passes once passes again);
+# HYPOTHESIS_PROFILE=explore draws fresh ones
+settings.register_profile("deterministic", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "deterministic"))
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 

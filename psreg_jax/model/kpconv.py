@@ -30,10 +30,12 @@ def gather_rows(x, index):
 
 
 def resolve_impl(impl: str, dtype) -> str:
-    """"auto" -> "kernel" on CPU for float32 activations when the kernel builds here, else "xla"."""
-    if impl == "xla" or (impl == "auto" and (jnp.dtype(dtype) != jnp.float32 or jax.default_backend() != "cpu")):
+    """"auto" -> "kernel" on one CPU device for float32 activations when the kernels build here,
+    else "xla" (on several devices XLA's partitioner would replicate a custom call's operands)."""
+    cpu = jax.default_backend() == "cpu"
+    if impl == "xla" or (impl == "auto" and (jnp.dtype(dtype) != jnp.float32 or not cpu or jax.device_count() > 1)):
         return "xla"
-    if impl == "kernel" and jax.default_backend() != "cpu":
+    if impl == "kernel" and not cpu:
         raise ValueError(f"model.cpu_kernels='on' runs on CPU only (backend here: {jax.default_backend()})")
     if impl == "kernel" or kernels.kernels_available():
         return "kernel"
