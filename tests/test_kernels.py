@@ -20,23 +20,27 @@ pytestmark = pytest.mark.skipif(shutil.which(os.environ.get("CXX", "g++")) is No
                                 reason="no C++ compiler to build the kernels")
 
 
-def _weighting_reference(influence, neighbors, feats):
-    """einsum over gathered rows; rows outside [0, N) gather zeros."""
-    n = feats.shape[-2]
-    valid = (neighbors >= 0) & (neighbors < n)
-    rows = jax.vmap(lambda f, i: f[i])(feats, jnp.clip(neighbors, 0, n - 1)) * valid[..., None]
-    return jnp.einsum("bmkh,bmhc->bmkc", influence, rows)
-
-
-def _problem(seed=0, m=37, h=9, k=15, n=50, c=19):
+def _geometry(seed=0, m=37, n=50, h=12, c=19, radius=0.3):
+    """Points with radius-style neighbour tables: the shadow index n pads short rows, a few
+    entries are out of range (-1, n + 4: contribute nothing, as the shadow)."""
     rng = np.random.default_rng(seed)
-    influence = np.maximum(rng.uniform(-1.5, 1.0, size=(2, m, k, h)), 0.0).astype(np.float32)  # ~40 % nonzero
-    neighbors = rng.integers(0, n, size=(2, m, h)).astype(np.int32)
-    neighbors[:, :, -2:] = n - 1  # shadow columns
-    neighbors[0, 3, 0], neighbors[1, 5, 1] = -1, n + 4  # out of range: contribute nothing
+    s_pts = rng.uniform(0, 1, size=(2, n, 3)).astype(np.float32)
+    q_pts = s_pts[:, :m] + rng.normal(scale=0.02, size=(2, m, 3)).astype(np.float32)
+    d = np.linalg.norm(q_pts[:, :, None] - s_pts[:, None], axis=-1)
+    order = np.argsort(d, axis=-1)[..., :h]
+    neighbors = np.where(np.take_along_axis(d, order, -1) < radius, order, n).astype(np.int32)
+    neighbors[0, 3, 0], neighbors[1, 5, 1] = -1, n + 4
     feats = rng.normal(size=(2, n, c)).astype(np.float32)
-    feats[:, -1] = 0.0
-    return jnp.asarray(influence), jnp.asarray(neighbors), jnp.asarray(feats)
+    kpts = np.asarray(init_kernel_points(jax.random.key(seed), 15, radius))
+    return tuple(jnp.asarray(x) for x in (q_pts, s_pts, neighbors, kpts, feats))
+
+
+def _point_weighting_reference(q_pts, s_pts, neighbors, kpts, feats, sigma):
+    """The XLA formulation: influence over the shadow-padded points, einsum over gathered rows."""
+    n = feats.shape[-2]
+    rows = jnp.where((neighbors >= 0) & (neighbors < n), neighbors, n)
+    influence = kp.linear_influence(q_pts, kp.pad_shadow(s_pts, kp.SHADOW_COORDINATE), rows, kpts, sigma)
+    return jnp.einsum("bmkh,bmhc->bmkc", influence, kp.gather_rows(kp.pad_shadow(feats), rows))
 
 
 def test_kernels_build_here():
@@ -45,32 +49,40 @@ def test_kernels_build_here():
 
 
 @pytest.mark.parametrize("c", [1, 8, 19, 64])
-def test_kpconv_weighting_matches_the_gathered_einsum(c):
-    influence, neighbors, feats = _problem(c=c)
-    got = jax.jit(kernels.kpconv_weighting)(influence, neighbors, feats)
-    want = _weighting_reference(influence, neighbors, feats)
+def test_kpconv_point_weighting_matches_the_xla_formulation(c):
+    q_pts, s_pts, neighbors, kpts, feats = _geometry(c=c)
+    got = jax.jit(kernels.kpconv_point_weighting, static_argnums=5)(q_pts, s_pts, neighbors, kpts, feats, 0.24)
+    want = _point_weighting_reference(q_pts, s_pts, neighbors, kpts, feats, 0.24)
+    assert float(jnp.mean(want != 0)) > 0.1  # the geometry gives influence
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
 
 
-def test_kpconv_weighting_gradients_match():
-    influence, neighbors, feats = _problem(seed=1, c=24)
-    cot = jnp.asarray(np.random.default_rng(2).normal(size=influence.shape[:-1] + feats.shape[-1:]).astype(np.float32))
+def test_kpconv_point_weighting_gradients_match_in_features_points_and_kernel_points():
+    q_pts, s_pts, neighbors, kpts, feats = _geometry(seed=1, c=24)
+    cot = jnp.asarray(np.random.default_rng(2).normal(size=neighbors.shape[:2] + (15, 24)).astype(np.float32))
 
     def loss(fn):
-        return lambda i, f: jnp.sum(jnp.sin(fn(i, neighbors, f)) * cot)
+        return lambda q, s, k, f: jnp.sum(jnp.sin(fn(q, s, neighbors, k, f, 0.24)) * cot)
 
-    g_inf, g_feat = jax.jit(jax.grad(loss(kernels.kpconv_weighting), argnums=(0, 1)))(influence, feats)
-    r_inf, r_feat = jax.grad(loss(_weighting_reference), argnums=(0, 1))(influence, feats)
-    np.testing.assert_allclose(g_feat, r_feat, rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(g_inf, r_inf, rtol=1e-5, atol=1e-5)
+    got = jax.jit(jax.grad(loss(kernels.kpconv_point_weighting), argnums=(0, 1, 2, 3)))(q_pts, s_pts, kpts, feats)
+    want = jax.grad(loss(_point_weighting_reference), argnums=(0, 1, 2, 3))(q_pts, s_pts, kpts, feats)
+    for g, w in zip(got, want):
+        assert float(jnp.max(jnp.abs(w))) > 0
+        np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(w))))
 
 
-def test_kpconv_weighting_under_vmap():
-    problems = [_problem(seed=s) for s in range(3)]
+def test_kpconv_point_weighting_under_vmap():
+    problems = [_geometry(seed=s) for s in range(3)]
     stacked = [jnp.stack(x) for x in zip(*problems)]
-    got = jax.jit(jax.vmap(kernels.kpconv_weighting))(*stacked)
+    got = jax.jit(jax.vmap(lambda *a: kernels.kpconv_point_weighting(*a, 0.24)))(*stacked)
     for i, p in enumerate(problems):
-        np.testing.assert_allclose(got[i], _weighting_reference(*p), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(got[i], _point_weighting_reference(*p, 0.24), rtol=1e-5, atol=1e-5)
+
+
+def test_kpconv_point_weighting_rejects_bad_shapes():
+    q_pts, s_pts, neighbors, kpts, feats = _geometry()
+    with pytest.raises(ValueError, match="kpconv_point_weighting: shapes"):
+        kernels.kpconv_point_weighting(q_pts, s_pts, neighbors, kpts[None], feats, 0.24)
 
 
 def test_max_pool_kernel_equals_the_xla_pool_values_and_first_max_gradients():
@@ -123,7 +135,7 @@ def test_kpconv_layer_kernel_equals_xla():
 def test_auto_falls_back_to_xla_when_the_kernels_are_off():
     code = ("import jax.numpy as jnp; from psreg_jax.model.kpconv import resolve_impl; from psreg_jax import kernels\n"
             "print(resolve_impl('auto', jnp.float32), resolve_impl('auto', jnp.bfloat16), kernels.unavailable_reason())\n"
-            "try:\n    kernels.kpconv_weighting(jnp.zeros((2, 1, 1, 1)), jnp.zeros((2, 1, 1), jnp.int32), jnp.zeros((2, 1, 1)))\n"
+            "try:\n    kernels.max_pool(jnp.zeros((2, 2, 1)), jnp.zeros((2, 1, 1), jnp.int32))\n"
             "except RuntimeError as e:\n    print('error:', e)\n")
     env = {**os.environ, "PSREG_KERNELS": "0"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
@@ -180,3 +192,50 @@ def test_structure_embedding_rows_with_the_kernel_equal_the_xla_rows():
     g_x = jax.grad(lambda a, b: jnp.sum(rows(False)(a, b) * cot), argnums=(0, 1))(*proj)
     for a, b in zip(jax.tree.leaves(g_k), jax.tree.leaves(g_x)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(b))))
+
+
+@pytest.mark.parametrize("rows,channels,groups", [(50, 16, 8), (301, 64, 32), (37, 38, 2)])
+def test_group_norm_kernel_equals_the_xla_group_norm(rows, channels, groups):
+    from psreg_jax.model.layers import group_norm
+
+    rng = np.random.default_rng(rows)
+    x = jnp.asarray(rng.normal(size=(2, rows, channels)).astype(np.float32) * 3 + 1)
+    mask = jnp.asarray(rng.random((2, rows)) < 0.85)
+    scale = jnp.asarray(rng.normal(size=channels).astype(np.float32))
+    bias = jnp.asarray(rng.normal(size=channels).astype(np.float32))
+    cot = jnp.asarray(rng.normal(size=x.shape).astype(np.float32))
+    fns = {"kernel": lambda x, s, b: kernels.group_norm(x, mask, groups, s, b, 1e-5),
+           "xla": lambda x, s, b: group_norm(x, mask, groups, s, b)}
+    out = {k: jax.jit(f)(x, scale, bias) for k, f in fns.items()}
+    grads = {k: jax.jit(jax.grad(lambda x, s, b, f=f: jnp.sum(f(x, s, b) * cot), argnums=(0, 1, 2)))(x, scale, bias)
+             for k, f in fns.items()}
+    np.testing.assert_allclose(out["kernel"], out["xla"], rtol=1e-5, atol=1e-5)
+    assert float(jnp.max(jnp.abs(out["kernel"][~mask]))) == 0.0  # padded rows come out 0
+    for g, w in zip(grads["kernel"], grads["xla"]):
+        np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5 * float(jnp.max(jnp.abs(w))))
+    assert float(jnp.max(jnp.abs(grads["kernel"][0][~mask]))) == 0.0
+
+
+def test_group_norm_kernel_under_vmap_keeps_samples_apart():
+    from psreg_jax.model.layers import group_norm
+
+    rng = np.random.default_rng(7)
+    x = jnp.asarray(rng.normal(size=(3, 2, 40, 16)).astype(np.float32) * np.array([1, 5, 20])[:, None, None, None])
+    mask = jnp.asarray(rng.random((3, 2, 40)) < 0.8)
+    scale, bias = jnp.linspace(0.5, 2, 16), jnp.linspace(-1, 1, 16)
+
+    def run(fn):
+        f = lambda s, b: jnp.sum(jax.vmap(lambda xx, mm: fn(xx, mm, 4, s, b)) (x, mask) ** 3)
+        return jax.vmap(lambda xx, mm: fn(xx, mm, 4, scale, bias))(x, mask), jax.grad(f, argnums=(0, 1))(scale, bias)
+
+    (yk, gk), (yx, gx) = run(lambda *a: kernels.group_norm(*a, 1e-5)), run(group_norm)
+    np.testing.assert_allclose(yk, yx, rtol=1e-5, atol=1e-5)
+    for g, w in zip(gk, gx):
+        np.testing.assert_allclose(g, w, rtol=1e-4, atol=1e-5 * float(jnp.max(jnp.abs(w))))
+
+
+def test_group_norm_kernel_rejects_bad_shapes():
+    with pytest.raises(ValueError, match="do not split into 3 groups"):
+        kernels.group_norm(jnp.ones((2, 5, 8)), jnp.ones((2, 5), bool), 3, jnp.ones(8), jnp.zeros(8), 1e-5)
+    with pytest.raises(ValueError, match="group_norm: shapes"):
+        kernels.group_norm(jnp.ones((2, 5, 8)), jnp.ones((2, 4), bool), 4, jnp.ones(8), jnp.zeros(8), 1e-5)

@@ -1,7 +1,8 @@
 """CPU kernels as XLA FFI custom calls, compiled with the system C++ compiler on first use.
 
-`kpconv_weighting(influence [.., M, K, H], neighbors [.., M, H], feats [.., N, C]) -> [.., M, K, C]`
-is KPConv's neighbour weighting (psreg_jax/kernels/kpconv_cpu.cc) with its own VJP.
+`kpconv_point_weighting(q_points, s_points, neighbors, kernel_points, feats, sigma) -> [2, M, K, C]`
+is KPConv's linear influence and neighbour weighting in one pass (psreg_jax/kernels/kpconv_cpu.cc),
+with its own VJP.
 `max_pool(padded [.., N, C], neighbors [.., M, H])` is the strided blocks' max pool and
 `embedding_lookup(table_d, table_a, pos_d, pos_a)` the structure embedding's interpolated table
 lookups with the maximum over angles (forward in XLA, gradient in the kernel); all with own VJPs.
@@ -28,13 +29,15 @@ import warnings
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 SOURCE = pathlib.Path(__file__).with_name("kpconv_cpu.cc")
-FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC")
-TARGETS = {"psreg_kpconv_weighting_forward": "PsregKpconvWeightingForward",
-           "psreg_kpconv_weighting_backward": "PsregKpconvWeightingBackward",
+FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
+TARGETS = {"psreg_kpconv_point_weighting_forward": "PsregKpconvPointWeightingForward",
+           "psreg_kpconv_point_weighting_backward": "PsregKpconvPointWeightingBackward",
            "psreg_max_pool_forward": "PsregMaxPoolForward", "psreg_max_pool_backward": "PsregMaxPoolBackward",
-           "psreg_embedding_lookup_backward": "PsregEmbeddingLookupBackward"}
+           "psreg_embedding_lookup_backward": "PsregEmbeddingLookupBackward",
+           "psreg_group_norm_forward": "PsregGroupNormForward", "psreg_group_norm_backward": "PsregGroupNormBackward"}
 _lock = threading.Lock()
 _state: dict = {}
 
@@ -122,50 +125,68 @@ def unavailable_reason() -> str | None:
     return _state.get("error")
 
 
-def _call(kind: str, out_shape, *args):
-    return jax.ffi.ffi_call(f"psreg_kpconv_weighting_{kind}", jax.ShapeDtypeStruct(out_shape, jnp.float32),
-                            vmap_method="broadcast_all")(*args)
-
-
 def _require():
     if not _load():
         raise RuntimeError(f"psreg_jax CPU kernels unavailable: {_state.get('error')}")
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _weighting(num_rows: int, influence, neighbors, feats):
-    return _call("forward", influence.shape[:-1] + feats.shape[-1:], influence, neighbors, feats)
+def _point_call(kind: str, out_shape, q_points, s_points, neighbors, kernel_points, x, sigma: float):
+    kp = jnp.broadcast_to(kernel_points, q_points.shape[:-2] + kernel_points.shape)
+    return jax.ffi.ffi_call(f"psreg_kpconv_point_weighting_{kind}", jax.ShapeDtypeStruct(out_shape, jnp.float32),
+                            vmap_method="broadcast_all")(q_points, s_points, neighbors, kp, x, sigma=np.float32(sigma))
 
 
-def _weighting_fwd(num_rows, influence, neighbors, feats):
-    return _weighting(num_rows, influence, neighbors, feats), (influence, neighbors, feats)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(5,))
+def _point_weighting(q_points, s_points, neighbors, kernel_points, feats, sigma):
+    shape = neighbors.shape[:-1] + kernel_points.shape[:1] + feats.shape[-1:]
+    return _point_call("forward", shape, q_points, s_points, neighbors, kernel_points, feats, sigma)
 
 
-def _weighting_bwd(num_rows, residuals, g):
-    influence, neighbors, feats = residuals
+def _point_weighting_fwd(q_points, s_points, neighbors, kernel_points, feats, sigma):
+    out = _point_weighting(q_points, s_points, neighbors, kernel_points, feats, sigma)
+    return out, (q_points, s_points, neighbors, kernel_points, feats)
+
+
+def _point_weighting_bwd(sigma, residuals, g):
+    from psreg_jax.model.kpconv import SHADOW_COORDINATE, linear_influence, pad_shadow
+
+    q_points, s_points, neighbors, kernel_points, feats = residuals
     g = g.astype(jnp.float32)
-    g_feats = _call("backward", feats.shape, influence, neighbors, g)
-    # the influence's cotangent (only alive when points are differentiated; XLA drops it otherwise)
-    gathered = jnp.take_along_axis(feats[..., None, :, :], neighbors[..., None], axis=-2, mode="fill", fill_value=0)
+    g_feats = _point_call("backward", feats.shape, q_points, s_points, neighbors, kernel_points, g, sigma)
+    # the geometry's cotangents through the XLA influence: only alive when points or kernel points
+    # are differentiated (XLA drops all of this otherwise)
+    in_range = (neighbors >= 0) & (neighbors < feats.shape[-2])
+    rows = jnp.where(in_range, neighbors, feats.shape[-2])
+    gathered = jnp.take_along_axis(pad_shadow(feats)[..., None, :, :], rows[..., None], axis=-2)
     g_influence = jnp.einsum("...mkc,...mhc->...mkh", g, gathered)
-    return g_influence, None, g_feats
+    _, vjp = jax.vjp(lambda q, s, k: linear_influence(q, pad_shadow(s, SHADOW_COORDINATE), rows, k, sigma),
+                     q_points, s_points, kernel_points)
+    g_q, g_s, g_k = vjp(g_influence)
+    return g_q, g_s, None, g_k, g_feats
 
 
-_weighting.defvjp(_weighting_fwd, _weighting_bwd)
+_point_weighting.defvjp(_point_weighting_fwd, _point_weighting_bwd)
 
 
-def kpconv_weighting(influence, neighbors, feats):
-    """sum_h influence[.., m, k, h] * feats[.., neighbors[.., m, h], :] -> [.., M, K, C], float32.
+def kpconv_point_weighting(q_points, s_points, neighbors, kernel_points, feats, sigma: float):
+    """KPConv's neighbour weighting with the linear influence computed inside the kernel:
 
-    influence [.., M, K, H] float32, neighbors [.., M, H] int32 (rows outside [0, N) contribute
-    nothing), feats [.., N, C]. Differentiable in influence and feats.
+      out[c, m, k, :] = sum_h max(1 - |s[c, nbr[c, m, h]] - q[c, m] - kp[k]| / sigma, 0) * feats[c, nbr[c, m, h], :]
+
+    q_points [2, M, 3], s_points [2, N, 3], neighbors [2, M, H] int32 (rows outside [0, N), e.g.
+    the shadow index N, contribute nothing), kernel_points [K, 3], feats [2, N, C] -> [2, M, K, C]
+    float32 (one leading cloud axis; vmap for more). Differentiable in feats, the points and the
+    kernel points (the geometry's gradient through the XLA formulation, psreg_jax.model.kpconv).
     """
     _require()
-    if influence.ndim != neighbors.ndim + 1 or feats.ndim != neighbors.ndim:
-        raise ValueError(f"kpconv_weighting: shapes {influence.shape}, {neighbors.shape}, {feats.shape} are not "
-                         "[.., M, K, H], [.., M, H], [.., N, C]")
-    return _weighting(feats.shape[-2], influence.astype(jnp.float32), neighbors.astype(jnp.int32),
-                      feats.astype(jnp.float32))
+    if (q_points.ndim != 3 or neighbors.shape[:2] != q_points.shape[:2] or s_points.shape[:2] != feats.shape[:2]
+            or q_points.shape[-1] != 3 or s_points.shape[-1] != 3 or kernel_points.ndim != 2
+            or kernel_points.shape[-1] != 3 or feats.ndim != 3 or q_points.shape[0] != s_points.shape[0]):
+        raise ValueError(f"kpconv_point_weighting: shapes {q_points.shape}, {s_points.shape}, {neighbors.shape}, "
+                         f"{kernel_points.shape}, {feats.shape} are not [B, M, 3], [B, N, 3], [B, M, H], [K, 3], [B, N, C]")
+    f32 = lambda x: x.astype(jnp.float32)
+    return _point_weighting(f32(q_points), f32(s_points), neighbors.astype(jnp.int32), f32(kernel_points),
+                            f32(feats), float(sigma))
 
 
 def _max_pool_call(padded, neighbors):
@@ -257,3 +278,47 @@ def embedding_lookup(table_d, table_a, pos_d, pos_a):
                          "are not [T, D] x 2, [E], [E, A]")
     f32 = lambda x: x.astype(jnp.float32)
     return _lookup(f32(table_d), f32(table_a), jax.lax.stop_gradient(f32(pos_d)), jax.lax.stop_gradient(f32(pos_a)))
+
+
+def _group_norm_call(x, mask, scale, bias, groups: int, pooled: int, eps: float):
+    f32 = jax.ShapeDtypeStruct
+    stats = f32(x.shape[:x.ndim - 1 - pooled] + (groups,), jnp.float32)
+    return jax.ffi.ffi_call("psreg_group_norm_forward", (f32(x.shape, jnp.float32), stats, stats),
+                            vmap_method="broadcast_all")(x, mask, scale, bias, groups=np.int64(groups),
+                                                         pooled=np.int64(pooled), eps=np.float32(eps))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5))
+def _group_norm(x, mask, scale, bias, groups, eps):
+    return _group_norm_call(x, mask, scale, bias, groups, x.ndim - 1, eps)[0]
+
+
+def _group_norm_fwd(x, mask, scale, bias, groups, eps):
+    y, mean, inv = _group_norm_call(x, mask, scale, bias, groups, x.ndim - 1, eps)
+    return y, (x, mask, scale, mean, inv)
+
+
+def _group_norm_bwd(groups, eps, residuals, g):
+    x, mask, scale, mean, inv = residuals
+    spec = lambda a: jax.ShapeDtypeStruct(a.shape, jnp.float32)
+    g_x, g_scale, g_bias = jax.ffi.ffi_call(
+        "psreg_group_norm_backward", (spec(x), spec(scale), spec(scale)), vmap_method="broadcast_all")(
+        x, mask, scale, mean, inv, g.astype(jnp.float32), groups=np.int64(groups), pooled=np.int64(x.ndim - 1))
+    return g_x, jnp.zeros_like(mask), g_scale, g_bias
+
+
+_group_norm.defvjp(_group_norm_fwd, _group_norm_bwd)
+
+
+def group_norm(x, mask, num_groups: int, scale, bias, eps: float):
+    """GroupNorm of x [.., C] over the valid rows (mask [..], bool or 0/1) of all leading axes
+    together, as psreg_jax.model.layers.group_norm; float32; padded rows come out 0.
+    Differentiable in x, scale [C] and bias [C] (two-pass statistics, analytic backward)."""
+    _require()
+    if x.ndim < 2 or mask.shape != x.shape[:-1] or scale.shape != x.shape[-1:] or bias.shape != x.shape[-1:]:
+        raise ValueError(f"group_norm: shapes {x.shape}, {mask.shape}, {scale.shape}, {bias.shape} are not "
+                         "[.., C], [..], [C], [C]")
+    if x.shape[-1] % num_groups:
+        raise ValueError(f"{x.shape[-1]} channels do not split into {num_groups} groups")
+    f32 = lambda a: a.astype(jnp.float32)
+    return _group_norm(f32(x), jax.lax.stop_gradient(f32(mask)), f32(scale), f32(bias), int(num_groups), float(eps))

@@ -50,7 +50,7 @@ class KPConvFPN(nn.Module):
         for s in range(cfg.num_stages - 2, cfg.fine_stage - 1, -1):
             latent = jnp.concatenate([nearest_upsample(latent, pyramid.upsampling[s]), feats[s]], axis=-1)
             if s > cfg.fine_stage:
-                latent = UnaryBlock(feats[s].shape[-1], gn, name=f"decoder{s + 1}")(latent, masks[s])
+                latent = UnaryBlock(feats[s].shape[-1], gn, impl=impl, name=f"decoder{s + 1}")(latent, masks[s])
             else:
                 latent = LastUnaryBlock(cfg.backbone_output_dim, name=f"decoder{s + 1}")(latent, masks[s])
             self.sow("intermediates", f"out:decoder{s + 1}", latent)

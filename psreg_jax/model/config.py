@@ -81,9 +81,9 @@ class ModelConfig:
     kernel_size: int = 15
     init_sigma: float | None = None  # KPConv influence sigma at stage 0; None = 2.0 x voxel
     group_norm: int = 32
-    # the CPU kernels (psreg_jax/kernels: KPConv's neighbour weighting, the max pools, the structure
-    # embedding's lookups): "on", "off" (the XLA formulations), "auto" = on where they apply (CPU,
-    # float32 backbone) and build here
+    # the CPU kernels (psreg_jax/kernels: KPConv's influence and neighbour weighting, the max pools,
+    # the backbone's GroupNorms, the structure embedding's lookups): "on", "off" (the XLA
+    # formulations), "auto" = on where they apply (one CPU device, float32 backbone) and build here
     cpu_kernels: str = "auto"
     # geometric transformer
     transformer_hidden_dim: int = 256

@@ -42,33 +42,41 @@ def resolve_impl(impl: str, dtype) -> str:
     return "xla"
 
 
+def linear_influence(q_points, s_points, neighbors, kernel_points, sigma: float):
+    """[2, M, K, H] = max(1 - |s[nbr] - q - kp| / sigma, 0); s_points [2, N + 1, 3] with the shadow row."""
+    rel = gather_rows(s_points, neighbors) - q_points[:, :, None, :]  # [2, M, H, 3]
+    # per-coordinate differences (XLA vectorises a trailing axis of 3 badly), laid out [K, H] so
+    # the weighting is a plain [K, H] x [H, C] product per point: its forward is 1.4x faster
+    # than the [H, K] layout's transposed one on XLA:CPU, its backward the same
+    sq = sum((rel[:, :, None, :, c] - kernel_points[:, c, None]) ** 2 for c in range(3))  # [2, M, K, H]
+    return jnp.maximum(1.0 - jnp.sqrt(sq) / sigma, 0.0)
+
+
 def kpconv(q_points, s_points, s_feats, neighbors, kernel_points, weights, sigma: float, impl: str = "xla"):
     """Rigid KPConv with linear influence and the reference's neighbour-count normalisation.
 
     Args:
       q_points: [2, M, 3]; s_points: [2, N, 3]; s_feats: [2, N, C]; neighbors: [2, M, H].
       kernel_points: [K, 3]; weights: [K, C, O].
-      impl: "xla" or "kernel" (the CPU kernel for the neighbour weighting; float32), or "auto".
+      impl: "xla", "kernel" (the CPU kernel computes the influence and the neighbour weighting;
+        float32) or "auto".
 
     Returns:
       [2, M, O], divided by the number of neighbours whose feature sum is > 0 (at least 1).
     """
     impl = resolve_impl(impl, s_feats.dtype)
-    s_points = pad_shadow(s_points, SHADOW_COORDINATE)
-    s_feats = pad_shadow(s_feats)
-    rel = gather_rows(s_points, neighbors) - q_points[:, :, None, :]  # [2, M, H, 3]
-    # per-coordinate differences (XLA vectorises a trailing axis of 3 badly), laid out [K, H] so
-    # the weighting below is a plain [K, H] x [H, C] product per point: its forward is 1.4x faster
-    # than the [H, K] layout's transposed one on XLA:CPU, its backward the same
-    sq = sum((rel[:, :, None, :, c] - kernel_points[:, c, None]) ** 2 for c in range(3))  # [2, M, K, H]
-    influence = jnp.maximum(1.0 - jnp.sqrt(sq) / sigma, 0.0)
     if impl == "kernel":
-        weighted = kernels.kpconv_weighting(influence, neighbors, s_feats)  # [2, M, K, C], no [2, M, H, C]
+        # the influence is computed inside the kernel; the shadow index N is out of range there
+        weighted = kernels.kpconv_point_weighting(q_points, s_points, neighbors, kernel_points, s_feats, sigma)
         b, m, k, c = weighted.shape
         out = jnp.dot(weighted.reshape(b, m, k * c), weights.reshape(k * c, -1))
         # the same count from per-row sums (the shadow row sums to 0)
-        count = jnp.sum(gather_rows(jnp.sum(s_feats, axis=-1)[..., None], neighbors)[..., 0] > 0.0, axis=-1)
+        row_sums = pad_shadow(jnp.sum(s_feats, axis=-1)[..., None])
+        count = jnp.sum(gather_rows(row_sums, neighbors)[..., 0] > 0.0, axis=-1)
         return out / jnp.maximum(count, 1)[..., None].astype(out.dtype)
+    s_points = pad_shadow(s_points, SHADOW_COORDINATE)
+    s_feats = pad_shadow(s_feats)
+    influence = linear_influence(q_points, s_points, neighbors, kernel_points, sigma)
     nfeats = gather_rows(s_feats, neighbors)  # [2, M, H, C]
     weighted = jnp.einsum("bmkh,bmhc->bmkc", influence.astype(nfeats.dtype), nfeats)  # geometry in float32
     b, m, k, c = weighted.shape
@@ -128,11 +136,12 @@ class UnaryBlock(nn.Module):
     out_channels: int
     group_norm: int
     activation: bool = True
+    impl: str = "xla"
 
     @nn.compact
     def __call__(self, x, mask):
         x = Linear(self.out_channels, name="mlp")(x)
-        x = GroupNorm(self.group_norm, name="norm")(x, mask)
+        x = GroupNorm(self.group_norm, resolve_impl(self.impl, x.dtype), name="norm")(x, mask)
         return leaky_relu(x) if self.activation else x
 
 
@@ -160,7 +169,7 @@ class ConvBlock(nn.Module):
             q_points, s_points, s_feats, neighbors
         )
         self.sow("intermediates", "out:KPConv", x)
-        return leaky_relu(GroupNorm(self.group_norm, name="norm")(x, q_mask))
+        return leaky_relu(GroupNorm(self.group_norm, resolve_impl(self.impl, x.dtype), name="norm")(x, q_mask))
 
 
 class ResidualBlock(nn.Module):
@@ -180,16 +189,16 @@ class ResidualBlock(nn.Module):
         c_in = s_feats.shape[-1]
         mid = self.out_channels // 4
         if c_in != mid:
-            x = UnaryBlock(mid, self.group_norm, name="unary1")(s_feats, s_mask)
+            x = UnaryBlock(mid, self.group_norm, impl=self.impl, name="unary1")(s_feats, s_mask)
         else:
             x = s_feats
         x = KPConv(mid, self.radius, self.sigma, self.kernel_size, self.impl, name="KPConv")(q_points, s_points, x, neighbors)
-        x = leaky_relu(GroupNorm(self.group_norm, name="norm_conv")(x, q_mask))
-        x = UnaryBlock(self.out_channels, self.group_norm, activation=False, name="unary2")(x, q_mask)
+        x = leaky_relu(GroupNorm(self.group_norm, resolve_impl(self.impl, x.dtype), name="norm_conv")(x, q_mask))
+        x = UnaryBlock(self.out_channels, self.group_norm, activation=False, impl=self.impl, name="unary2")(x, q_mask)
         shortcut = max_pool(s_feats, neighbors, self.impl) if self.strided else s_feats
         if c_in != self.out_channels:
             shortcut = UnaryBlock(
-                self.out_channels, self.group_norm, activation=False, name="unary_shortcut"
+                self.out_channels, self.group_norm, activation=False, impl=self.impl, name="unary_shortcut"
             )(shortcut, q_mask)
         return leaky_relu(x + shortcut)
 

@@ -78,12 +78,17 @@ def group_norm(x, mask, num_groups: int, scale, bias, eps: float = NORM_EPS):
 
 class GroupNorm(nn.Module):
     num_groups: int
+    impl: str = "xla"  # "kernel": the CPU kernel (float32; psreg_jax.kernels.group_norm)
 
     @nn.compact
     def __call__(self, x, mask):
         c = x.shape[-1]
         scale = self.param("scale", nn.initializers.ones, (c,))
         bias = self.param("bias", nn.initializers.zeros, (c,))
+        if self.impl == "kernel" and x.dtype == jnp.float32:
+            from psreg_jax import kernels
+
+            return kernels.group_norm(x, mask, self.num_groups, scale, bias, NORM_EPS)
         return group_norm(x, mask, self.num_groups, scale, bias)
 
 
