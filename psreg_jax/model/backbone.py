@@ -8,11 +8,10 @@ Output: coarse features at the last stage [2, N_c, 2**S * init_dim] and fine fea
 from __future__ import annotations
 
 import flax.linen as nn
-import jax.numpy as jnp
 
 from psreg_jax.batch import PyramidArrays
 from psreg_jax.model.config import ModelConfig
-from psreg_jax.model.kpconv import ConvBlock, LastUnaryBlock, ResidualBlock, UnaryBlock, nearest_upsample
+from psreg_jax.model.kpconv import ConvBlock, DecoderBlock, ResidualBlock
 
 
 class KPConvFPN(nn.Module):
@@ -48,10 +47,9 @@ class KPConvFPN(nn.Module):
 
         latent = feats[-1]
         for s in range(cfg.num_stages - 2, cfg.fine_stage - 1, -1):
-            latent = jnp.concatenate([nearest_upsample(latent, pyramid.upsampling[s]), feats[s]], axis=-1)
-            if s > cfg.fine_stage:
-                latent = UnaryBlock(feats[s].shape[-1], gn, impl=impl, name=f"decoder{s + 1}")(latent, masks[s])
-            else:
-                latent = LastUnaryBlock(cfg.backbone_output_dim, name=f"decoder{s + 1}")(latent, masks[s])
+            last = s == cfg.fine_stage
+            out_dim = cfg.backbone_output_dim if last else feats[s].shape[-1]
+            latent = DecoderBlock(out_dim, gn, last=last, impl=impl, name=f"decoder{s + 1}")(
+                latent, pyramid.upsampling[s], feats[s], masks[s])
             self.sow("intermediates", f"out:decoder{s + 1}", latent)
         return feats[-1], latent

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 from psreg_jax import kernels
 from psreg_jax.model.kernel_points import init_kernel_points
-from psreg_jax.model.layers import GroupNorm, Linear, leaky_relu, torch_uniform
+from psreg_jax.model.layers import GroupNorm, Linear, LinearWeights, leaky_relu, torch_uniform
 
 SHADOW_COORDINATE = 1e6
 
@@ -145,12 +145,30 @@ class UnaryBlock(nn.Module):
         return leaky_relu(x) if self.activation else x
 
 
-class LastUnaryBlock(nn.Module):
+class DecoderBlock(nn.Module):
+    """Linear(concat(nearest_upsample(coarse), skip)) -> GroupNorm -> LeakyReLU, or, `last`, the
+    Linear times the mask; computed without the concatenation: the coarse part of the Linear runs
+    on the coarse rows and is then upsampled (a row gather commutes with a row-wise product), which
+    cuts the decoder's GEMMs about in half. Parameters are those of one Linear on the concatenation
+    (mlp/kernel [C_coarse + C_skip, O], mlp/bias) and, unless `last`, norm/scale and norm/bias.
+    """
+
     out_channels: int
+    group_norm: int
+    last: bool = False
+    impl: str = "xla"
 
     @nn.compact
-    def __call__(self, x, mask):
-        return Linear(self.out_channels, name="mlp")(x) * mask[..., None]
+    def __call__(self, coarse, upsampling, skip, mask):
+        """coarse [2, N_c, C_c], upsampling [2, M, U], skip [2, M, C_s], mask [2, M] -> [2, M, O]."""
+        c_coarse = coarse.shape[-1]
+        kernel, bias = LinearWeights(c_coarse + skip.shape[-1], self.out_channels, name="mlp")()
+        kernel = kernel.astype(skip.dtype)
+        x = nearest_upsample(jnp.dot(coarse, kernel[:c_coarse]), upsampling) + jnp.dot(skip, kernel[c_coarse:])
+        x = x + bias.astype(x.dtype)
+        if self.last:
+            return x * mask[..., None]
+        return leaky_relu(GroupNorm(self.group_norm, resolve_impl(self.impl, x.dtype), name="norm")(x, mask))
 
 
 class ConvBlock(nn.Module):
