@@ -213,3 +213,25 @@ def test_parity_tool_fails_on_a_perturbed_fixture(parity_fixture_dir, tmp_path):
     assert rc == 1
     failed = json.loads(out)["failed"]
     assert "transformer/layer4_ref" in failed and "backbone/ref_feats_c" not in failed
+
+
+@pytest.mark.parametrize("last", [False, True])
+def test_decoder_block_equals_a_linear_on_the_upsampled_concatenation(last):
+    import jax.numpy as jnp
+
+    from psreg_jax.model.kpconv import DecoderBlock, leaky_relu, nearest_upsample
+    from psreg_jax.model.layers import group_norm
+
+    rng = np.random.default_rng(3)
+    coarse = jnp.asarray(rng.normal(size=(2, 20, 8)).astype(np.float32))
+    upsampling = jnp.asarray(rng.integers(0, 21, size=(2, 30, 3)).astype(np.int32))  # 20: the shadow row
+    skip = jnp.asarray(rng.normal(size=(2, 30, 6)).astype(np.float32))
+    mask = jnp.asarray(np.arange(30)[None].repeat(2, 0) < np.array([[27], [30]]))
+    block = DecoderBlock(8, 4, last=last, impl="xla")
+    params = block.init(jax.random.key(0), coarse, upsampling, skip, mask)
+    got = block.apply(params, coarse, upsampling, skip, mask)
+    p = params["params"]
+    x = jnp.concatenate([nearest_upsample(coarse, upsampling), skip], axis=-1) @ p["mlp"]["kernel"] + p["mlp"]["bias"]
+    want = x * mask[..., None] if last else leaky_relu(group_norm(x, mask, 4, p["norm"]["scale"], p["norm"]["bias"]))
+    assert p["mlp"]["kernel"].shape == (14, 8)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
