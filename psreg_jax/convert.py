@@ -6,6 +6,8 @@
 * `load_torch_checkpoint`: reader for `.pth` / `.pth.tar` files (torch-free; torch only as fallback).
 * `batch_from_stacked`: the reference's stack-mode collate (ref rows then src rows, global
   indices, shadow = total count) -> our padded per-cloud layout.
+* `stacked_from_pair`: the reverse, a `PairPyramid` -> the reference's stack-mode arrays (to feed
+  the official model the very pyramid we use, e.g. in experiments/bench_official.py).
 """
 
 from __future__ import annotations
@@ -258,3 +260,36 @@ def batch_from_stacked(
         point_to_node=np.stack(p2n), node_masks=np.stack(nmask), node_knn_indices=np.stack(knn),
         node_knn_masks=np.stack(kmask),
     )
+
+
+def stacked_from_pair(pair, transform: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """A `PairPyramid` (unpadded, per cloud) -> the reference's stack-mode collate arrays.
+
+    Names as the parity fixture's inputs.npz: points_s [Nr+Ns, 3] (ref rows, then src rows),
+    lengths_s [2], neighbors_s / subsampling_s / upsampling_s with global row indices and the
+    shadow index = the support stage's total count, features [N0, 1] of ones, transform [4, 4].
+    """
+    clouds = (pair.ref, pair.src)
+    stages = len(pair.ref.points)
+    lengths = [[c.lengths[s] for c in clouds] for s in range(stages)]
+
+    def table(name, index, support):
+        n_ref, total = lengths[support][0], sum(lengths[support])
+        parts = []
+        for c, cloud in enumerate(clouds):
+            t = np.asarray(getattr(cloud, name)[index]).astype(np.int64)
+            shadow = (t < 0) | (t >= lengths[support][c])
+            parts.append(np.where(shadow, total, t + (n_ref if c else 0)))
+        return np.concatenate(parts, axis=0)
+
+    out: dict[str, np.ndarray] = {}
+    for s in range(stages):
+        out[f"points_{s}"] = np.concatenate([np.asarray(c.points[s], np.float32) for c in clouds], axis=0)
+        out[f"lengths_{s}"] = np.asarray(lengths[s], np.int64)
+        out[f"neighbors_{s}"] = table("neighbors", s, s)
+        if s < stages - 1:
+            out[f"subsampling_{s}"] = table("subsampling", s, s)
+            out[f"upsampling_{s}"] = table("upsampling", s, s + 1)
+    out["features"] = np.ones((sum(lengths[0]), 1), np.float32)
+    out["transform"] = np.eye(4, dtype=np.float32) if transform is None else np.asarray(transform, np.float32)
+    return out

@@ -223,3 +223,30 @@ def test_too_small_cloud_names_stage_and_a_voxel_size(small_pair):
 def test_bad_config_is_rejected(kwargs, match):
     with pytest.raises(ValueError, match=match):
         PyramidConfig(**kwargs)
+
+
+def test_stacked_layout_round_trips_to_our_padded_batch(parity_inputs):
+    """stacked_from_pair (our pyramid -> the reference's stack-mode arrays, as bench_official feeds
+    the official model) and batch_from_stacked are inverse: the same padded arrays come back."""
+    from psreg_jax.convert import batch_from_stacked, stacked_from_pair
+
+    d = parity_inputs
+    pair = build_pair_pyramid(d["ref_points_raw"], d["src_points_raw"], FIXTURE_CONFIG)
+    stacked = stacked_from_pair(pair, d["transform"])
+    for s in range(4):  # the reference's own collate has these sizes and table widths
+        assert list(stacked[f"lengths_{s}"]) == list(d[f"lengths_{s}"])
+        assert stacked[f"points_{s}"].shape == d[f"points_{s}"].shape
+        assert stacked[f"neighbors_{s}"].shape == d[f"neighbors_{s}"].shape
+        assert stacked[f"neighbors_{s}"].max() == d[f"neighbors_{s}"].max()  # the same shadow index
+    for s in range(3):
+        assert stacked[f"subsampling_{s}"].shape == d[f"subsampling_{s}"].shape
+        assert stacked[f"upsampling_{s}"].shape == d[f"upsampling_{s}"].shape
+    sizes = [max(pair.ref.lengths[s], pair.src.lengths[s]) + 3 for s in range(4)]  # some padding too
+    back = batch_from_stacked(stacked, 4, FIXTURE_CONFIG.fine_stage, FIXTURE_CONFIG.patch_size, sizes=sizes)
+    ours = pad_pair(pair, sizes=sizes).pyramid
+    for name in ("points", "masks", "neighbors", "subsampling", "upsampling"):
+        for s, (a, b) in enumerate(zip(getattr(back, name), getattr(ours, name))):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=f"{name}[{s}]")
+    np.testing.assert_array_equal(back.lengths, ours.lengths)
+    for name in ("node_masks", "node_knn_indices", "node_knn_masks"):
+        np.testing.assert_array_equal(getattr(back, name), np.asarray(getattr(ours, name)), err_msg=name)

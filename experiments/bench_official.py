@@ -1,0 +1,187 @@
+"""Side by side, in one run: the official GeoTransformer (PyTorch) and psreg-jax on the same pairs.
+
+    python experiments/bench_official.py --root PATH/TO/GeoTransformer --torch-python PATH/TO/bin/python
+        [--sizes 5000 20000] [--modes train forward] [--repeats 5] [--threads 2] [--json]
+
+Needs a checkout of the official code (github qinzheng93/GeoTransformer: its `geotransformer`
+package importable by --torch-python, with torch, numpy, einops, easydict and what its modules
+import) — psreg-jax itself installs none of that. Per size, the benchmark pair
+`fragment_pair(n, seed=n)` (the pairs of shared/spec/peer_timings.md) goes through psreg-jax's
+pyramid (parity-tested against the official collate: the same points per stage and the same
+neighbour sets, tests/test_pyramid.py) and is laid out as the official stack-mode batch
+(`convert.stacked_from_pair`), so both sides see the same superpoints and neighbour tables.
+
+Official side, in its own process: the 3DMatch experiment (--experiment), random init
+(torch.manual_seed(0), numpy seed 0), `torch.set_num_threads(--threads)`, `.cuda()` made a no-op.
+  train:   model.train(), the experiment's OverallLoss, Adam(lr 1e-4, weight_decay 1e-6) as its
+           trainval.py; one step = forward + loss + backward + optimizer.step + zero_grad.
+  forward: model.eval() under no_grad (it still computes the ground-truth node correspondences).
+2 warm-ups, then the median of --repeats. psreg-jax side: experiments/bench_train.py
+(configs/geotransformer_3dmatch.py) and experiments/bench_inference.py on the same pair, each in
+a fresh process, right after. Rows: mode, points, official_ms, psreg_ms, ratio (official / psreg).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+EXPERIMENT = "geotransformer.3dmatch.stage4.gse.k3.max.oacl.stage2.sinkhorn"
+
+
+def export_pair(points: int, path: pathlib.Path) -> dict:
+    """Write the official stack-mode batch of fragment_pair(points, seed=points) to `path`."""
+    import numpy as np
+
+    from psreg_jax.config import load_config_file, translate
+    from psreg_jax.convert import stacked_from_pair
+    from psreg_jax.data.synthetic import fragment_pair
+    from psreg_jax.geometry import build_pair_pyramid
+
+    cfg = translate(load_config_file(REPO / "configs" / "geotransformer_3dmatch.py"))
+    ref, src, transform = fragment_pair(points, seed=points)
+    pair = build_pair_pyramid(ref, src, cfg.pyramid)
+    np.savez(path, **stacked_from_pair(pair, transform))
+    return {"ref_points": int(ref.shape[0]), "src_points": int(src.shape[0]),
+            "superpoints": [pair.ref.lengths[-1], pair.src.lengths[-1]]}
+
+
+def torch_worker(npz: str, root: str, experiment: str, mode: str, repeats: int, threads: int) -> dict:
+    """Runs under --torch-python: times the official model on the stacked batch in `npz`."""
+    import numpy as np
+    import torch
+
+    torch.set_num_threads(threads)
+    torch.Tensor.cuda = lambda self, *a, **k: self  # the official code calls .cuda() throughout
+    torch.nn.Module.cuda = lambda self, *a, **k: self
+    sys.path[:0] = [root, os.path.join(root, "experiments", experiment)]
+    from config import make_cfg  # the experiment's own modules
+    from loss import OverallLoss
+    from model import create_model
+
+    cfg = make_cfg()
+    torch.manual_seed(0)
+    np.random.seed(0)
+    model = create_model(cfg)
+    with np.load(npz) as z:
+        arrays = {k: z[k] for k in z.files}
+    stages = sum(1 for k in arrays if k.startswith("points_"))
+
+    def tensors(prefix, n):
+        return [torch.from_numpy(arrays[f"{prefix}_{s}"]) for s in range(n)]
+
+    data = {"points": tensors("points", stages), "lengths": tensors("lengths", stages),
+            "neighbors": tensors("neighbors", stages), "subsampling": tensors("subsampling", stages - 1),
+            "upsampling": tensors("upsampling", stages - 1), "features": torch.from_numpy(arrays["features"]),
+            "transform": torch.from_numpy(arrays["transform"]), "batch_size": 1}
+    times = []
+    if mode == "train":
+        model.train()
+        loss_fn = OverallLoss(cfg)
+        optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+        for k in range(repeats + 2):
+            t0 = time.perf_counter()
+            out = model(data)
+            loss = loss_fn(out, data)["loss"]
+            loss.backward()
+            optimizer.step()
+            optimizer.zero_grad()
+            if k >= 2:
+                times.append(time.perf_counter() - t0)
+        extra = {"loss": float(loss)}
+    elif mode == "forward":
+        model.eval()
+        with torch.no_grad():
+            for k in range(repeats + 2):
+                t0 = time.perf_counter()
+                out = model(data)
+                if k >= 2:
+                    times.append(time.perf_counter() - t0)
+        extra = {"correspondences": int(out["ref_corr_points"].shape[0])}
+    else:
+        raise ValueError(f"mode must be 'train' or 'forward', got {mode!r}")
+    import resource
+
+    return {"official_ms": round(statistics.median(times) * 1e3, 1), "official_min_ms": round(min(times) * 1e3, 1),
+            "official_peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+            "torch": torch.__version__, "threads": threads, **extra}
+
+
+def _last_json(proc: subprocess.CompletedProcess, what: str):
+    if proc.returncode != 0:
+        raise SystemExit(f"bench_official: {what} failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def psreg_row(mode: str, points: int, repeats: int) -> dict:
+    from psreg_jax.allocator import process_environment
+
+    env = process_environment("mimalloc")
+    if mode == "train":
+        cmd = [sys.executable, str(REPO / "experiments" / "bench_train.py"), "--config",
+               str(REPO / "configs" / "geotransformer_3dmatch.py"), "--sizes", str(points),
+               "--repeats", str(repeats), "--json"]
+        row = _last_json(subprocess.run(cmd, capture_output=True, text=True, env=env), "bench_train")[0]
+        return {"psreg_ms": row["step_ms"], "psreg_min_ms": row["step_min_ms"], "psreg_peak_rss_mb": row["peak_rss_mb"]}
+    cmd = [sys.executable, str(REPO / "experiments" / "bench_inference.py"), "--sizes", str(points),
+           "--repeats", str(repeats), "--json"]
+    row = _last_json(subprocess.run(cmd, capture_output=True, text=True, env=env), "bench_inference")[0]
+    return {"psreg_ms": row["median_ms"], "psreg_min_ms": row["min_ms"], "psreg_peak_rss_mb": row["peak_rss_mb"]}
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--root", help="a checkout of the official GeoTransformer")
+    parser.add_argument("--torch-python", help="a Python that imports torch and the official package")
+    parser.add_argument("--experiment", default=EXPERIMENT, help="folder under ROOT/experiments")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[5000, 20000])
+    parser.add_argument("--modes", nargs="+", default=["train", "forward"], choices=["train", "forward"])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads of the official side")
+    parser.add_argument("--no-psreg", action="store_true", help="only the official side")
+    parser.add_argument("--json", action="store_true", help="print one JSON list of rows")
+    parser.add_argument("--_worker", nargs=3, metavar=("NPZ", "MODE", "EXPERIMENT"), help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args._worker:
+        npz, mode, experiment = args._worker
+        print(json.dumps(torch_worker(npz, args.root, experiment, mode, args.repeats, args.threads)))
+        return
+    if not args.root or not args.torch_python:
+        parser.error("--root and --torch-python are required")
+    root = pathlib.Path(args.root).resolve()
+    if not (root / "geotransformer").is_dir() or not (root / "experiments" / args.experiment).is_dir():
+        raise SystemExit(f"bench_official: {root} is not a GeoTransformer checkout with experiments/{args.experiment}")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in args.sizes:
+            npz = pathlib.Path(tmp) / f"pair_{n}.npz"
+            info = export_pair(n, npz)
+            for mode in args.modes:
+                cmd = [args.torch_python, __file__, "--root", str(root), "--repeats", str(args.repeats),
+                       "--threads", str(args.threads), "--_worker", str(npz), mode, args.experiment]
+                row = {"mode": mode, "points": n, "pair": f"fragment_pair({n})", **info,
+                       **_last_json(subprocess.run(cmd, capture_output=True, text=True), f"official {mode} at {n}")}
+                if not args.no_psreg:
+                    row.update(psreg_row(mode, n, args.repeats))
+                    row["ratio"] = round(row["official_ms"] / row["psreg_ms"], 2)
+                rows.append(row)
+    if args.json:
+        print(json.dumps(rows))
+        return
+    print(f"{'mode':>8} {'points':>7} {'superpts':>9} {'official ms':>12} {'psreg ms':>9} {'ratio':>6}")
+    for r in rows:
+        sp = f"{r['superpoints'][0]}+{r['superpoints'][1]}"
+        print(f"{r['mode']:>8} {r['points']:>7} {sp:>9} {r['official_ms']:>12.0f} {r.get('psreg_ms', float('nan')):>9.0f} "
+              f"{str(r.get('ratio', '-')) + 'x':>6}")
+
+
+if __name__ == "__main__":
+    main()
