@@ -155,7 +155,12 @@ def test_embedding_lookup_gradient_equals_autodiff_of_the_lookups():
     pos_a = rng.uniform(0, t - 1, size=(e, 3)).astype(np.float32)
     pos_a[:20, 2] = pos_a[:20, 0]  # exact ties between angles: the first takes the gradient
     pos_d, pos_a = jnp.asarray(pos_d), jnp.asarray(pos_a)
-    cot = jnp.asarray(rng.normal(size=(e, d)).astype(np.float32))
+    cot = rng.normal(size=(e, d)).astype(np.float32)
+    # rows of exactly zero gradient (padded superpoints, masked keys) are skipped by the kernel
+    cot[::3] = 0.0
+    cot[1, :-1] = 0.0  # nonzero only in the last channel (the last lane block)
+    cot[4] = -0.0
+    cot = jnp.asarray(cot)
 
     def loss(fn):
         return lambda a, b: jnp.sum(fn(a, b, pos_d, pos_a) * cot)

@@ -399,11 +399,16 @@ ffi::Error LookupBackward(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> table_a, f
       }
       for (int64_t e = 0; e < n.e; ++e) {
         const int64_t it = grp * n.e + e;
+        const float* gg = G + it * n.d;
+        // entries of padded superpoints (and masked keys) get an exactly zero gradient: skipping
+        // them adds nothing but +-0 (a NaN is != 0 and still propagates)
+        bool nonzero = false;
+        for (int64_t c = c_lo; c < c_hi && !nonzero; ++c) nonzero = gg[c] != 0.0f;
+        if (!nonzero) continue;
         int64_t id;
         float fd;
         Lerp(PD[it], n.t, &id, &fd);
         for (int64_t m = 0; m < n.a; ++m) Lerp(PA[it * n.a + m], n.t, &ia[m], &fa[m]);
-        const float* gg = G + it * n.d;
         int64_t c = c_lo;
         for (; c + kLanes <= c_hi; c += kLanes) {
           const V8 gc = Load<V8>(gg + c);
