@@ -13,7 +13,8 @@ points run; `system`: glibc's, which faults XLA's per-call buffers in again; psr
 
 Reference: the official code on these very pairs (shared/spec/peer_timings.md; torch 2.13 CPU,
 2 threads, random weights): 5k 0.99 s; 20k 6.26-6.79 s (backbone 2.1-2.3 s, transformer 3.7-4.0 s);
-40k 21.5 s, peak RSS 4.95 GB.
+40k 21.5 s, peak RSS 4.95 GB. Those were measured on the 2026-12-14 machine; the ratio depends on the
+CPU, so experiments/bench_official.py times both sides in one run on the machine at hand.
 """
 
 from __future__ import annotations

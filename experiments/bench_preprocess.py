@@ -5,7 +5,7 @@
 Synthetic 3DMatch-like fragment pairs (2.5 cm voxels) with ~N points per cloud; 3DMatch pyramid
 config (4 stages, 0.025 m, radius 2.5 voxels, limits [38, 36, 36, 38], patches of 64).
 Reference: the official GeoTransformer collate on these very pairs (shared/spec/peer_timings.md):
-70.8 ms at 5k, 248-261 ms at 20k, 788 ms at 40k.
+70.8 ms at 5k, 248-261 ms at 20k, 788 ms at 40k (the 2026-12-14 machine).
 """
 
 from __future__ import annotations

@@ -21,7 +21,9 @@ psreg_jax/allocator.py; `system` is glibc's, which re-faults XLA's per-step buff
 device; on a CPU-only machine N forced host devices share the same cores, so this shows the
 sharding's overhead, not a speed-up) and `pairs_per_s`; --dtype: model.dtype per row;
 --expert-parallel K: experts sharded over K of the devices (MoE configs).
-The official figures quoted beside ours are peer_timings.md's (same pairs, same machine).
+The official figures quoted beside ours (`official_step_ms`) are peer_timings.md's: the same pairs,
+measured on the 2026-12-14 machine. The ratio depends on the CPU; experiments/bench_official.py times
+the official code and ours side by side in one run on the machine at hand.
 """
 
 from __future__ import annotations

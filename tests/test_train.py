@@ -298,3 +298,29 @@ def test_the_prewarmer_loads_the_steps_of_its_config_ahead_and_they_compute_the_
     legacy(jax.tree.map(jnp.copy, state), batches[0])
     assert legacy.loaded == 1 and legacy.prewarmed == 0
     assert StepPrewarmer(tmp_path / "missing", "a").keys == []
+
+
+@pytest.mark.slow  # two training processes: one compiles, the other loads (~1 min here)
+def test_a_second_process_on_the_same_workdir_hits_the_persistent_compile_cache(tmp_path):
+    """The entry point's own cache (train.compile_cache "auto" -> $PSREG_COMPILE_CACHE), not the
+    suite's: a fresh folder, so the first process finds nothing and the second loads its programs."""
+    import os
+
+    env = dict(os.environ, PSREG_COMPILE_CACHE=str(tmp_path / "xla"))
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    cmd = [sys.executable, "-m", "psreg_jax.train", f"--config={REPO / 'configs' / 'test.py'}",
+           f"--workdir={tmp_path / 'run'}", "--config.model.blocks=('self','cross')",
+           "--config.train.ckpt_every=1", "--config.train.tensorboard=False"]
+
+    def first_step_line(steps):
+        proc = subprocess.run(cmd + [f"--config.train.num_steps={steps}"], capture_output=True, text=True,
+                              env=env, timeout=600)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        return proc.stdout, next(l for l in proc.stdout.splitlines() if l.startswith("first step"))
+
+    _, line = first_step_line(1)
+    assert "(compile cache: 0 hits" in line, line
+    assert any((tmp_path / "xla").iterdir())
+    out, line = first_step_line(2)  # resumes from checkpoint 1 in a new process
+    assert "resumed from step 1" in out, out[-2000:]
+    assert int(line.split("compile cache: ")[1].split(" hits")[0]) > 0, line
