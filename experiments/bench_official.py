@@ -16,9 +16,15 @@ Official side, in its own process: the 3DMatch experiment (--experiment), random
   train:   model.train(), the experiment's OverallLoss, Adam(lr 1e-4, weight_decay 1e-6) as its
            trainval.py; one step = forward + loss + backward + optimizer.step + zero_grad.
   forward: model.eval() under no_grad (it still computes the ground-truth node correspondences).
+  collate: its `registration_collate_fn_stack_mode` on the raw pair (needs its C++ extension,
+           `geotransformer.ext`; the row is skipped with a message when that does not import),
+           with our pyramid's voxel size, radius and neighbour limits; the superpoints it finds
+           are reported beside ours.
 2 warm-ups, then the median of --repeats. psreg-jax side: experiments/bench_train.py
-(configs/geotransformer_3dmatch.py) and experiments/bench_inference.py on the same pair, each in
-a fresh process, right after. Rows: mode, points, official_ms, psreg_ms, ratio (official / psreg).
+(configs/geotransformer_3dmatch.py), experiments/bench_inference.py and
+experiments/bench_preprocess.py on the same pair, each in a fresh process, right after.
+Rows: mode, points, official_ms, psreg_ms, ratio (official / psreg); the table adds end to end
+(collate + forward) when both rows ran.
 """
 
 from __future__ import annotations
@@ -49,12 +55,18 @@ def export_pair(points: int, path: pathlib.Path) -> dict:
     cfg = translate(load_config_file(REPO / "configs" / "geotransformer_3dmatch.py"))
     ref, src, transform = fragment_pair(points, seed=points)
     pair = build_pair_pyramid(ref, src, cfg.pyramid)
-    np.savez(path, **stacked_from_pair(pair, transform))
+    np.savez(path, **stacked_from_pair(pair, transform), ref_points_raw=ref.astype(np.float32),
+             src_points_raw=src.astype(np.float32))
+    p = cfg.pyramid
     return {"ref_points": int(ref.shape[0]), "src_points": int(src.shape[0]),
-            "superpoints": [pair.ref.lengths[-1], pair.src.lengths[-1]]}
+            "superpoints": [pair.ref.lengths[-1], pair.src.lengths[-1]],
+            "pyramid": {"num_stages": p.num_stages, "voxel_size": p.init_voxel_size,
+                        "radius": p.init_radius or 2.5 * p.init_voxel_size,
+                        "neighbor_limits": [int(x) for x in p.neighbor_limits]}}
 
 
-def torch_worker(npz: str, root: str, experiment: str, mode: str, repeats: int, threads: int) -> dict:
+def torch_worker(npz: str, root: str, experiment: str, mode: str, repeats: int, threads: int,
+                 pyramid: dict | None = None) -> dict:
     """Runs under --torch-python: times the official model on the stacked batch in `npz`."""
     import numpy as np
     import torch
@@ -83,7 +95,23 @@ def torch_worker(npz: str, root: str, experiment: str, mode: str, repeats: int, 
             "upsampling": tensors("upsampling", stages - 1), "features": torch.from_numpy(arrays["features"]),
             "transform": torch.from_numpy(arrays["transform"]), "batch_size": 1}
     times = []
-    if mode == "train":
+    if mode == "collate":
+        try:
+            from geotransformer.utils.data import registration_collate_fn_stack_mode
+        except ImportError as e:  # its C++ extension is not built
+            return {"skipped": f"the official collate does not import ({e})"}
+        raw = {"ref_points": arrays["ref_points_raw"], "src_points": arrays["src_points_raw"],
+               "ref_feats": np.ones((len(arrays["ref_points_raw"]), 1), np.float32),
+               "src_feats": np.ones((len(arrays["src_points_raw"]), 1), np.float32),
+               "transform": arrays["transform"]}
+        for k in range(repeats + 2):
+            t0 = time.perf_counter()
+            out = registration_collate_fn_stack_mode([raw], pyramid["num_stages"], pyramid["voxel_size"],
+                                                     pyramid["radius"], pyramid["neighbor_limits"])
+            if k >= 2:
+                times.append(time.perf_counter() - t0)
+        extra = {"official_superpoints": [int(x) for x in out["lengths"][-1]]}
+    elif mode == "train":
         model.train()
         loss_fn = OverallLoss(cfg)
         optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
@@ -107,7 +135,7 @@ def torch_worker(npz: str, root: str, experiment: str, mode: str, repeats: int, 
                     times.append(time.perf_counter() - t0)
         extra = {"correspondences": int(out["ref_corr_points"].shape[0])}
     else:
-        raise ValueError(f"mode must be 'train' or 'forward', got {mode!r}")
+        raise ValueError(f"mode must be 'train', 'forward' or 'collate', got {mode!r}")
     import resource
 
     return {"official_ms": round(statistics.median(times) * 1e3, 1), "official_min_ms": round(min(times) * 1e3, 1),
@@ -131,6 +159,11 @@ def psreg_row(mode: str, points: int, repeats: int) -> dict:
                "--repeats", str(repeats), "--json"]
         row = _last_json(subprocess.run(cmd, capture_output=True, text=True, env=env), "bench_train")[0]
         return {"psreg_ms": row["step_ms"], "psreg_min_ms": row["step_min_ms"], "psreg_peak_rss_mb": row["peak_rss_mb"]}
+    if mode == "collate":
+        cmd = [sys.executable, str(REPO / "experiments" / "bench_preprocess.py"), "--sizes", str(points),
+               "--repeats", str(repeats), "--json"]
+        row = _last_json(subprocess.run(cmd, capture_output=True, text=True, env=env), "bench_preprocess")[0]
+        return {"psreg_ms": row["median_ms"], "psreg_min_ms": row["min_ms"]}
     cmd = [sys.executable, str(REPO / "experiments" / "bench_inference.py"), "--sizes", str(points),
            "--repeats", str(repeats), "--json"]
     row = _last_json(subprocess.run(cmd, capture_output=True, text=True, env=env), "bench_inference")[0]
@@ -143,16 +176,18 @@ def main(argv=None):
     parser.add_argument("--torch-python", help="a Python that imports torch and the official package")
     parser.add_argument("--experiment", default=EXPERIMENT, help="folder under ROOT/experiments")
     parser.add_argument("--sizes", type=int, nargs="+", default=[5000, 20000])
-    parser.add_argument("--modes", nargs="+", default=["train", "forward"], choices=["train", "forward"])
+    parser.add_argument("--modes", nargs="+", default=["train", "forward", "collate"],
+                        choices=["train", "forward", "collate"])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=2, help="torch.set_num_threads of the official side")
     parser.add_argument("--no-psreg", action="store_true", help="only the official side")
     parser.add_argument("--json", action="store_true", help="print one JSON list of rows")
-    parser.add_argument("--_worker", nargs=3, metavar=("NPZ", "MODE", "EXPERIMENT"), help=argparse.SUPPRESS)
+    parser.add_argument("--_worker", nargs=4, metavar=("NPZ", "MODE", "EXPERIMENT", "PYRAMID"), help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args._worker:
-        npz, mode, experiment = args._worker
-        print(json.dumps(torch_worker(npz, args.root, experiment, mode, args.repeats, args.threads)))
+        npz, mode, experiment, pyramid = args._worker
+        print(json.dumps(torch_worker(npz, args.root, experiment, mode, args.repeats, args.threads,
+                                      json.loads(pyramid))))
         return
     if not args.root or not args.torch_python:
         parser.error("--root and --torch-python are required")
@@ -166,20 +201,32 @@ def main(argv=None):
             info = export_pair(n, npz)
             for mode in args.modes:
                 cmd = [args.torch_python, __file__, "--root", str(root), "--repeats", str(args.repeats),
-                       "--threads", str(args.threads), "--_worker", str(npz), mode, args.experiment]
+                       "--threads", str(args.threads), "--_worker", str(npz), mode, args.experiment,
+                       json.dumps(info["pyramid"])]
                 row = {"mode": mode, "points": n, "pair": f"fragment_pair({n})", **info,
                        **_last_json(subprocess.run(cmd, capture_output=True, text=True), f"official {mode} at {n}")}
+                if "skipped" in row:
+                    print(f"bench_official: {mode} at {n} skipped: {row['skipped']}", file=sys.stderr)
+                    continue
                 if not args.no_psreg:
                     row.update(psreg_row(mode, n, args.repeats))
                     row["ratio"] = round(row["official_ms"] / row["psreg_ms"], 2)
                 rows.append(row)
+    by = {(r["mode"], r["points"]): r for r in rows}
+    for n in args.sizes:  # end to end = collate + forward, where both ran
+        c, f = by.get(("collate", n)), by.get(("forward", n))
+        if c and f and "psreg_ms" in c and "psreg_ms" in f:
+            off, ours = c["official_ms"] + f["official_ms"], c["psreg_ms"] + f["psreg_ms"]
+            rows_e2e = {"mode": "end to end", "points": n, "superpoints": f["superpoints"], "official_ms": off,
+                        "psreg_ms": ours, "ratio": round(off / ours, 2)}
+            rows.append(rows_e2e)
     if args.json:
         print(json.dumps(rows))
         return
-    print(f"{'mode':>8} {'points':>7} {'superpts':>9} {'official ms':>12} {'psreg ms':>9} {'ratio':>6}")
+    print(f"{'mode':>10} {'points':>7} {'superpts':>9} {'official ms':>12} {'psreg ms':>9} {'ratio':>6}")
     for r in rows:
         sp = f"{r['superpoints'][0]}+{r['superpoints'][1]}"
-        print(f"{r['mode']:>8} {r['points']:>7} {sp:>9} {r['official_ms']:>12.0f} {r.get('psreg_ms', float('nan')):>9.0f} "
+        print(f"{r['mode']:>10} {r['points']:>7} {sp:>9} {r['official_ms']:>12.0f} {r.get('psreg_ms', float('nan')):>9.0f} "
               f"{str(r.get('ratio', '-')) + 'x':>6}")
 
 

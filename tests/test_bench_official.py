@@ -18,9 +18,9 @@ def test_exported_pair_has_the_official_collate_layout(tmp_path, parity_inputs):
     info = bench_official.export_pair(700, path)
     with np.load(path) as z:
         got = {k: z[k] for k in z.files}
-    stacked_keys = {k for k in parity_inputs if not k.endswith("_raw")}
-    assert set(got) == stacked_keys  # the names the official model's data_dict is built from
-    for k in stacked_keys:
+    # the fixture's names: its collate's arrays and the raw clouds (for the official collate row)
+    assert set(got) == set(parity_inputs)
+    for k in parity_inputs:
         assert got[k].dtype == parity_inputs[k].dtype, k
         assert got[k].ndim == parity_inputs[k].ndim, k
     assert list(got["lengths_3"]) == info["superpoints"]
