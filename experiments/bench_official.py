@@ -217,8 +217,8 @@ def main(argv=None):
         c, f = by.get(("collate", n)), by.get(("forward", n))
         if c and f and "psreg_ms" in c and "psreg_ms" in f:
             off, ours = c["official_ms"] + f["official_ms"], c["psreg_ms"] + f["psreg_ms"]
-            rows_e2e = {"mode": "end to end", "points": n, "superpoints": f["superpoints"], "official_ms": off,
-                        "psreg_ms": ours, "ratio": round(off / ours, 2)}
+            rows_e2e = {"mode": "end to end", "points": n, "superpoints": f["superpoints"], "official_ms": round(off, 1),
+                        "psreg_ms": round(ours, 1), "ratio": round(off / ours, 2)}
             rows.append(rows_e2e)
     if args.json:
         print(json.dumps(rows))
