@@ -25,25 +25,26 @@ def _ransac_options(distance: float, iterations: int, confidence: float):
         reg.RANSACConvergenceCriteria(iterations, confidence)
 
 
-def fpfh_features(points, voxel_size: float):
-    """Voxel-downsampled cloud and its FPFH features (normals within 2 voxels, features 5)."""
+def fpfh_features(points, voxel_size: float, normal_factor: float = 2.0, feature_factor: float = 5.0):
+    """Voxel-downsampled cloud and its FPFH features (normals within normal_factor voxels, features
+    within feature_factor voxels)."""
     import open3d as o3d
 
     pcd = _cloud(points).voxel_down_sample(voxel_size)
-    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel_size, max_nn=30))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_factor * voxel_size, max_nn=30))
     fpfh = o3d.pipelines.registration.compute_fpfh_feature(
-        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel_size, max_nn=100))
+        pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=feature_factor * voxel_size, max_nn=100))
     return pcd, fpfh
 
 
 def fpfh_ransac(ref, src, voxel_size: float = 0.05, iterations: int = 50000, confidence: float = 0.999,
-                seed: int = 0) -> np.ndarray:
+                seed: int = 0, normal_factor: float = 2.0, feature_factor: float = 5.0) -> np.ndarray:
     """Open3D FPFH + RANSAC feature matching, distance 1.5 voxels."""
     import open3d as o3d
 
     o3d.utility.random.seed(seed)
-    ref_pcd, ref_f = fpfh_features(ref, voxel_size)
-    src_pcd, src_f = fpfh_features(src, voxel_size)
+    ref_pcd, ref_f = fpfh_features(ref, voxel_size, normal_factor, feature_factor)
+    src_pcd, src_f = fpfh_features(src, voxel_size, normal_factor, feature_factor)
     dist = 1.5 * voxel_size
     result = o3d.pipelines.registration.registration_ransac_based_on_feature_matching(
         src_pcd, ref_pcd, src_f, ref_f, True, dist, *_ransac_options(dist, iterations, confidence))

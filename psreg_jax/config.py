@@ -34,13 +34,14 @@ from psreg_jax.geometry.pyramid import BucketRule, PyramidConfig
 from psreg_jax.model.config import Dispatcher, ModelConfig, MoEConfig, Router
 from psreg_jax.priors.encode import PriorConfig
 
-DATASETS = ("3dmatch", "modelnet", "packaged_objects", "packaged_scans", "synthetic")
+DATASETS = ("3dmatch", "modelnet", "packaged_objects", "packaged_scans", "rooms", "synthetic")
+SCAN_DATASETS = ("3dmatch", "packaged_scans", "rooms")  # the 3DMatch layout
 OBJECT_DATASETS = ("modelnet", "packaged_objects")
 
 
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
-    dataset: str = "3dmatch"  # 3dmatch | modelnet | packaged_objects | packaged_scans | synthetic
+    dataset: str = "3dmatch"  # 3dmatch | modelnet | packaged_objects | packaged_scans | rooms | synthetic
     # dataset root: 3DMatch the folder holding data/ and metadata/; ModelNet the
     # modelnet40_ply_hdf5_2048 folder; packaged_*: "" = the fetch cache (python -m psreg_jax.data.fetch)
     root: str = ""
@@ -59,6 +60,9 @@ class DataConfig:
     # 3DMatch-format training pairs: both clouds cut to a ball of this radius around a random point
     # of their overlap (threedmatch.crop_to_overlap_ball); None = whole fragments
     crop_radius: float | None = None
+    # also crop validation / evaluation pairs (one deterministic crop per pair) for a model whose
+    # domain is such crops; gt.info recall stays valid (it scores the transform over the whole overlap)
+    crop_eval: bool = False
     synthetic_pairs: int = 64  # dataset = synthetic: number of generated pairs and their size
     synthetic_points: int = 1500
     batch_size: int = 1
@@ -96,9 +100,9 @@ class DataConfig:
         checks.number(w + "noise", self.noise, lo=0.0)
         checks.positive(w + "matching_radius", self.matching_radius)
         checks.positive(w + "crop_radius", self.crop_radius, optional=True)
-        if self.crop_radius is not None and self.dataset not in ("3dmatch", "packaged_scans"):
+        if self.crop_radius is not None and self.dataset not in SCAN_DATASETS:
             checks.fail(w + "crop_radius", self.crop_radius, "applies to 3DMatch-format datasets (3dmatch, "
-                        "packaged_scans); object datasets crop by their protocol")
+                        "packaged_scans, rooms); object datasets crop by their protocol")
         checks.fraction(w + "target_overlap", self.target_overlap)
 
     @property
@@ -146,8 +150,9 @@ class TrainConfig:
     max_seconds_excludes_compile: bool = False
     tensorboard: bool = True
     eval_every: int | None = None  # validate on data.val_split this often; keeps the best checkpoint
-    eval_pairs: int = 32  # validation pairs per evaluation (the first ones of the split)
-    # which validation figure picks the best checkpoint (lower is better): loss | rre_median | rte_median
+    eval_pairs: int = 32  # validation pairs per evaluation (evenly spread over the split)
+    # which validation figure picks the best checkpoint (lower is better): loss | rre_median |
+    # rte_median | rr_error (1 - registration recall by RMSE, eval.rr_rmse)
     best_metric: str = "loss"
     # one device: the train step serialized per input shape to WORKDIR/compiled (jax.export), so a
     # resumed run skips tracing it (psreg_jax/exported_step.py)
@@ -169,7 +174,7 @@ class TrainConfig:
             checks.integer_at_least(w + name, getattr(self, name), 1)
         checks.positive(w + "max_seconds", self.max_seconds, optional=True)
         checks.integer_at_least(w + "eval_every", self.eval_every, 1, optional=True)
-        checks.choice(w + "best_metric", self.best_metric, ("loss", "rre_median", "rte_median"))
+        checks.choice(w + "best_metric", self.best_metric, ("loss", "rre_median", "rte_median", "rr_error"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -195,7 +200,9 @@ class EvalConfig:
     ransac_distance: float = 0.05
     ransac_iterations: int = 50000  # Open3D RANSAC (the papers' "RANSAC-50k")
     ransac_confidence: float = 0.999
-    fpfh_voxel: float = 0.05  # the FPFH + RANSAC baseline (and the fpfh prior)
+    fpfh_voxel: float = 0.05  # the FPFH + RANSAC baseline (and the fpfh prior); tune: psreg_jax.tune_baselines
+    fpfh_normal_factor: float = 2.0  # normals within this many voxels
+    fpfh_feature_factor: float = 5.0  # FPFH within this many voxels
     icp_distance: float = 0.1  # point-to-plane ICP from identity: max correspondence distance
     # 3DMatch: folder of <split>/<scene>/gt.log + gt.info (the official benchmark files; "" = use
     # <data.root>/metadata/benchmarks when it exists); every row then gets the official recall
@@ -214,7 +221,7 @@ class EvalConfig:
             checks.choice(w + "methods", m, METHODS)
         for k in self.ransac_samples:
             checks.integer_at_least(w + "ransac_samples", k, 3)
-        for name in ("ransac_distance", "fpfh_voxel", "icp_distance", "success_rre", "success_rte", "rr_rmse",
+        for name in ("ransac_distance", "fpfh_voxel", "fpfh_normal_factor", "fpfh_feature_factor", "icp_distance", "success_rre", "success_rte", "rr_rmse",
                      "inlier_radius"):
             checks.positive(w + name, getattr(self, name))
         checks.integer_at_least(w + "ransac_iterations", self.ransac_iterations, 1)

@@ -104,7 +104,8 @@ def baseline_rows(cfg: Config, sample, methods) -> tuple[list[dict], tuple | Non
     e, ref, src = cfg.eval, sample["ref_points"], sample["src_points"]
     rows, fpfh = [], None
     if "fpfh_ransac" in methods:
-        fpfh = _timed(baselines.fpfh_ransac, ref, src, e.fpfh_voxel, e.ransac_iterations, e.ransac_confidence)
+        fpfh = _timed(baselines.fpfh_ransac, ref, src, e.fpfh_voxel, e.ransac_iterations, e.ransac_confidence, 0,
+                      e.fpfh_normal_factor, e.fpfh_feature_factor)
         rows.append(pair_row(cfg, BASELINES["fpfh_ransac"], fpfh[0], sample, fpfh[1]))
     if "icp" in methods:
         t, dt = _timed(baselines.icp_point_to_plane, ref, src, e.icp_distance, e.fpfh_voxel)
@@ -164,8 +165,17 @@ def evaluate_split(cfg: Config, registrar, split: str, methods, progress: bool =
     return {"kind": cfg.data.kind, "split": split, "summary": summary, "pairs": rows}
 
 
+def baseline_settings(e) -> str:
+    """The classical baselines' settings, printed under every table."""
+    return (f"FPFH + RANSAC: voxel {e.fpfh_voxel:g} m, normals within {e.fpfh_normal_factor:g} voxels, features within "
+            f"{e.fpfh_feature_factor:g} voxels; RANSAC on correspondences: distance {e.ransac_distance:g} m "
+            f"({e.ransac_iterations} iterations)")
+
+
 def markdown_table(results: dict[str, Any]) -> str:
     lines = []
+    if results.get("baselines"):
+        lines.append(f"{results['baselines']}\n")
     for split, res in results["splits"].items():
         kind = res["kind"]
         lines.append(f"### {results['dataset']} / {split}\n")
@@ -281,8 +291,10 @@ def benchmark_split_dir(c: Config, split: str) -> pathlib.Path | None:
             raise FileNotFoundError(f"eval.benchmark_dir: {bench} not found (expected {split}/<scene>/gt.log and "
                                     f"gt.info under {c.eval.benchmark_dir})")
         return bench
-    if c.data.dataset == "3dmatch" and c.data.root:
-        bench = pathlib.Path(c.data.root) / "metadata" / "benchmarks" / split
+    if c.data.dataset in ("3dmatch", "rooms") and (c.data.root or c.data.dataset == "rooms"):
+        from psreg_jax.data.registry import scan_root
+
+        bench = scan_root(c) / "metadata" / "benchmarks" / split
         return bench if bench.is_dir() else None
     return None
 
@@ -298,6 +310,7 @@ def run_evaluation(c: Config, registrar, out_dir: str | pathlib.Path, splits=Non
     splits = tuple(splits or c.data.eval_splits)
     methods = tuple(methods or c.eval.methods)
     results = {"config": c.name, "dataset": c.data.dataset, "methods": list(methods),
+               "baselines": baseline_settings(c.eval),
                "model": getattr(registrar, "info", None) if registrar is not None else None, "splits": {}}
     for split in splits:
         res = evaluate_split(c, registrar, split, methods, progress,

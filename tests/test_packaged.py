@@ -56,9 +56,14 @@ def test_scan_fragments_and_overlaps(cache):
         moved = s["src_points"] @ s["transform"][:3, :3].T + s["transform"][:3, 3]
         d, _ = cKDTree(s["ref_points"]).query(moved, distance_upper_bound=OVERLAP_RADIUS)
         assert np.mean(np.isfinite(d)) == pytest.approx(ds.pairs[len(ds) // 2].overlap, abs=1e-3)
-        # voxelised at 2.5 cm: no two points closer than a small fraction of a voxel
+        # voxelised at 2.5 cm: no two points closer than a small fraction of a voxel (the grid is the
+        # fragment's own, in its random pose, so surfaces run obliquely through it: ~0.4 voxel)
         nn = cKDTree(s["ref_points"]).query(s["ref_points"], k=2)[0][:, 1]
-        assert np.median(nn) > 0.5 * SCAN_VOXEL
+        assert np.median(nn) > 0.3 * SCAN_VOXEL
+        # each fragment is its own pass: no point of the source's overlap sits on a reference point
+        # (the earlier cut of one voxelised cloud had ~98 % at distance 0)
+        d = d[np.isfinite(d)]
+        assert np.mean(d < 1e-4) < 0.01 and np.median(d) > 2e-3
     scenes = {p.scene for p in ThreeDMatchPairs(cache / "scans", "3DMatch").pairs}
     assert scenes == {"kinect_tabletop", "stereo_mug"}
 

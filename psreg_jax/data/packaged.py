@@ -12,18 +12,23 @@ Splits, always by whole model:
   robots_{train,val,test}  pybullet's real robot-link meshes, whole robots per split (ROBOT_SPLITS).
 Splits join with "+" (data.train_split = "furniture_train+robots_train+train").
 
-Scans (3DMatch-like), the cutting protocol:
-  1. a PCL example cloud, non-finite points dropped, voxelised at 2.5 cm (grid centroids);
-  2. its two principal axes (PCA of the voxelised cloud; for the spinning-lidar room scan the
-     sensor origin is the centre) define an azimuth around the centre; fragment k keeps the points
-     with azimuth in [30 k, 30 k + 150) degrees, k = 0..11;
-  3. fragment k is moved by a random rigid motion (rotation uniform on SO(3), translation
-     U[-1, 1]^3 m, seed 1000 * scene + k) and stored in that frame as cloud_bin_k.npy;
+Scans (3DMatch-like), the cutting protocol (version 3; versions up to 2 cut every fragment out of
+one voxelised cloud, so the overlap of a pair held identical points):
+  1. a PCL example cloud, non-finite points dropped;
+  2. its two principal axes (PCA of the cloud voxelised at 2.5 cm; for the spinning-lidar room
+     scan the sensor origin is the centre) define an azimuth around the centre; fragment k takes
+     the raw points with azimuth in [30 k, 30 k + 150) degrees, k = 0..11;
+  3. each fragment is a pass of its own: a random SCAN_KEEP of those raw points (drawn per
+     fragment), isotropic Gaussian noise of SCAN_NOISE m, moved by a random rigid motion (rotation
+     uniform on SO(3), translation U[-1, 1]^3 m, seed 1000 * scene + k) and only then voxelised at
+     2.5 cm in that frame, so no two fragments share a point or a voxel grid; stored as
+     cloud_bin_k.npy;
   4. overlap(i, j) = fraction of fragment j (source) points within 3.75 cm (1.5 voxels) of
-     fragment i (reference) in the common frame; pairs i < j with overlap > 0.3 form the
+     fragment i (reference) under the ground truth; pairs i < j with overlap > 0.3 form the
      3DMatch-like split, 0.1-0.3 the 3DLoMatch-like split; train scenes give train.pkl (> 0.1).
 Train scenes: bun0 (room lidar), table_scene_lms400; test scenes: the Kinect and stereo tabletop
-views. Metadata is GeoTransformer's .pkl layout, so `ThreeDMatchPairs` reads it.
+views (real sensors, kept as the real-sensor test). Metadata is GeoTransformer's .pkl layout, so
+`ThreeDMatchPairs` reads it.
 """
 
 from __future__ import annotations
@@ -77,6 +82,8 @@ SCAN_SCENES = {
     "stereo_mug": ("pcldata/tutorials/table_scene_mug_stereo_textured.pcd", "test", "centroid"),
 }
 SCAN_VOXEL = 0.025
+SCANS_VERSION = 3  # the cut of step 3 (each fragment sampled, noised and voxelised on its own)
+SCAN_KEEP, SCAN_NOISE = 0.7, 0.003
 SECTOR_WIDTH_DEG, SECTOR_STEP_DEG = 150.0, 30.0
 OVERLAP_RADIUS = 1.5 * SCAN_VOXEL
 
@@ -290,9 +297,11 @@ def _random_pose(rng: np.random.Generator) -> np.ndarray:
     return t
 
 
-def cut_sectors(points: np.ndarray, centre: np.ndarray) -> list[np.ndarray]:
-    """Row masks of the azimuth sectors (protocol step 2)."""
-    axes = np.linalg.svd(points - points.mean(0), full_matrices=False)[2][:2]
+def cut_sectors(points: np.ndarray, centre: np.ndarray, axes_of: np.ndarray | None = None) -> list[np.ndarray]:
+    """Row masks of the azimuth sectors (protocol step 2); the axes are those of `axes_of`
+    (default: the points themselves)."""
+    ref = points if axes_of is None else axes_of
+    axes = np.linalg.svd(ref - ref.mean(0), full_matrices=False)[2][:2]
     uv = (points - centre) @ axes.T
     az = np.degrees(np.arctan2(uv[:, 1], uv[:, 0])) % 360.0
     starts = np.arange(0.0, 360.0, SECTOR_STEP_DEG)
@@ -304,22 +313,34 @@ def overlap_ratio(ref: np.ndarray, src_in_ref: np.ndarray, radius: float = OVERL
     return float(np.mean(np.isfinite(d)))
 
 
+def cut_fragment(raw: np.ndarray, pose: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """One fragment's own pass (protocol step 3): raw sector points [n, 3] in the common frame ->
+    the voxelised fragment [m, 3] in the frame `pose` moves it to."""
+    keep = rng.random(len(raw)) < SCAN_KEEP
+    noisy = raw[keep] + rng.normal(0.0, SCAN_NOISE, (int(keep.sum()), 3))
+    return np.asarray(grid_subsample(apply_transform_np(noisy, pose), SCAN_VOXEL), np.float64)
+
+
 def build_scans(pcl_root: pathlib.Path, out: pathlib.Path, progress=None) -> dict[str, int]:
     """Cut the PCL scans into fragments and write data/<scene>/cloud_bin_k.npy + metadata/*.pkl."""
+    import shutil
+
+    shutil.rmtree(out / "data", ignore_errors=True)  # an earlier version's fragments
     meta: dict[str, list] = {"train": [], "3DMatch": [], "3DLoMatch": []}
     for si, (scene, (rel, split, centre_mode)) in enumerate(SCAN_SCENES.items()):
         xyz = read_pcd(pcl_root / rel).xyz
-        xyz = xyz[np.isfinite(xyz).all(1)]
+        xyz = np.asarray(xyz[np.isfinite(xyz).all(1)], np.float64)
         cloud = np.asarray(grid_subsample(xyz.astype(np.float32), SCAN_VOXEL), np.float64)
         centre = np.zeros(3) if centre_mode == "origin" else cloud.mean(0)
         folder = out / "data" / scene
         folder.mkdir(parents=True, exist_ok=True)
-        frags, poses = [], []
-        for k, mask in enumerate(cut_sectors(cloud, centre)):
-            pose = _random_pose(np.random.default_rng(1000 * si + k))
-            frag = cloud[mask]
-            np.save(folder / f"cloud_bin_{k}.npy", apply_transform_np(frag, pose).astype(np.float32))
-            frags.append(frag), poses.append(pose)
+        frags, poses = [], []  # fragments in the common frame (for the overlaps), their poses
+        for k, mask in enumerate(cut_sectors(xyz, centre, axes_of=cloud)):
+            rng = np.random.default_rng(1000 * si + k)
+            pose = _random_pose(rng)
+            stored = cut_fragment(xyz[mask], pose, rng)
+            np.save(folder / f"cloud_bin_{k}.npy", stored.astype(np.float32))
+            frags.append(apply_transform_np(stored, np.linalg.inv(pose))), poses.append(pose)
         for i in range(len(frags)):
             tree = cKDTree(frags[i])
             for j in range(i + 1, len(frags)):

@@ -139,3 +139,16 @@ def read_pth_points(path: str | pathlib.Path) -> np.ndarray:
     if arr.shape[0] == 0:
         raise PthError(f"{path}: the fragment is empty (0 points)")
     return arr
+
+
+def write_pth(path: str | pathlib.Path, array: np.ndarray) -> None:
+    """Save a NumPy array the way `torch.save(array, path)` does (torch's zip format: the array
+    pickled with protocol 2 in archive/data.pkl), without torch; `read_pth` reads it back, and so
+    does `torch.load(path, weights_only=False)`."""
+    path = pathlib.Path(path)
+    body = pickle.dumps(np.ascontiguousarray(array), protocol=2)
+    tmp = path.with_name(path.name + ".tmp")
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as zf:
+        for name, data in (("archive/data.pkl", body), ("archive/byteorder", b"little"), ("archive/version", b"3\n")):
+            zf.writestr(zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0)), data)  # same bytes every time
+    tmp.replace(path)

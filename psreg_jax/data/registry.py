@@ -15,6 +15,19 @@ def _packaged_root(c: Config, part: str) -> pathlib.Path:
     return default_cache_dir() / part
 
 
+def scan_root(c: Config) -> pathlib.Path:
+    """The 3DMatch-layout folder of a scan dataset: data.root, or the packaged / rendered default."""
+    d = c.data
+    if d.dataset == "3dmatch":
+        return pathlib.Path(d.root)
+    part, what = {"packaged_scans": ("scans", "packaged scans"), "rooms": ("rooms", "rendered rooms")}[d.dataset]
+    root = _packaged_root(c, part)
+    if not (root / "metadata").is_dir():
+        raise FileNotFoundError(f"{what} not found in {root}; run `python -m psreg_jax.data.fetch --only {part}` "
+                                f"(or set data.root)")
+    return root
+
+
 def protocol(c: Config, train: bool = False):
     """The ModelNet protocol of c.data (train: with the training split's keep-ratio mix)."""
     from psreg_jax.data.modelnet import ModelNetProtocol
@@ -33,15 +46,12 @@ def make_source(c: Config, split: str | None = None, train: bool = True):
         from psreg_jax.data.synthetic import SyntheticPairs
 
         return SyntheticPairs(d.synthetic_pairs, d.synthetic_points, seed=seed)
-    if d.dataset in ("3dmatch", "packaged_scans"):
+    if d.dataset in ("3dmatch", "packaged_scans", "rooms"):
         from psreg_jax.data.threedmatch import ThreeDMatchPairs
 
-        root = d.root if d.dataset == "3dmatch" else _packaged_root(c, "scans")
-        if d.dataset == "packaged_scans" and not pathlib.Path(root, "metadata").is_dir():
-            raise FileNotFoundError(f"packaged scans not found in {root}; run "
-                                    f"`python -m psreg_jax.data.fetch --only scans` (or set data.root)")
+        root = scan_root(c)
         ds = ThreeDMatchPairs(root, split, point_limit=d.point_limit, train=train, skip_corrupt=d.skip_corrupt,
-                              crop_radius=d.crop_radius, overlap_radius=d.matching_radius)
+                              crop_radius=d.crop_radius, overlap_radius=d.matching_radius, crop_eval=d.crop_eval)
         missing = ds.missing_fragments()
         if missing:
             raise FileNotFoundError(f"{len(missing)} fragment(s) referenced by {root}/metadata/{split}.pkl are "

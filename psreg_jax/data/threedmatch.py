@@ -110,12 +110,14 @@ class ThreeDMatchPairs:
     (GeoTransformer: 30000); at test all points are kept.
     crop_radius: in training, both clouds are first cut to a ball of this radius (metres) around a
     random point of their overlap (`crop_to_overlap_ball`); None = whole fragments.
+    crop_eval: crop outside training too, around a point drawn from the pair's paths (the same crop
+    every time).
     """
 
     def __init__(self, root: str | pathlib.Path, split: str, point_limit: int | None = 30000,
                  train: bool | None = None, metadata: str | pathlib.Path | None = None,
                  skip_corrupt: bool = False, crop_radius: float | None = None,
-                 overlap_radius: float = 0.05):
+                 overlap_radius: float = 0.05, crop_eval: bool = False):
         self.root = pathlib.Path(root)
         if not self.root.is_dir():
             raise FileNotFoundError(f"3DMatch root not found: {self.root} (expected data/ and metadata/ inside)")
@@ -124,7 +126,7 @@ class ThreeDMatchPairs:
         self.split = split
         self.train = (split == "train") if train is None else train
         self.point_limit = point_limit
-        self.crop_radius, self.overlap_radius = crop_radius, overlap_radius
+        self.crop_radius, self.overlap_radius, self.crop_eval = crop_radius, overlap_radius, crop_eval
         self.skip_corrupt, self.skipped = skip_corrupt, 0
         self.pairs = load_metadata(metadata or self.root / "metadata" / f"{split}.pkl")
 
@@ -179,7 +181,7 @@ class ThreeDMatchPairs:
 
     def _load(self, index: int, rng: np.random.Generator | None) -> dict[str, Any]:
         p = self.pairs[index]
-        if self.train and self.crop_radius is not None:
+        if (self.train or self.crop_eval) and self.crop_radius is not None:
             ref, src = self.load_points(p.ref_path, rng, limit=False), self.load_points(p.src_path, rng, limit=False)
             crop_rng = rng or np.random.default_rng(zlib.crc32(f"{p.ref_path} {p.src_path}".encode()))
             try:

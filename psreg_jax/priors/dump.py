@@ -22,7 +22,7 @@ import numpy as np
 
 from psreg_jax.cli import ArgumentParser, add_config_flags, load_config, parse_args, run_main
 
-FORMAT_DATASETS = ("3dmatch", "packaged_scans")  # fixed pairs with scene / frame numbers
+FORMAT_DATASETS = ("3dmatch", "packaged_scans", "rooms")  # fixed pairs with scene / frame numbers
 
 
 def prior_path(root, scene: str, ref_frame: int, src_frame: int) -> pathlib.Path:
