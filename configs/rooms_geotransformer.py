@@ -30,6 +30,10 @@ def get_config():
     c.data.crop_radius = 1.25
     c.data.crop_eval = True
     c.data.point_limit = 5000
+    # python -m psreg_jax.geometry.buckets --config configs/rooms_geotransformer.py --train-draws 2 --sample 128
+    # --multiple 32: 256 training draws, 12 shapes -> 6, padding 5.6 % at stage 0
+    c.pyramid.bucket_shapes = ((5280, 608, 160), (5280, 704, 192), (5280, 832, 224), (5280, 960, 256),
+                               (5280, 1088, 288), (5280, 1248, 320))
     c.model.moe = "none"
     c.model.one_way_attention = False
     c.prior.train_source = "none"

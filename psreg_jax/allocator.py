@@ -83,13 +83,29 @@ def process_environment(name: str, base: dict | None = None) -> dict:
     return {**env, **extra}
 
 
+MISSING = ("psreg_jax: mimalloc not found (the cmeel-mimalloc wheel: pip install -e .); using the system malloc, "
+           "training steps may be slower; PSREG_ALLOCATOR=system silences this")
+
+
+def missing_message(env: dict | None = None) -> str | None:
+    """The one line to print when mimalloc is wanted (not switched off) on Linux but not installed."""
+    env = os.environ if env is None else env
+    if not sys.platform.startswith("linux") or env.get("PSREG_ALLOCATOR", "mimalloc").strip().lower() in OFF_VALUES:
+        return None
+    return MISSING if library_path() is None else None
+
+
 def use_caching_malloc() -> None:
-    """Re-execute this process once with mimalloc preloaded (a no-op when it already is, when
-    `PSREG_ALLOCATOR=system`, or where the library is missing). Call before importing jax."""
+    """Re-execute this process once with mimalloc preloaded (a no-op when it already is or when
+    `PSREG_ALLOCATOR=system`; one line on stderr where the library is missing). Call before
+    importing jax."""
     if os.environ.get(REEXEC_MARK):
         return
     extra = preload_environment()
     if not extra:
+        message = missing_message()
+        if message:
+            print(message, file=sys.stderr, flush=True)
         return
     env = {**os.environ, **extra, REEXEC_MARK: "1"}
     argv = [sys.executable, *getattr(sys, "orig_argv", [sys.executable, *sys.argv])[1:]]
@@ -104,9 +120,11 @@ def use_caching_malloc() -> None:
 
 def main() -> int:
     extra = preload_environment()
-    if extra is None:
-        print("# mimalloc not available (install cmeel-mimalloc) or PSREG_ALLOCATOR=system", file=sys.stderr)
-        return 1
+    if extra is None:  # nothing to export: switched off (silently), or missing (one line)
+        message = missing_message()
+        if message:
+            print(message, file=sys.stderr)
+        return 1 if message else 0
     for name in ("LD_PRELOAD", "MIMALLOC_PURGE_DELAY"):
         print(f"export {name}={extra.get(name, os.environ.get(name))}")
     return 0

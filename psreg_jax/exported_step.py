@@ -56,6 +56,38 @@ def artifact_prefix(salt: str) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:32]
 
 
+def resolved_computation(model_config) -> dict:
+    """What the model's computation fields resolved to in this process: the CPU kernels on or off,
+    and which build of them (source, jaxlib, flags, CPU). It is part of an artifact's salt, so a
+    program that calls kernels nobody registered here (a workdir resumed with PSREG_KERNELS=0, no
+    compiler, another CPU) is never loaded."""
+    impl = model_config.kernel_impl()
+    return {"cpu_kernels": impl, "kernel_build": kernels.library_path().name if impl == "kernel" else None,
+            "jaxlib": jaxlib.__version__}
+
+
+def stale_reason(folder: str | pathlib.Path, salt: str, base_salt: str, computation: dict) -> str | None:
+    """One line saying why the artifacts in `folder` of this code and config (`base_salt`: the salt
+    without the computation) cannot serve this run, or None when one can or there are none."""
+    folder, prefix, base = pathlib.Path(folder), artifact_prefix(salt), artifact_prefix(base_salt)
+    others = []
+    for names in sorted(folder.glob("*.json")) if folder.is_dir() else ():
+        try:
+            meta = _read_names(names)
+        except (OSError, ValueError):
+            continue
+        if meta.get("prefix") == prefix:
+            return None
+        if meta.get("base_prefix") == base and meta.get("computation"):
+            others.append(meta["computation"])
+    if not others:
+        return None
+    before = others[-1]
+    what = ", ".join(f"{k} {before.get(k)} -> {computation.get(k)}" for k in sorted(set(before) | set(computation))
+                     if before.get(k) != computation.get(k))
+    return f"the compiled step in {folder} was built for another computation ({what}); tracing the step again"
+
+
 def _read_names(path: pathlib.Path) -> dict:
     """The sidecar json of an artifact as a dict (older ones: a bare list of metric names)."""
     data = json.loads(path.read_text())
@@ -134,8 +166,10 @@ class ExportedStep:
 
     State leaves are donated as by the jitted step."""
 
-    def __init__(self, jitted, folder: str | pathlib.Path, salt: str, prewarmer: StepPrewarmer | None = None):
+    def __init__(self, jitted, folder: str | pathlib.Path, salt: str, prewarmer: StepPrewarmer | None = None,
+                 computation: dict | None = None, base_salt: str | None = None):
         self.jitted, self.folder, self.salt, self.prewarmer = jitted, pathlib.Path(folder), salt, prewarmer
+        self.computation, self.base_salt = computation, base_salt
         self._entries: dict = {}
         self.loaded = 0  # artifacts deserialised (not traced) in this process
         self.prewarmed = 0  # of those, programs the prewarmer had loaded ahead
@@ -175,7 +209,9 @@ class ExportedStep:
             specs = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves]
             exported = jax.export.export(jax.jit(flat_step), disabled_checks=kernels.export_checks())(*specs)
             self.folder.mkdir(parents=True, exist_ok=True)
-            meta = {"metrics": metric_names, "prefix": artifact_prefix(self.salt), "state_leaves": n_state}
+            meta = {"metrics": metric_names, "prefix": artifact_prefix(self.salt), "state_leaves": n_state,
+                    "computation": self.computation,
+                    "base_prefix": artifact_prefix(self.base_salt) if self.base_salt is not None else None}
             for path, data in ((names, json.dumps(meta).encode()), (blob, bytes(exported.serialize()))):
                 tmp = path.with_name(path.name + ".tmp")
                 tmp.write_bytes(data)

@@ -186,6 +186,45 @@ def _same_model(signature: str, cfg: Config) -> bool:
     return old.model.network().replace(dtype=cfg.model.dtype) == cfg.model.network() and old.bucket == cfg.bucket
 
 
+class WorkdirBusyError(ValueError):
+    """Another training process holds the workdir."""
+
+
+class WorkdirLock:
+    """An exclusive lock on WORKDIR/train.lock (flock, held while the training runs; the file holds
+    the holder's pid and host). The kernel drops the lock of a process that dies, so a lock left by
+    a killed run is simply taken over. Taken by process 0 of a multi-process run only."""
+
+    def __init__(self, workdir: pathlib.Path):
+        self.path, self._file = workdir / "train.lock", None
+
+    def acquire(self) -> "WorkdirLock":
+        import fcntl
+        import os
+        import socket
+
+        f = open(self.path, "a+")
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.seek(0)
+            holder = f.read().strip() or "another process"
+            f.close()
+            raise WorkdirBusyError(f"{self.path.parent} is in use by a running training ({holder}); wait for it, "
+                                   f"stop it, or use another --workdir") from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
+        f.flush()
+        self._file = f
+        return self
+
+    def release(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
 def prepare_workdir(cfg: Config, workdir) -> pathlib.Path:
     """Create the workdir, refuse one that holds another model, write config.json."""
     workdir = pathlib.Path(workdir).absolute()
@@ -229,13 +268,37 @@ class Checkpoints:
         self.manager.wait_until_finished()
         return self.manager.latest_step()
 
+    def _set_aside(self, step: int, err: Exception) -> None:
+        """A checkpoint that cannot be read (truncated, corrupted) moves to checkpoints_damaged/<step>
+        with one line; the run goes on from the one before it."""
+        damaged = self.workdir / "checkpoints_damaged"
+        if _is_writer():
+            damaged.mkdir(exist_ok=True)
+            target = damaged / str(step)
+            if target.exists():
+                import shutil
+
+                shutil.rmtree(target)
+            (self.workdir / "checkpoints" / str(step)).rename(target)
+            detail = " ".join(str(err).split())[:160]
+            print(f"train: checkpoint {step} is unreadable ({type(err).__name__}: {detail}); moved to {target}, "
+                  f"resuming from the one before it", flush=True)
+        distributed.synchronize(f"damaged checkpoint {step}")
+        self.manager.reload()
+
     def abstract_state(self, tx) -> TrainState | None:
-        """The latest checkpoint's TrainState as ShapeDtypeStructs, read from its metadata (params and
-        constants as stored, the optimizer state's structure from tx): a resumed run needs no model
-        init (its trace and compile were ~6 s of the restart at the demo size). None: no checkpoint."""
-        latest = self.latest_step()
-        if latest is None:
-            return None
+        """The latest readable checkpoint's TrainState as ShapeDtypeStructs, read from its metadata
+        (params and constants as stored, the optimizer state's structure from tx): a resumed run
+        needs no model init (its trace and compile were ~6 s of the restart at the demo size).
+        None: no checkpoint."""
+        while (latest := self.latest_step()) is not None:
+            try:
+                return self._abstract_state(tx, latest)
+            except Exception as err:  # noqa: BLE001 - orbax / tensorstore raise many types for damaged files
+                self._set_aside(latest, err)
+        return None
+
+    def _abstract_state(self, tx, latest: int) -> TrainState:
         from etils import epath
 
         tree = ocp.StandardCheckpointHandler().metadata(epath.Path(self.manager.directory) / str(latest) / "state")
@@ -247,11 +310,18 @@ class Checkpoints:
         return TrainState(jax.ShapeDtypeStruct((), jnp.int32), params, constants, jax.eval_shape(tx.init, params))
 
     def restore(self, state: TrainState, shardings=None):
-        """(state, this process's iterator state, step) of the latest checkpoint, or None. `state`:
-        arrays or ShapeDtypeStructs of the expected structure."""
-        latest = self.latest_step()
-        if latest is None:
-            return None
+        """(state, this process's iterator state, step) of the latest readable checkpoint, or None.
+        `state`: arrays or ShapeDtypeStructs of the expected structure."""
+        while (latest := self.latest_step()) is not None:
+            try:
+                return self._restore(state, shardings, latest)
+            except IncompatibleCheckpointError:
+                raise
+            except Exception as err:  # noqa: BLE001 - damaged files fail in many ways
+                self._set_aside(latest, err)
+        return None
+
+    def _restore(self, state: TrainState, shardings, latest: int):
         if shardings is None:
             target = jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), state)
         else:
@@ -504,11 +574,16 @@ def _exports_step(cfg: Config) -> bool:
     return cfg.train.export_step and jax.process_count() == 1 and jax.device_count() == 1
 
 
-def _step_salt(cfg: Config) -> str:
-    """The resolved config as far as it shapes the train step's program (the exported step's salt)."""
+def _step_salt(cfg: Config, with_computation: bool = True) -> str:
+    """The resolved config as far as it shapes the train step's program (the exported step's salt);
+    with_computation: with what the computation fields resolved to here (kernels, their build)."""
     surface = cfg.surface()
     salt = {k: v for k, v in json.loads(surface.to_json_best_effort()).items() if k not in ("train", "compile_cache")}
     salt["train.num_steps"] = cfg.train.num_steps  # the schedule's length is part of the program
+    from psreg_jax.exported_step import resolved_computation
+
+    if with_computation:
+        salt["computation"] = resolved_computation(cfg.model)  # "auto" is not a program: what it became is
     for key in ("read_threads", "prefetch"):  # how batches are read is not (salts stay those of older workdirs)
         salt["data"].pop(key, None)
     return json.dumps(salt, sort_keys=True, default=str)
@@ -520,9 +595,14 @@ def _train_step(cfg: Config, tx, mesh: Mesh, state: TrainState, workdir: pathlib
     step = make_train_step(cfg, tx, mesh, state)
     if not _exports_step(cfg):
         return step
-    from psreg_jax.exported_step import ExportedStep
+    from psreg_jax.exported_step import ExportedStep, resolved_computation, stale_reason
 
-    return ExportedStep(step, workdir / "compiled", _step_salt(cfg), prewarmer)
+    salt, base, computation = _step_salt(cfg), _step_salt(cfg, False), resolved_computation(cfg.model)
+    if _is_writer():
+        reason = stale_reason(workdir / "compiled", salt, base, computation)
+        if reason:
+            print(f"train: {reason}", flush=True)
+    return ExportedStep(step, workdir / "compiled", salt, prewarmer, computation, base)
 
 
 def train_and_evaluate(config, workdir: str | pathlib.Path, progress: bool = True) -> dict:
@@ -532,6 +612,17 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, progress: bool = Tru
     cfg = translate(config)
     t_start = time.perf_counter()
     mesh = data_mesh(cfg.data.batch_size, cfg.mesh.expert_parallel, cfg.model.moe.num_experts)
+    workdir = pathlib.Path(workdir).absolute()
+    workdir.mkdir(parents=True, exist_ok=True)
+    lock = WorkdirLock(workdir).acquire() if _is_writer() else None
+    try:
+        return _locked_train(cfg, workdir, progress, t_start, mesh)
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _locked_train(cfg: Config, workdir: pathlib.Path, progress: bool, t_start: float, mesh: Mesh) -> dict:
     workdir = prepare_workdir(cfg, workdir)
     prewarmer = None
     if _exports_step(cfg) and cfg.train.prewarm_step and (workdir / "compiled").is_dir():

@@ -25,11 +25,11 @@ from psreg_jax import baselines
 from psreg_jax.config import Config
 from psreg_jax.eval_runner import BASELINES, EvalMethod, pair_row, summarize
 
-# voxel sizes in units of the data's point spacing (the pyramid's first voxel)
-VOXEL_MULTIPLES = (1.0, 1.5, 2.0, 3.0)
+# FPFH voxel sizes by data kind: scans in metres around their 2.5 cm spacing, objects in the unit sphere
+VOXELS = {"scans": (0.025, 0.0375, 0.05, 0.075), "objects": (0.025, 0.035, 0.05, 0.07)}
 NORMAL_FACTORS = (2.0, 3.0)
 FEATURE_FACTORS = (5.0, 8.0)
-RANSAC_DISTANCES = (0.025, 0.05, 0.1)  # scans, m; objects use these x the data's spacing / 0.025
+RANSAC_DISTANCES = (0.025, 0.05, 0.1)  # m for scans; in the unit sphere for objects
 
 
 def validation_split(cfg: Config, split: str | None = None) -> str:
@@ -43,7 +43,7 @@ def validation_split(cfg: Config, split: str | None = None) -> str:
 
 
 def default_voxels(cfg: Config) -> tuple[float, ...]:
-    return tuple(round(m * cfg.pyramid.init_voxel_size, 6) for m in VOXEL_MULTIPLES)
+    return VOXELS[cfg.data.kind]
 
 
 def score(summary: dict) -> tuple[float, float]:
@@ -120,7 +120,8 @@ def table(rows: list[dict], keys: list[str]) -> str:
 
 
 def run_sweep(cfg: Config, split: str | None = None, max_pairs: int | None = 40, voxels=None, registrar=None,
-              distances=None, progress: bool = True) -> dict:
+              distances=None, progress: bool = True, normal_factors=NORMAL_FACTORS,
+              feature_factors=FEATURE_FACTORS) -> dict:
     split = validation_split(cfg, split)
     samples = load_samples(cfg, split, max_pairs)
     voxels = tuple(voxels or default_voxels(cfg))
@@ -128,16 +129,15 @@ def run_sweep(cfg: Config, split: str | None = None, max_pairs: int | None = 40,
     if progress:
         from tqdm.auto import tqdm
 
-        total = len(samples) * len(voxels) * len(NORMAL_FACTORS) * len(FEATURE_FACTORS)
+        total = len(samples) * len(voxels) * len(normal_factors) * len(feature_factors)
         bar = tqdm(total=total, desc=f"FPFH sweep on {split}", unit="run", dynamic_ncols=True)
-    fpfh_rows = sweep_fpfh(cfg, samples, voxels, progress=bar)
+    fpfh_rows = sweep_fpfh(cfg, samples, voxels, normal_factors, feature_factors, progress=bar)
     chosen = best(fpfh_rows)
     out = {"config": cfg.name, "split": split, "pairs": len(samples), "fpfh": fpfh_rows,
            "chosen": {"fpfh_voxel": chosen["voxel"], "fpfh_normal_factor": chosen["normal_factor"],
                       "fpfh_feature_factor": chosen["feature_factor"]}}
     if registrar is not None:
-        scale = cfg.pyramid.init_voxel_size / 0.025
-        distances = tuple(distances or (round(d * scale, 6) for d in RANSAC_DISTANCES))
+        distances = tuple(distances or RANSAC_DISTANCES)
         ransac_rows = sweep_ransac_distance(cfg, registrar, samples, distances)
         out["ransac"] = ransac_rows
         out["chosen"]["ransac_distance"] = best(ransac_rows)["distance"]
@@ -155,7 +155,10 @@ def main(argv=None) -> int:
     add_config_flags(parser)
     parser.add_argument("--split", help="the validation split to sweep on (default: data.val_split)")
     parser.add_argument("--max-pairs", type=int, default=40, help="pairs of the split, spread evenly (default 40)")
-    parser.add_argument("--voxels", help="comma-separated FPFH voxel sizes (default: 1, 1.5, 2, 3 x pyramid.init_voxel_size)")
+    parser.add_argument("--voxels", help="comma-separated FPFH voxel sizes (default: scans 0.025,0.0375,0.05,0.075; "
+                                         "objects 0.025,0.035,0.05,0.07)")
+    parser.add_argument("--normal-factors", default="2,3", help="normal radii in voxels (default 2,3)")
+    parser.add_argument("--feature-factors", default="5,8", help="FPFH radii in voxels (default 5,8)")
     parser.add_argument("--workdir", help="a training run: also tune RANSAC on its correspondences")
     parser.add_argument("--checkpoint", help="an export file instead of --workdir")
     parser.add_argument("--model", choices=list(SHIPPED_MODELS), help="a shipped model instead of --workdir")
@@ -172,7 +175,9 @@ def main(argv=None) -> int:
             from psreg_jax.api import Registrar
 
             registrar = Registrar.load(args.checkpoint or args.workdir, model=args.model).with_config(cfg)
-        res = run_sweep(cfg, args.split, args.max_pairs, voxels, registrar)
+        floats = lambda text: tuple(float(v) for v in text.split(","))  # noqa: E731
+        res = run_sweep(cfg, args.split, args.max_pairs, voxels, registrar, None, True,
+                        floats(args.normal_factors), floats(args.feature_factors))
         print(f"FPFH + RANSAC on {res['split']} ({res['pairs']} pairs):")
         print(table(res["fpfh"], ["voxel", "normal_factor", "feature_factor"]))
         if "ransac" in res:

@@ -71,3 +71,20 @@ def test_environment_helpers():
     out = subprocess.run([sys.executable, "-m", "psreg_jax.allocator"], capture_output=True, text=True,
                          env=_clean_env(), check=True).stdout
     assert f"export LD_PRELOAD={allocator.library_path()}" in out and "MIMALLOC_PURGE_DELAY=-1" in out
+
+
+def test_a_missing_mimalloc_is_one_line_and_system_silences_it(monkeypatch, capsys):
+    from psreg_jax import allocator
+
+    monkeypatch.setattr(allocator, "library_path", lambda: None)
+    monkeypatch.delenv(allocator.REEXEC_MARK, raising=False)
+    monkeypatch.setattr(allocator.sys, "platform", "linux")
+    monkeypatch.setenv("PSREG_ALLOCATOR", "mimalloc")
+    allocator.use_caching_malloc()  # no library: no re-exec, one line
+    err = capsys.readouterr().err
+    assert err.strip() == allocator.MISSING and err.count("\n") == 1
+    assert allocator.main() == 1 and capsys.readouterr().err.strip() == allocator.MISSING
+    monkeypatch.setenv("PSREG_ALLOCATOR", "system")
+    allocator.use_caching_malloc()
+    assert allocator.main() == 0
+    assert capsys.readouterr().err == ""

@@ -81,3 +81,17 @@ def test_calibration_never_returns_zero_for_tiny_clouds():
     assert min(got) >= 1
     assert got[0] == 180  # saturated stage: everything is kept
     assert got[1:] == [int(w) for w in want[1:]]  # unaffected stages agree with the reference
+
+
+def test_the_parallel_search_prints_no_threading_layer_warning():
+    """numba would try an old TBB first and warn in every process; the search asks for OpenMP first."""
+    import subprocess
+    import sys
+
+    code = ("import numpy as np, numba; from psreg_jax.geometry.neighbors import radius_neighbors; "
+            "p = np.random.default_rng(0).random((3000, 3), dtype=np.float32); radius_neighbors(p, p, 0.1, 8); "
+            "print(numba.threading_layer())")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "TBB" not in proc.stderr and "NumbaWarning" not in proc.stderr, proc.stderr
+    assert proc.stdout.strip() in ("omp", "workqueue", "tbb")

@@ -324,3 +324,82 @@ def test_a_second_process_on_the_same_workdir_hits_the_persistent_compile_cache(
     out, line = first_step_line(2)  # resumes from checkpoint 1 in a new process
     assert "resumed from step 1" in out, out[-2000:]
     assert int(line.split("compile cache: ")[1].split(" hits")[0]) > 0, line
+
+
+@pytest.mark.slow  # three training processes (~2 min here)
+def test_a_resume_with_the_kernels_switched_off_or_on_recompiles_and_says_why(tmp_path):
+    """The exported step is keyed by what model.cpu_kernels resolved to: a workdir trained with the
+    CPU kernels resumes with PSREG_KERNELS=0 (and back), in another compile-cache folder too, by
+    tracing the step again with one line, never by loading a program that calls unregistered kernels."""
+    import os
+
+    from psreg_jax import kernels
+
+    if not kernels.kernels_available():
+        pytest.skip(f"the CPU kernels do not build here: {kernels.unavailable_reason()}")
+    work = tmp_path / "run"
+    cmd = [sys.executable, "-m", "psreg_jax.train", f"--config={REPO / 'configs' / 'test.py'}", f"--workdir={work}",
+           "--config.model.blocks=('self','cross')", "--config.train.ckpt_every=1", "--config.train.tensorboard=False",
+           "--config.train.num_steps=6", "--config.train.max_seconds=1"]  # one step per process, one schedule
+
+    def run(steps, kernels_on, cache):
+        env = dict(os.environ, PSREG_KERNELS="1" if kernels_on else "0", PSREG_COMPILE_CACHE=str(tmp_path / cache))
+        env.pop("JAX_COMPILATION_CACHE_DIR", None)
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        assert (work / "checkpoints" / str(steps)).is_dir(), proc.stdout[-2000:]
+        assert "Traceback" not in proc.stderr and "No FFI handler" not in proc.stderr
+        return [line for line in proc.stdout.splitlines() if line.startswith("train: the ")]
+
+    assert run(1, True, "xla_a") == []  # a fresh workdir: nothing to explain
+    lines = run(2, False, "xla_b")  # kernels off, another cache folder
+    assert len(lines) == 1 and "cpu_kernels kernel -> xla" in lines[0], lines
+    lines = run(3, True, "xla_b")  # and back: the kernel build's artifact serves again
+    assert lines == []
+    metas = [json.loads(p.read_text()) for p in (work / "compiled").glob("*.json")]
+    assert sorted(m["computation"]["cpu_kernels"] for m in metas) == ["kernel", "xla"]
+
+
+def test_a_second_training_on_a_locked_workdir_exits_2_naming_the_holder_and_a_stale_lock_is_taken_over(tmp_path):
+    import os
+
+    from psreg_jax.trainer import WorkdirLock
+
+    work = tmp_path / "run"
+    work.mkdir()
+    lock = WorkdirLock(work).acquire()  # this process plays the running training
+    try:
+        proc = subprocess.run(CMD + [f"--workdir={work}"], capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 2, proc.stderr[-2000:]
+        err = proc.stderr.strip()
+        assert err.startswith("train: error: ") and err.count("\n") == 0 and f"pid {os.getpid()}" in err
+        assert not (work / "checkpoints").exists()
+    finally:
+        lock.release()
+    # a lock file left by a killed run (nobody holds the flock): taken over
+    (work / "train.lock").write_text("pid 999999 on elsewhere\n")
+    again = WorkdirLock(work).acquire()
+    assert f"pid {os.getpid()}" in (work / "train.lock").read_text()
+    again.release()
+
+
+@pytest.mark.slow  # two short trainings in this process (~1.5 min here)
+def test_a_damaged_latest_checkpoint_resumes_from_the_one_before_with_one_line(tmp_path, capsys):
+    c = load_config_file(REPO / "configs" / "test.py")
+    c.model.blocks = ("self", "cross")
+    c.train.num_steps, c.train.ckpt_every, c.train.log_every, c.train.tensorboard = 2, 1, 1, False
+    train_and_evaluate(c, tmp_path, progress=False)
+    latest = tmp_path / "checkpoints" / "2"
+    files = sorted(p for p in latest.rglob("*") if p.is_file() and p.stat().st_size > 64)
+    assert files
+    for p in files:  # truncated to a few bytes, as by a full disk or a copy cut short
+        p.write_bytes(p.read_bytes()[:16])
+    capsys.readouterr()
+    c.train.num_steps = 3
+    out = train_and_evaluate(c, tmp_path, progress=False)
+    text = capsys.readouterr().out
+    lines = [l for l in text.splitlines() if "is unreadable" in l]
+    assert len(lines) == 1 and lines[0].startswith("train: checkpoint 2 is unreadable"), text[-2000:]
+    assert "resumed from step 1" in text
+    assert (tmp_path / "checkpoints_damaged" / "2").is_dir() and (tmp_path / "checkpoints" / "3").is_dir()
+    assert out is not None

@@ -7,8 +7,17 @@ search on float32 points; equal distances are ordered by support index.
 
 from __future__ import annotations
 
+import os
+
 import numba
 import numpy as np
+
+# numba tries TBB first; the TBB that pip installs beside it is often older than numba accepts, and
+# then every process prints "The TBB threading layer requires TBB version 2021 update 6" before
+# falling back to OpenMP. Asking for OpenMP first gives the same layer without the warning. A
+# user's own NUMBA_THREADING_LAYER(_PRIORITY) wins.
+if not (os.environ.get("NUMBA_THREADING_LAYER") or os.environ.get("NUMBA_THREADING_LAYER_PRIORITY")):
+    numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
 
 
 @numba.njit(cache=True, nogil=True)
