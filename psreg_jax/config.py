@@ -60,7 +60,7 @@ class DataConfig:
     # 3DMatch-format training pairs: both clouds cut to a ball of this radius around a random point
     # of their overlap (threedmatch.crop_to_overlap_ball); None = whole fragments
     crop_radius: float | None = None
-    # also crop validation / evaluation pairs (one deterministic crop per pair) for a model whose
+    # also crop (and point-limit) validation / evaluation pairs (one deterministic draw per pair) for a model whose
     # domain is such crops; gt.info recall stays valid (it scores the transform over the whole overlap)
     crop_eval: bool = False
     synthetic_pairs: int = 64  # dataset = synthetic: number of generated pairs and their size

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from psreg_jax import kernels
 from psreg_jax.batch import PairBatch
 from psreg_jax.model.config import ModelConfig
 from psreg_jax.model.geotransformer import GeoTransformer
@@ -57,11 +58,15 @@ def forward_pair(variables, pair: PairBatch, config: ModelConfig, node_corr=None
     return GeoTransformer(config).apply(variables, pair.pyramid, pair.prior, node_corr)
 
 
-@functools.lru_cache(maxsize=None)
 def registration_fn(config: ModelConfig):
     """Jitted (variables, PairBatch [B, 2, ...]) -> RegistrationOutputs [B, ...]. Compiled once per
-    bucket shape."""
+    bucket shape. Inside `kernels.target_platforms(...)` (exporting for another platform) it is
+    another function, traced without the CPU kernels."""
+    return _registration_fn(config, kernels.tracing_platforms())
 
+
+@functools.lru_cache(maxsize=None)
+def _registration_fn(config: ModelConfig, platforms):
     def fn(variables, batch: PairBatch):
         return jax.vmap(lambda pair: public_outputs(forward_pair(variables, pair, config)))(batch)
 

@@ -171,3 +171,14 @@ def test_the_bucket_ladder_can_measure_training_crops(root):
     assert stored.shape == (3, 4) and crops.shape == (9, 4)
     assert np.all(crops <= np.repeat(stored, 3, axis=0)) and np.any(crops[:, 0] < np.repeat(stored, 3, axis=0)[:, 0])
     assert len({tuple(r) for r in crops[:3]}) > 1  # three different crops of pair 0
+
+
+def test_crop_eval_cuts_evaluation_pairs_the_same_way_every_time(root):
+    whole = ThreeDMatchPairs(root, "3DMatch")[0]
+    ev = ThreeDMatchPairs(root, "3DMatch", crop_radius=0.3, point_limit=50, crop_eval=True)
+    a, b = ev[0], ThreeDMatchPairs(root, "3DMatch", crop_radius=0.3, point_limit=50, crop_eval=True)[0]
+    np.testing.assert_array_equal(a["ref_points"], b["ref_points"])  # one deterministic crop per pair
+    np.testing.assert_array_equal(a["src_points"], b["src_points"])
+    assert 0 < len(a["ref_points"]) <= 50 < len(whole["ref_points"])
+    assert np.ptp(a["ref_points"], axis=0).max() <= 0.6 + 1e-9
+    np.testing.assert_array_equal(a["transform"], whole["transform"])  # frames unchanged

@@ -110,8 +110,8 @@ class ThreeDMatchPairs:
     (GeoTransformer: 30000); at test all points are kept.
     crop_radius: in training, both clouds are first cut to a ball of this radius (metres) around a
     random point of their overlap (`crop_to_overlap_ball`); None = whole fragments.
-    crop_eval: crop outside training too, around a point drawn from the pair's paths (the same crop
-    every time).
+    crop_eval: crop (and limit the points) outside training too, around a point drawn from the
+    pair's paths (the same crop every time).
     """
 
     def __init__(self, root: str | pathlib.Path, split: str, point_limit: int | None = 30000,
@@ -157,7 +157,8 @@ class ThreeDMatchPairs:
         return self.limit_points(points, rel, rng) if limit else points
 
     def limit_points(self, points: np.ndarray, rel: str, rng: np.random.Generator | None) -> np.ndarray:
-        if self.train and self.point_limit is not None and points.shape[0] > self.point_limit:
+        cropped_eval = self.crop_eval and self.crop_radius is not None
+        if (self.train or cropped_eval) and self.point_limit is not None and points.shape[0] > self.point_limit:
             rng = rng or np.random.default_rng(zlib.crc32(rel.encode()))  # deterministic without a generator
             points = points[rng.permutation(points.shape[0])[: self.point_limit]]
         return points

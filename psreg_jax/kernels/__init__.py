@@ -80,7 +80,7 @@ def _build(path: pathlib.Path) -> None:
         cmd = [compiler, *FLAGS, f"-I{jax.ffi.include_dir()}", str(SOURCE), "-o", tmp]
         done = subprocess.run(cmd, capture_output=True, text=True)
         if done.returncode:
-            raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
+            raise RuntimeError(f"{compiler} failed (exit {done.returncode}): {done.stderr.strip()[-400:]}")
         os.replace(tmp, path)  # atomic: concurrent processes each build, the last rename wins
     finally:
         if os.path.exists(tmp):
@@ -104,10 +104,36 @@ def _load() -> bool:
                 jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu")
             _state.update(ok=True, lib=lib, path=path)
         except Exception as err:  # no compiler, read-only cache, ...: the XLA path still works
-            _state["error"] = f"{type(err).__name__}: {err}"
-            warnings.warn(f"psreg_jax CPU kernels unavailable, using the XLA formulation ({_state['error']})",
-                          RuntimeWarning, stacklevel=3)
+            _state["error"] = f"{type(err).__name__}: {' '.join(str(err).split())[:300]}"
+            warnings.warn(f"psreg_jax CPU kernels unavailable, using the XLA formulation ({_state['error']}); "
+                          f"to get them: a C++ compiler on PATH (g++, or $CXX) and a writable {cache_dir()} "
+                          f"($PSREG_KERNEL_CACHE); PSREG_KERNELS=0 silences this", RuntimeWarning, stacklevel=3)
         return _state["ok"]
+
+
+_platforms = threading.local()
+
+
+class target_platforms:
+    """`with target_platforms(("cuda",)):` traces for other platforms than this process's backend
+    (a jax.export for a GPU made on a CPU host): model.cpu_kernels="auto" then resolves to the XLA
+    formulation, so no CPU custom call enters the program."""
+
+    def __init__(self, platforms):
+        self.platforms = tuple(platforms)
+
+    def __enter__(self):
+        self._saved = getattr(_platforms, "value", None)
+        _platforms.value = self.platforms
+        return self
+
+    def __exit__(self, *exc):
+        _platforms.value = self._saved
+
+
+def tracing_platforms() -> tuple[str, ...] | None:
+    """The platforms set by `target_platforms` (None: this process's backend)."""
+    return getattr(_platforms, "value", None)
 
 
 def export_checks() -> list:

@@ -32,11 +32,13 @@ def gather_rows(x, index):
 def resolve_impl(impl: str, dtype) -> str:
     """"auto" -> "kernel" on one CPU device for float32 activations when the kernels build here,
     else "xla" (on several devices XLA's partitioner would replicate a custom call's operands)."""
-    cpu = jax.default_backend() == "cpu"
+    targets = kernels.tracing_platforms()
+    cpu = jax.default_backend() == "cpu" if targets is None else set(targets) == {"cpu"}
     if impl == "xla" or (impl == "auto" and (jnp.dtype(dtype) != jnp.float32 or not cpu or jax.device_count() > 1)):
         return "xla"
     if impl == "kernel" and not cpu:
-        raise ValueError(f"model.cpu_kernels='on' runs on CPU only (backend here: {jax.default_backend()})")
+        raise ValueError(f"model.cpu_kernels='on' runs on CPU only (backend here: "
+                         f"{jax.default_backend() if targets is None else ', '.join(targets)})")
     if impl == "kernel" or kernels.kernels_available():
         return "kernel"
     return "xla"
