@@ -23,6 +23,9 @@ from psreg_jax.config import Config, translate
 from psreg_jax.metrics import inlier_ratio
 from psreg_jax.priors.sources import make_prior_source
 
+# the most points per cloud a registration runs on: the padded pyramid and the model's memory grow
+# with it (a 3DMatch fragment at 2.5 cm holds 15k-60k points)
+MAX_INPUT_POINTS = 500_000
 
 
 @dataclasses.dataclass
@@ -146,9 +149,19 @@ class Registrar:
         from psreg_jax.inference import register_batch
         from psreg_jax.priors.sources import iterative_registration
 
+        from psreg_jax.io import check_points
+
         cfg = self.config
         timings = {}
         t0 = time.perf_counter()
+        target, source = check_points(target, "target"), check_points(source, "source")
+        for what, cloud in (("target", target), ("source", source)):
+            if len(cloud) > MAX_INPUT_POINTS:
+                from psreg_jax.io import PointCloudError
+
+                raise PointCloudError(f"{what}: {len(cloud):,} points, more than the {MAX_INPUT_POINTS:,} a registration "
+                                      f"runs on; thin it first (the CLI's --voxel-size / --max-points, or "
+                                      f"psreg_jax.geometry.grid.grid_subsample)")
         pair = build_pair_pyramid(target, source, cfg.pyramid)
         timings["preprocess"] = time.perf_counter() - t0
         prior_t, n = None, 1

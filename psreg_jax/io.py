@@ -38,20 +38,24 @@ def load_points(path: str | pathlib.Path, what: str = "cloud") -> np.ndarray:
         elif suffix in (".xyz", ".xyzn", ".txt"):
             points = np.loadtxt(path, ndmin=2, comments="#", delimiter=None)[:, :3]
         else:
-            import open3d as o3d
+            from psreg_jax.data.ply import read_ply_xyz
 
-            points = np.asarray(o3d.io.read_point_cloud(str(path), remove_nan_points=False).points)
+            points = read_ply_xyz(path)
     except PointCloudError:
         raise
-    except (ValueError, OSError, IndexError) as e:
-        raise PointCloudError(f"{what} {path}: unreadable {suffix} file ({e})") from None
+    except MemoryError:
+        raise PointCloudError(f"{what} {path}: the file announces more data than fits in memory") from None
+    except Exception as e:  # noqa: BLE001 - a damaged file fails inside its parser in many ways
+        detail = " ".join(str(e).split())[:200]
+        raise PointCloudError(f"{what} {path}: unreadable {suffix} file ({type(e).__name__}: {detail})") from None
     return check_points(points, f"{what} {path}")
 
 
 def check_points(points, what: str = "cloud", min_points: int = 16) -> np.ndarray:
     """Validate an [N, 3] array: finite, enough points; returns float64."""
     try:
-        points = np.asarray(points, np.float64)
+        with np.errstate(invalid="ignore", over="ignore"):  # values beyond float64 become inf, refused below
+            points = np.asarray(points, np.float64)
     except (TypeError, ValueError):
         raise PointCloudError(f"{what}: not a numeric array") from None
     if points.ndim != 2 or points.shape[1] != 3:

@@ -29,7 +29,11 @@ class PCDCloud(NamedTuple):
     @property
     def xyz(self) -> np.ndarray:
         """[POINTS, 3] float64 including non-finite rows (organized clouds keep their grid)."""
-        return np.stack([self.fields[k] for k in "xyz"], axis=1).astype(np.float64)
+        missing = [k for k in "xyz" if k not in self.fields]
+        if missing:
+            raise ValueError(f"no {'/'.join(missing)} field (fields: {', '.join(self.fields) or 'none'})")
+        with np.errstate(invalid="ignore", over="ignore"):
+            return np.stack([self.fields[k] for k in "xyz"], axis=1).astype(np.float64)
 
 
 @numba.njit(cache=True)
