@@ -137,24 +137,70 @@ def model_rows(cfg: Config, registrar, sample, fpfh=None) -> list[dict]:
     return rows
 
 
+class PairLog:
+    """The rows of every finished pair of one split, appended as they come (one JSON line per pair)
+    to PARTIAL_DIR/<split>.jsonl under a digest of what the rows depend on (config, methods, model),
+    so an interrupted evaluation goes on from the next pair and ends with the same rows."""
+
+    def __init__(self, folder: pathlib.Path | None, split: str, digest: str):
+        self.path = None if folder is None else folder / f"{split}.jsonl"
+        self.digest, self.done = digest, {}
+        if self.path is not None and self.path.is_file():
+            for line in self.path.read_text().splitlines():
+                try:
+                    entry = json.loads(line)
+                except ValueError:  # a line cut by the interruption
+                    continue
+                if entry.get("digest") == digest:
+                    self.done[entry["pair"]] = entry["rows"]
+
+    def add(self, pair: int, rows: list[dict]) -> None:
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            with open(self.path, "a") as f:
+                f.write(json.dumps({"digest": self.digest, "pair": pair, "rows": rows}, default=_jsonable) + "\n")
+                f.flush()
+
+
+def _jsonable(x):
+    return x.tolist() if hasattr(x, "tolist") else str(x)
+
+
+def evaluation_digest(cfg: Config, registrar, methods) -> str:
+    import hashlib
+
+    info = getattr(registrar, "info", None) if registrar is not None else None
+    text = json.dumps([cfg.surface().to_json_best_effort(), sorted(methods), info], default=str, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
 def evaluate_split(cfg: Config, registrar, split: str, methods, progress: bool = True,
-                   max_pairs: int | None = None) -> dict[str, Any]:
+                   max_pairs: int | None = None, partial_dir: pathlib.Path | None = None) -> dict[str, Any]:
+    """Every method on the first max_pairs pairs of `split`. With partial_dir, finished pairs are
+    kept there and a rerun skips them (resume after an interruption)."""
     from psreg_jax.data.registry import make_source
 
     source = make_source(cfg, split, train=False)
     n = len(source) if max_pairs is None else min(len(source), max_pairs)
+    log = PairLog(partial_dir, split, evaluation_digest(cfg, registrar, methods))
     rows: list[dict] = []
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=n, desc=f"eval {split}", unit="pair", dynamic_ncols=True)
+        bar = tqdm(total=n, desc=f"eval {split}", unit="pair", dynamic_ncols=True, initial=len(log.done))
     for i in range(n):
+        if i in log.done:
+            rows += log.done[i]
+            continue
         s = source[i]
         base, fpfh = baseline_rows(cfg, s, methods)
-        rows += base
+        pair_rows = base
         if "model" in methods and registrar is not None:
-            rows += model_rows(cfg, registrar, s, fpfh)
+            pair_rows += model_rows(cfg, registrar, s, fpfh)
+        pair_rows = json.loads(json.dumps(pair_rows, default=_jsonable))  # as they read back after a resume
+        log.add(i, pair_rows)
+        rows += pair_rows
         if bar is not None:
             bar.update(1)
     if bar is not None:
@@ -314,7 +360,7 @@ def run_evaluation(c: Config, registrar, out_dir: str | pathlib.Path, splits=Non
                "model": getattr(registrar, "info", None) if registrar is not None else None, "splits": {}}
     for split in splits:
         res = evaluate_split(c, registrar, split, methods, progress,
-                             max_pairs if max_pairs is not None else c.eval.max_pairs)
+                             max_pairs if max_pairs is not None else c.eval.max_pairs, out_dir / "partial")
         out_dir.mkdir(parents=True, exist_ok=True)  # only once there is something to write
         results["splits"][split] = res
         if res["kind"] == "scans":

@@ -221,3 +221,44 @@ def test_eval_scalars_go_to_tensorboard_and_jsonl(tmp_path):
     assert b"eval/test/demo__LGR_/rre_median" in events and b"rre_mean" not in events  # tags sanitised
     row = json.loads((tmp_path / "metrics_eval.jsonl").read_text())
     assert row["step"] == 811 and row["test"]["demo (LGR)"]["success_rate"] == 0.5
+
+
+def test_an_interrupted_evaluation_resumes_pair_by_pair_to_the_same_rows(modelnet_root, tmp_path, monkeypatch):
+    from psreg_jax import eval_runner
+
+    from psreg_jax import baselines
+
+    def centroid_shift(ref, src, *a, **k):  # Open3D's RANSAC and ICP vary between calls (threads)
+        t = np.eye(4)
+        t[:3, 3] = np.mean(ref, 0) - np.mean(src, 0)
+        return t
+
+    monkeypatch.setattr(baselines, "fpfh_ransac", centroid_shift)
+    monkeypatch.setattr(baselines, "icp_point_to_plane", centroid_shift)
+    c = load_config_file(REPO / "configs" / "modelnet.py")
+    c.data.root = str(modelnet_root)
+    kw = dict(splits=("test",), methods=("fpfh_ransac", "icp"), max_pairs=5, progress=False)
+    whole = run_evaluation(c, None, tmp_path / "whole", **kw)
+    calls = {"n": 0}
+    real = eval_runner.baseline_rows
+
+    def interrupted(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 4:  # Ctrl-C during the fourth pair
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(eval_runner, "baseline_rows", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_evaluation(c, None, tmp_path / "resumed", **kw)
+    assert len((tmp_path / "resumed" / "partial" / "test.jsonl").read_text().splitlines()) == 3
+    calls["n"] = 10  # no more interruptions; count the pairs computed again
+    resumed = run_evaluation(c, None, tmp_path / "resumed", **kw)
+    assert calls["n"] == 12  # pairs 4 and 5 only
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "time_s"} for r in rows]  # noqa: E731
+    assert strip(resumed["splits"]["test"]["pairs"]) == strip(whole["splits"]["test"]["pairs"])
+    # another setting is another evaluation: nothing is reused
+    c.eval.fpfh_voxel = 0.07
+    calls["n"] = 10
+    run_evaluation(c, None, tmp_path / "resumed", **kw)
+    assert calls["n"] == 15

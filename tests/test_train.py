@@ -403,3 +403,51 @@ def test_a_damaged_latest_checkpoint_resumes_from_the_one_before_with_one_line(t
     assert "resumed from step 1" in text
     assert (tmp_path / "checkpoints_damaged" / "2").is_dir() and (tmp_path / "checkpoints" / "3").is_dir()
     assert out is not None
+
+
+@pytest.mark.slow  # three training processes (~3 min here)
+def test_a_run_with_pipeline_workers_killed_mid_run_resumes_to_the_same_losses(tmp_path):
+    """data.workers = 2 (grain worker processes, their iterator state in every checkpoint): SIGKILL
+    after checkpoint 2, resume, and every step's loss equals an uninterrupted run's."""
+    import os
+    import signal
+    import time
+
+    args = ["--config.data.workers=2", "--config.model.blocks=('self','cross')", "--config.train.num_steps=6",
+            "--config.train.ckpt_every=2", "--config.train.log_every=1", "--config.train.tensorboard=False"]
+
+    def losses(work):
+        rows = {}
+        for line in (work / "metrics.jsonl").read_text().splitlines():
+            row = json.loads(line)
+            rows[row["step"]] = row["loss"]  # a resumed run rewrites the steps after its checkpoint
+        return rows
+
+    ref = tmp_path / "ref"
+    proc = subprocess.run(CMD + [f"--workdir={ref}", *args], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    killed = tmp_path / "killed"
+    p = subprocess.Popen(CMD + [f"--workdir={killed}", *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                         start_new_session=True)
+    deadline = time.time() + 600
+    while not (killed / "checkpoints" / "2").is_dir() and time.time() < deadline and p.poll() is None:
+        time.sleep(0.2)
+    assert p.poll() is None, "the run ended before it could be killed"
+    os.killpg(p.pid, signal.SIGKILL)  # the trainer and its grain workers
+    p.wait(timeout=60)
+    proc = subprocess.run(CMD + [f"--workdir={killed}", *args], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "resumed from step" in proc.stdout
+    a, b = losses(ref), losses(killed)
+    assert sorted(a) == sorted(b) == list(range(1, 7))
+    assert all(a[s] == b[s] for s in a), (a, b)
+
+
+@pytest.mark.heavy  # several training processes (~4 min here)
+def test_the_kill_loop_survives_its_kills_with_identical_losses(tmp_path):
+    proc = subprocess.run([sys.executable, str(REPO / "experiments" / "kill_loop.py"), "--steps", "5", "--kills", "2",
+                           "--workdir", str(tmp_path), "--json", "--config.model.blocks=('self','cross')"],
+                          capture_output=True, text=True, timeout=1500)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    row = json.loads(proc.stdout)[0]
+    assert row["kills"] == 2 and row["steps_compared"] == 5 and row["max_loss_difference"] == 0.0
