@@ -29,6 +29,12 @@ def get_config():
     c.prior.eval_source = "fpfh"
     c.prior.iterations = 3
     c.prior.max_correspondences = 512
+    # the FPFH + RANSAC baseline (and prior), tuned on the pybullet validation objects:
+    # python -m psreg_jax.tune_baselines --config=configs/demo.py --max-pairs 50 --voxels 0.035,0.05,0.07
+    #   --normal-factors 2,3,4 --feature-factors 5,8,12   (furniture_val chose the same for configs/objects.py)
+    c.eval.fpfh_voxel = 0.035
+    c.eval.fpfh_normal_factor = 4.0
+    c.eval.fpfh_feature_factor = 12.0
     c.optim.learning_rate = 1e-3
     c.optim.warmup_steps = 200
     c.train.num_steps = 1100  # ~0.8 s per step on 2 CPU cores

@@ -40,6 +40,12 @@ def get_config():
     c.prior.eval_source = "none"
     c.prior.model_checkpoint = ""
     c.prior.iterations = 1
+    # the FPFH + RANSAC baseline tuned on 24 validation pairs (cut the same way): python -m
+    # psreg_jax.tune_baselines --config=configs/rooms_geotransformer.py --max-pairs 24 --normal-factors 2,3
+    # --feature-factors 5,8   (RR 66.7 %; the untuned 0.05 / 2 / 5: 41.7 %)
+    c.eval.fpfh_voxel = 0.075
+    c.eval.fpfh_normal_factor = 3.0
+    c.eval.fpfh_feature_factor = 8.0
     c.train.init_from = "objects_geotransformer"
     c.train.init_from_partial = False
     c.train.eval_every = 500

@@ -34,6 +34,12 @@ def get_config():
     c.data.eval_splits = ("3DMatch", "3DLoMatch")
     c.data.train_p_keep_choices = ()
     c.prior.eval_source = "fpfh"  # the object model's first model is not a scan model
+    # the FPFH + RANSAC baseline (and prior), tuned on the training scenes (this dataset has no
+    # validation split, and its test scenes choose nothing): python -m psreg_jax.tune_baselines
+    # --config=configs/scans.py --max-pairs 16 --normal-factors 2,3 --feature-factors 5,8
+    c.eval.fpfh_voxel = 0.075
+    c.eval.fpfh_normal_factor = 2.0
+    c.eval.fpfh_feature_factor = 5.0
     c.prior.model_checkpoint = ""
     c.data.augment = True  # GeoTransformer's: full rotation of one cloud, 5 mm noise
     c.data.crop_radius = 1.0

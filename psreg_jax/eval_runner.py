@@ -213,9 +213,9 @@ def evaluate_split(cfg: Config, registrar, split: str, methods, progress: bool =
 
 def baseline_settings(e) -> str:
     """The classical baselines' settings, printed under every table."""
-    return (f"FPFH + RANSAC: voxel {e.fpfh_voxel:g} m, normals within {e.fpfh_normal_factor:g} voxels, features within "
-            f"{e.fpfh_feature_factor:g} voxels; RANSAC on correspondences: distance {e.ransac_distance:g} m "
-            f"({e.ransac_iterations} iterations)")
+    return (f"FPFH + RANSAC: voxel {e.fpfh_voxel:g}, normals within {e.fpfh_normal_factor:g} voxels, features within "
+            f"{e.fpfh_feature_factor:g} voxels; RANSAC on correspondences: distance {e.ransac_distance:g} "
+            f"({e.ransac_iterations} iterations; lengths in the data's units)")
 
 
 def markdown_table(results: dict[str, Any]) -> str:
