@@ -14,9 +14,9 @@ python -m psreg_jax.data.fetch --only scans --only furniture (the object model s
     python -m psreg_jax.train --config=configs/scans.py --workdir=runs/scans
 
 Measured here: ~1.4 steps/s on 2 cores (6 compiled shapes); the shipped `scans.psreg` is step
-6460 (85 min, `--config.train.max_seconds=5100`): RR 79.7 % on the 3DMatch-like test pairs and
-37.2 % on the 3DLoMatch-like ones, against 46.1 % / 16.7 % for FPFH + RANSAC
-(experiments/results/scans_vs_fpfh.md). `configs/scans_wide.py` is the five-stage alternative on
+6460 (85 min, `--config.train.max_seconds=5100`, on the version-2 cut): on the version-3 test
+pairs RR 60.5 % (3DMatch-like) and 37.2 % (3DLoMatch-like), against 32.4 % / 0 % for the tuned
+FPFH + RANSAC (experiments/results/scans_vs_fpfh.md). `configs/scans_wide.py` is the five-stage alternative on
 whole fragments (12.6 s per step here).
 """
 
