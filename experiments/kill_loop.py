@@ -4,9 +4,9 @@ step's loss with an uninterrupted run of the same config.
     python experiments/kill_loop.py [--config configs/test.py] [--steps 12] [--kills 6] [--seed 0]
         [--workdir DIR] [--json] [--config.x=y ...]
 
-Checkpoints are written every step (train.ckpt_every = 1), so many kills land during a save. A
-kill is drawn uniformly between the run's first step and its expected end; the run is then
-restarted on the same workdir until it reaches --steps. Prints the kills survived, the restarts,
+Checkpoints are written every step (train.ckpt_every = 1), so many kills land during a save. Each
+kill picks one of the next two steps and strikes 0-0.3 s after that step is logged; the run
+is then restarted on the same workdir until it reaches --steps. Prints the kills survived, the restarts,
 and the largest loss difference over all steps (0.0 means bit-identical losses).
 """
 
@@ -58,25 +58,25 @@ def main(argv=None) -> int:
     ref, victim = base / "uninterrupted", base / "killed"
     rng = random.Random(args.seed)
 
-    t0 = time.time()
     done = subprocess.run(train_cmd(args.config, ref, args.steps, overrides), capture_output=True, text=True)
     if done.returncode:
         print(done.stderr[-2000:], file=sys.stderr)
         return 1
-    reference_seconds = time.time() - t0
 
     kills, restarts = 0, 0
     while True:
         proc = subprocess.Popen(train_cmd(args.config, victim, args.steps, overrides), stdout=subprocess.DEVNULL,
                                 stderr=subprocess.PIPE, text=True, start_new_session=True)
         restarts += 1
-        if kills < args.kills:
-            # wait for the first step of this process, then kill at a random moment of what is left
+        done_steps = max(losses(victim), default=0)
+        if kills < args.kills and done_steps + 1 < args.steps:
+            # a random step still to come; kill a random moment after it was logged (its checkpoint
+            # is being written then, or the next step runs)
+            target = min(done_steps + rng.randint(1, 2), args.steps - 1)
             start = time.time()
-            before = len(losses(victim))
-            while proc.poll() is None and len(losses(victim)) <= before and time.time() - start < 900:
-                time.sleep(0.05)
-            time.sleep(rng.uniform(0.0, max(reference_seconds / 4, 1.0)))
+            while proc.poll() is None and max(losses(victim), default=0) < target and time.time() - start < 900:
+                time.sleep(0.01)
+            time.sleep(rng.uniform(0.0, 0.3))
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()

@@ -25,7 +25,7 @@ def load_points(path: str | pathlib.Path, what: str = "cloud") -> np.ndarray:
         raise PointCloudError(f"{what} {path}: the file is empty")
     try:
         if suffix == ".npy":
-            points = np.load(path, allow_pickle=False)
+            points = _read_npy(path, what)
         elif suffix == ".pth":
             from psreg_jax.data.pth import read_pth_points
 
@@ -49,6 +49,35 @@ def load_points(path: str | pathlib.Path, what: str = "cloud") -> np.ndarray:
         detail = " ".join(str(e).split())[:200]
         raise PointCloudError(f"{what} {path}: unreadable {suffix} file ({type(e).__name__}: {detail})") from None
     return check_points(points, f"{what} {path}")
+
+
+def _read_npy(path: pathlib.Path, what: str) -> np.ndarray:
+    """np.load, after checking that the file holds the data its header announces (a damaged header
+    must not make NumPy reserve terabytes)."""
+    from numpy.lib import format as npy
+
+    import struct
+
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        major, _ = npy.read_magic(f)
+        if major not in (1, 2, 3):
+            raise PointCloudError(f"{what} {path}: unknown .npy format version {major}")
+        width = 2 if major == 1 else 4
+        (hlen,) = struct.unpack("<H" if width == 2 else "<I", f.read(width))
+        if hlen > size:
+            raise PointCloudError(f"{what} {path}: a header of {hlen} bytes in a file of {size}")
+        f.seek(-width, 1)
+        header = npy.read_array_header_1_0 if major == 1 else npy.read_array_header_2_0
+        shape, _, dtype = header(f)
+        need = int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
+        have = size - f.tell()
+    if dtype.hasobject:
+        raise PointCloudError(f"{what} {path}: holds Python objects, not numbers")
+    if need > have:
+        raise PointCloudError(f"{what} {path}: the header announces {shape} {dtype} ({need} bytes), the file "
+                              f"holds {have} bytes of data")
+    return np.load(path, allow_pickle=False)
 
 
 def check_points(points, what: str = "cloud", min_points: int = 16) -> np.ndarray:

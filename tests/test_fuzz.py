@@ -6,8 +6,8 @@ CI runs a bounded number of examples (FUZZ_EXAMPLES, default 60 per format); a l
 """
 
 import os
-import resource
 import time
+import tracemalloc
 
 import numpy as np
 import pytest
@@ -18,7 +18,8 @@ from psreg_jax.data.ply import read_ply_xyz
 from psreg_jax.io import PointCloudError, load_points, save_points
 
 EXAMPLES = int(os.environ.get("FUZZ_EXAMPLES", "60"))
-MEMORY_BOUND_MB = 3072  # the whole test process: a mutated header may announce any size, the readers allocate no more than the file holds
+# a mutated header may announce any size; the readers allocate in proportion to the file, never to the header
+MEMORY_BOUND_BYTES = 64 << 20
 FORMATS = (".ply", ".pcd", ".xyz", ".npy")
 
 mutation = st.lists(st.tuples(st.sampled_from(["flip", "cut", "insert", "digits"]), st.integers(0, 1 << 30),
@@ -62,14 +63,18 @@ def test_readers_on_mutated_bytes_give_points_or_one_line(originals, tmp_path_fa
         path = folder / f"m{ext}"
         path.write_bytes(mutate(originals[ext], ops))
         t0 = time.perf_counter()
+        tracemalloc.start()  # NumPy's buffers are traced too
         try:
             pts = load_points(path)
         except PointCloudError as e:
             assert "\n" not in str(e) and str(path) in str(e)
         else:
             assert pts.ndim == 2 and pts.shape[1] == 3 and np.isfinite(pts).all() and len(pts) >= 16
+        finally:
+            peak = tracemalloc.get_traced_memory()[1]
+            tracemalloc.stop()
         assert time.perf_counter() - t0 < 5.0
-        assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 < MEMORY_BOUND_MB
+        assert peak < MEMORY_BOUND_BYTES, peak
 
     check()
 
