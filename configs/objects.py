@@ -28,6 +28,10 @@ def get_config():
     c.data.val_split = "furniture_val"
     c.data.eval_splits = ("furniture_test", "test_cgal")
     c.data.train_p_keep_choices = (0.5, 0.7)  # ModelNet and ModelLoNet crops; validation/test at p_keep
+    # RANSAC on the model's correspondences, tuned on furniture_val: python -m psreg_jax.tune_baselines
+    # --config=configs/objects.py --model objects --max-pairs 34 --voxels 0.035 --normal-factors 4
+    # --feature-factors 12   (distance 0.025: 73.5 % success; 0.05: 58.8 %)
+    c.eval.ransac_distance = 0.025
     c.prior.eval_source = "model"
     c.prior.model_checkpoint = "objects_geotransformer"  # a shipped model's name
     c.optim.warmup_steps = 500

@@ -443,7 +443,7 @@ def test_a_run_with_pipeline_workers_killed_mid_run_resumes_to_the_same_losses(t
     assert all(a[s] == b[s] for s in a), (a, b)
 
 
-@pytest.mark.heavy  # several training processes (~4 min here)
+@pytest.mark.slow  # four training processes (~2 min here)
 def test_the_kill_loop_survives_its_kills_with_identical_losses(tmp_path):
     proc = subprocess.run([sys.executable, str(REPO / "experiments" / "kill_loop.py"), "--steps", "5", "--kills", "2",
                            "--workdir", str(tmp_path), "--json", "--config.model.blocks=('self','cross')"],
