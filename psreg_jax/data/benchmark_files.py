@@ -63,19 +63,19 @@ def read_overlap(path) -> dict[tuple[int, int], float]:
     return out
 
 
+def _write_blocks(path, entries, rows: int) -> None:
+    with open(path, "w") as f:
+        for i, j, n, m in entries:
+            f.write(f"{int(i)}\t{int(j)}\t{int(n)}\n")
+            for row in np.asarray(m, dtype=np.float64).reshape(rows, rows):
+                f.write("\t".join(f"{v:.12e}" for v in row) + "\n")
+
+
 def write_log(path, entries) -> None:
     """Write (i, j, n, transform [4, 4]) entries in the gt.log format."""
-    with open(path, "w") as f:
-        for i, j, n, t in entries:
-            f.write(f"{int(i)}\t{int(j)}\t{int(n)}\n")
-            for row in np.asarray(t, dtype=np.float64).reshape(4, 4):
-                f.write("\t".join(f"{v:.12e}" for v in row) + "\n")
+    _write_blocks(path, entries, 4)
 
 
 def write_info(path, entries) -> None:
     """Write (i, j, n, information [6, 6]) entries in the gt.info format."""
-    with open(path, "w") as f:
-        for i, j, n, m in entries:
-            f.write(f"{int(i)}\t{int(j)}\t{int(n)}\n")
-            for row in np.asarray(m, dtype=np.float64).reshape(6, 6):
-                f.write("\t".join(f"{v:.12e}" for v in row) + "\n")
+    _write_blocks(path, entries, 6)
