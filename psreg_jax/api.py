@@ -1,8 +1,9 @@
 """Register your own clouds: `psreg_jax.register(source, target)` and the reusable `Registrar`.
 
-    result = psreg_jax.register("a.ply", "b.ply")                  # the shipped object model
-    result = psreg_jax.register(a, b, model="scans")               # another shipped model, by name
+    result = psreg_jax.register("a.ply", "b.ply")                  # model, unit and voxel chosen
+    result = psreg_jax.register(a, b, model="scans")               # a shipped model, by name
     result.transform                                               # [4, 4], maps source onto target
+    result.setup, result.fitness, result.valid                     # what ran, how well it fits
 
 Inputs are NumPy [N, 3] arrays or file paths (.ply .pcd .xyz .npy .pth). The work outside `jit`
 (pyramid, neighbours, priors) runs in NumPy; the model runs through the cached jitted
@@ -33,7 +34,7 @@ class Registration:
     """What a registration returns. transform maps the source onto the target (4x4)."""
 
     transform: np.ndarray
-    valid: bool  # the model found enough correspondences for LGR
+    valid: bool  # enough correspondences for LGR, and fitness >= the config's eval.min_fitness
     inlier_ratio: float  # correspondences within acceptance_radius under `transform`
     target_points: np.ndarray  # [C, 3] correspondences, target side
     source_points: np.ndarray  # [C, 3]
@@ -41,12 +42,20 @@ class Registration:
     prior_transform: np.ndarray | None
     iterations: int
     timings: dict[str, float]
+    fitness: float = float("nan")  # fraction of source points on the target surface under `transform`
+    chosen: str = ""  # which estimate `transform` is: "pass k", "prior" (prior.select = fitness), "model"
+    # after a pose search: the chosen fitness minus that of the fittest different pose (> 30 deg
+    # away); near 0 when another pose fits as well (a symmetric shape). NaN without a search.
+    margin: float = float("nan")
+    setup: Any = None  # psreg_jax.input_setup.InputSetup: the model, unit and voxel chosen (register())
 
     def to_json(self) -> dict[str, Any]:
         return {"transform": self.transform.tolist(), "valid": bool(self.valid),
                 "inlier_ratio": float(self.inlier_ratio), "num_correspondences": int(len(self.scores)),
                 "prior_transform": None if self.prior_transform is None else self.prior_transform.tolist(),
-                "iterations": self.iterations, "timings_s": self.timings}
+                "iterations": self.iterations, "timings_s": self.timings, "fitness": float(self.fitness),
+                "chosen": self.chosen, "margin": float(self.margin),
+                "setup": None if self.setup is None else self.setup.to_json()}
 
 
 def expected_variables(cfg: Config):
@@ -80,7 +89,7 @@ class Registrar:
     def load(cls, checkpoint: str | pathlib.Path | None = None, model: str | None = None) -> "Registrar":
         """From a workdir or an export file, or a shipped model by name (`psreg_jax.shipped`);
         neither = the default shipped model ('objects')."""
-        from psreg_jax.shipped import DEFAULT_MODEL, shipped_model_path
+        from psreg_jax.shipped import DEFAULT_MODEL, shipped_model, shipped_model_path
 
         if checkpoint is not None and model is not None:
             raise ValueError(f"give a checkpoint or a shipped model name, not both (model={model!r}, "
@@ -95,6 +104,12 @@ class Registrar:
         variables, config, info = load_model(path)
         if model is not None:
             info["model"] = model
+            inference = shipped_model(model).inference
+            if inference:  # how the package runs this model, over the config stored with it
+                from psreg_jax.config import apply_overrides
+
+                config = apply_overrides(translate(config).surface(), inference)
+                info["inference"] = list(inference)
         reg = cls(variables, config, info)
         reg.check()
         return reg
@@ -145,10 +160,9 @@ class Registrar:
     def register_arrays(self, target: np.ndarray, source: np.ndarray, prior=None, iterations: int | None = None,
                         **prior_info) -> Registration:
         """Register source [M, 3] onto target [N, 3] (both float, metres for 3DMatch-scale models)."""
+        from psreg_jax.confidence import AlignmentFitness, fitness_margin, select_by_fitness
         from psreg_jax.geometry import build_pair_pyramid, collate_pairs
         from psreg_jax.inference import register_batch
-        from psreg_jax.priors.sources import iterative_registration
-
         from psreg_jax.io import check_points
 
         cfg = self.config
@@ -162,27 +176,127 @@ class Registrar:
                 raise PointCloudError(f"{what}: {len(cloud):,} points, more than the {MAX_INPUT_POINTS:,} a registration "
                                       f"runs on; thin it first (the CLI's --voxel-size / --max-points, or "
                                       f"psreg_jax.geometry.grid.grid_subsample)")
-        pair = build_pair_pyramid(target, source, cfg.pyramid)
-        timings["preprocess"] = time.perf_counter() - t0
-        prior_t, n = None, 1
-        t1 = time.perf_counter()
+        timings["preprocess"] = 0.0
+        prior_t, n, chosen, margin = None, 1, "model", float("nan")
+        fitness = AlignmentFitness(target, source)
         if cfg.model.needs_prior:
+            t1 = time.perf_counter()
             prior_t = np.asarray(self.prior_source(prior)(target, source, **prior_info), np.float64)
             timings["prior"] = time.perf_counter() - t1
             n = iterations or cfg.prior.iterations
             t1 = time.perf_counter()
-            out = iterative_registration(self.variables, cfg.model, pair, prior_t, cfg.prior, cfg.bucket, n)[-1]
+            out, candidates = self._prior_guided(target, source, prior_t, n, cfg.prior.canonical, timings)
+            p = cfg.prior
+            first_choice = out["transform"] if p.select == "last" else candidates[
+                select_by_fitness(candidates, fitness)[0]][1]
+            if p.fallback == "search" and fitness(first_choice) < p.fallback_below:
+                t2 = time.perf_counter()
+                found = self.pose_search(target, source, fitness)
+                timings["search"] = time.perf_counter() - t2
+                found_out, found_candidates = self._prior_guided(target, source, found, n, True, timings)
+                candidates = [(f"first {name}", t) for name, t in candidates] + [
+                    ("search", found)] + [(f"search {name}", t) for name, t in found_candidates[1:]]
+                best, scores = select_by_fitness(candidates, fitness, p.search_tie)
+                margin = fitness_margin(candidates, scores, best)
+                chosen, t_best = candidates[best]
+                if chosen.startswith("search"):
+                    out = found_out
+                out = {**out, "transform": t_best, "valid": bool(out["valid"]) or "pass" not in chosen}
+            elif p.select == "fitness":
+                best, _ = select_by_fitness(candidates, fitness)
+                chosen, out["transform"] = candidates[best]
+                out["valid"] = bool(out["valid"]) or chosen == "prior"
+            else:
+                chosen = f"pass {n}"
+            timings["model"] = time.perf_counter() - t1 - timings.get("search", 0.0) - timings["preprocess"]
         else:
+            t1 = time.perf_counter()
+            pair = build_pair_pyramid(target, source, cfg.pyramid)
+            timings["preprocess"] = time.perf_counter() - t1
+            t1 = time.perf_counter()
             res = register_batch(self.variables, collate_pairs([pair], cfg.bucket), cfg.model)
             out = {k: v[0] for k, v in vars(res).items()}
-        timings["model"] = time.perf_counter() - t1
+            timings["model"] = time.perf_counter() - t1
         timings["total"] = time.perf_counter() - t0
         m = np.asarray(out["corr_valid"], bool)
         ref_c, src_c = np.asarray(out["ref_corr_points"])[m], np.asarray(out["src_corr_points"])[m]
         t = np.asarray(out["transform"], np.float64)
         ir = inlier_ratio(ref_c, src_c, t, cfg.model.acceptance_radius)
-        return Registration(t, bool(out["valid"]), ir, ref_c, src_c, np.asarray(out["corr_scores"])[m],
-                            prior_t, n, timings)
+        fit = fitness(t)
+        valid = bool(out["valid"]) and fit >= cfg.eval.min_fitness and not margin < cfg.eval.min_margin
+        return Registration(t, valid, ir, ref_c, src_c, np.asarray(out["corr_scores"])[m], prior_t, n, timings,
+                            fitness=fit, chosen=chosen, margin=margin)
+
+    def _prior_guided(self, target, source, prior_t, n, canonical, timings):
+        """n prior-guided passes from prior_t: (the last pass's outputs in the input frame, candidates
+        [(name, transform)]: the prior, then every valid pass). canonical: the model runs on the
+        source moved by the prior, under an identity prior, and the estimates are composed back."""
+        from psreg_jax.geometry import build_pair_pyramid
+        from psreg_jax.priors.sources import iterative_registration
+        from psreg_jax.transforms import apply_transform_np
+
+        cfg = self.config
+        frame = prior_t if canonical else None
+        t1 = time.perf_counter()
+        pair = build_pair_pyramid(target, source if frame is None else apply_transform_np(source, frame), cfg.pyramid)
+        timings["preprocess"] = timings.get("preprocess", 0.0) + time.perf_counter() - t1
+        net_prior = prior_t if frame is None else np.eye(4)
+        passes = iterative_registration(self.variables, cfg.model, pair, net_prior, cfg.prior, cfg.bucket, n)
+        out = dict(passes[-1])
+        if frame is None:
+            frame = np.eye(4)
+        else:
+            out["transform"] = np.asarray(out["transform"], np.float64) @ frame
+            out["src_corr_points"] = apply_transform_np(np.asarray(out["src_corr_points"], np.float64),
+                                                        np.linalg.inv(frame))
+        candidates = [("prior", prior_t)] + [(f"pass {i + 1}", np.asarray(p["transform"], np.float64) @ frame)
+                                             for i, p in enumerate(passes) if p["valid"]]
+        return out, candidates
+
+    def pose_search(self, target: np.ndarray, source: np.ndarray, fitness=None) -> np.ndarray:
+        """[4, 4]: the best, by fitness, of FPFH + RANSAC with pose-independent normals and the prior
+        model run on the source turned by each rotation of prior.search_group (any input pose lands
+        within ~60 degrees of one of the cube group's 24), each composed back."""
+        from scipy.spatial.transform import Rotation
+
+        from psreg_jax.confidence import AlignmentFitness, select_by_fitness
+        from psreg_jax.priors.sources import FPFHRansacPrior, ModelPrior
+
+        cfg = self.config
+        fitness = fitness or AlignmentFitness(target, source)
+        e = cfg.eval
+        fpfh = FPFHRansacPrior(e.fpfh_voxel, e.ransac_iterations, e.ransac_confidence, 0, e.fpfh_normal_factor,
+                               e.fpfh_feature_factor, "centroid")
+        candidates = [("fpfh", np.asarray(fpfh(target, source), np.float64))]
+        first = self.prior_source("model") if cfg.prior.model_checkpoint else None
+        if isinstance(first, ModelPrior):
+            for k, r in enumerate(Rotation.create_group(cfg.prior.search_group).as_matrix()):
+                turn = np.eye(4)
+                turn[:3, :3] = r
+                t = first.registrar.register_arrays(target, source @ r.T).transform.astype(np.float64)
+                candidates.append((f"rotation {k}", t @ turn))
+        best, _ = select_by_fitness(candidates, fitness)
+        return candidates[best][1]
+
+    def register_with_setup(self, target: np.ndarray, source: np.ndarray, setup, prior=None,
+                            iterations: int | None = None) -> Registration:
+        """Register clouds in input units through an `InputSetup` (unit, normalisation, voxel):
+        the result's transform, correspondences and prior are in input units."""
+        if isinstance(prior, np.ndarray):  # a given prior is in input units
+            prior = setup.transform_to_model(np.asarray(prior, np.float64))
+        t0 = time.perf_counter()
+        tgt, src = setup.to_model(target), setup.to_model(source)
+        prep = time.perf_counter() - t0
+        res = self.register_arrays(tgt, src, prior=prior, iterations=iterations)
+        res.transform = setup.transform_to_input(res.transform)
+        res.target_points, res.source_points = setup.points_to_input(res.target_points), setup.points_to_input(
+            res.source_points)
+        if res.prior_transform is not None:
+            res.prior_transform = setup.transform_to_input(res.prior_transform)
+        res.timings["setup"] = prep
+        res.timings["total"] += prep
+        res.setup = setup
+        return res
 
     def plot_experts(self, path, target: np.ndarray, source: np.ndarray, prior_transform=None,
                      transform=None, layer: int = 0) -> pathlib.Path:
@@ -221,38 +335,97 @@ def _domain_warnings(reg: Registrar, source: np.ndarray, target: np.ndarray) -> 
         warnings.warn(w, UserWarning, stacklevel=3)
 
 
-def register(source, target, *, model: str | None = None, checkpoint=None, params=None, config=None,
-             prior=None, iterations: int | None = None, scale_check: bool = True) -> Registration:
-    """Register `source` onto `target` (arrays [N, 3] or file paths); returns a `Registration`.
+POSES = {"any": "search", "near": "none"}  # pose= -> prior.fallback
 
-    model: a shipped model by name, 'objects' (the default: real CAD shapes in the unit sphere) or
-    'scans' (fragments in metres, 2.5 cm voxels); see `psreg_jax.shipped`.
+
+def with_pose(reg: Registrar, pose: str | None) -> Registrar:
+    """The registrar for clouds in any pose (pose search when the estimate fits badly) or near the
+    right pose (the ModelNet protocol's 45 degrees: no search); None: as configured."""
+    if pose is None:
+        return reg
+    if pose not in POSES:
+        raise ValueError(f"pose {pose!r}: give 'any' (clouds in any pose) or 'near' (within ~45 degrees)")
+    p = reg.config.prior
+    if not reg.config.model.needs_prior or p.fallback == POSES[pose]:
+        return reg
+    import dataclasses as dc
+
+    return reg.with_config(dc.replace(reg.config, prior=dc.replace(p, fallback=POSES[pose])))
+
+
+def register(source, target, *, model: str | None = None, checkpoint=None, params=None, config=None,
+             prior=None, iterations: int | None = None, scale_check: bool = True, unit: str | None = None,
+             voxel_size: float | None = None, normalize: bool = False, pose: str | None = None) -> Registration:
+    """Register `source` onto `target` (arrays [N, 3] or file paths); returns a `Registration`
+    whose transform, correspondences and prior are in the input's units.
+
+    Without a model, checkpoint or params the model is chosen from the clouds
+    (`psreg_jax.input_setup`): an object in the unit sphere goes to 'objects', anything larger is a
+    scan for 'scans', its unit (m / cm / mm) inferred from the extent and the cloud voxelised at the
+    model's voxel (coarser for a room-sized scan); `result.setup` says what was chosen.
+    model: a shipped model by name, 'objects' (real CAD shapes in the unit sphere) or 'scans'
+    (fragments in metres, 2.5 cm voxels); see `psreg_jax.shipped`.
     checkpoint: a training workdir or an export file instead (3DMatch: trained or converted weights).
     params/config: in-memory variables and their config (surface ConfigDict or typed Config)
     instead of a checkpoint.
+    unit: 'm' | 'cm' | 'mm', the scan's unit (default: inferred for the shipped scan model).
+    voxel_size: voxelise both clouds at this size first, in the model's units.
+    normalize: an object in any unit: move the pair into the unit sphere for the model.
     scale_check: warn (`warnings.warn`) when a cloud is outside the shipped model's training domain.
-    prior: 'model' (the config's prior model) | 'fpfh' | 'identity' | a [4, 4] array (default: the
-    config's prior.eval_source; for 'objects' its first model, 'objects_geotransformer').
+    prior: 'model' (the config's prior model) | 'fpfh' | 'identity' | a [4, 4] array in input units
+    (default: the config's prior.eval_source; for 'objects' its first model, 'objects_geotransformer').
     iterations: prior-guided passes (default: the config's prior.iterations).
+    pose: 'any' searches the pose when the estimate fits badly (the shipped object model's default:
+    clouds in any pose), 'near' does not (faster; the ModelNet protocol's pairs within 45 degrees).
+    The result's fitness / margin / valid say how far to trust it (`psreg_jax.confidence`).
     """
-    from psreg_jax.io import load_points
+    import warnings
 
+    from psreg_jax.input_setup import choose_input_setup, choose_model
+    from psreg_jax.io import check_points, load_points
+
+    src = load_points(source, "source") if not isinstance(source, np.ndarray) else source
+    tgt = load_points(target, "target") if not isinstance(target, np.ndarray) else target
+    src, tgt = check_points(src, "source"), check_points(tgt, "target")
     if params is not None:
         if config is None:
             raise ValueError("params given without their config")
         if model is not None or checkpoint is not None:
             raise ValueError("params given together with a model name or checkpoint: give one of them")
-        reg = Registrar(params if "params" in params else {"params": params}, config)
+        reg = with_pose(Registrar(params if "params" in params else {"params": params}, config), pose)
     else:
-        key = f"{model}|{checkpoint}"
-        if key not in _CACHE:
-            _CACHE[key] = Registrar.load(checkpoint, model=model)
-        reg = _CACHE[key]
-    src = load_points(source, "source") if not isinstance(source, np.ndarray) else source
-    tgt = load_points(target, "target") if not isinstance(target, np.ndarray) else target
-    from psreg_jax.io import check_points
+        if checkpoint is None and model is None:
+            model = choose_model(src, tgt, unit=unit, normalize=normalize)
+        reg = load_registrar(checkpoint, model, pose)
+    shipped = "model" in reg.info
+    setup = choose_input_setup(src, tgt, model=reg.info.get("model", "checkpoint"),
+                               model_voxel=input_voxel(reg), unit=unit, voxel_size=voxel_size,
+                               normalize=normalize, infer=shipped)
+    for note in setup.notes:
+        warnings.warn(note, UserWarning, stacklevel=2)
+    if scale_check and shipped:
+        _domain_warnings(reg, setup.to_model(src), setup.to_model(tgt))
+    return reg.register_with_setup(tgt, src, setup, prior=prior, iterations=iterations)
 
-    src, tgt = check_points(src, "source"), check_points(tgt, "target")
-    if scale_check and "model" in reg.info:
-        _domain_warnings(reg, src, tgt)
-    return reg.register_arrays(tgt, src, prior=prior, iterations=iterations)
+
+def input_voxel(reg: Registrar) -> float | None:
+    """The voxel a model's inputs are expected at (its units): the shipped entry's, else the config's
+    stage-0 voxel."""
+    from psreg_jax.shipped import SHIPPED_MODELS
+
+    name = reg.info.get("model")
+    if name in SHIPPED_MODELS:
+        return SHIPPED_MODELS[name].input_voxel
+    return reg.config.pyramid.init_voxel_size
+
+
+def load_registrar(checkpoint=None, model: str | None = None, pose: str | None = None) -> Registrar:
+    """`Registrar.load` (then `with_pose`), cached per (model, checkpoint, pose) for the process."""
+    key = f"{model}|{checkpoint}"
+    if key not in _CACHE:
+        _CACHE[key] = Registrar.load(checkpoint, model=model)
+    if pose is None:
+        return _CACHE[key]
+    if f"{key}|{pose}" not in _CACHE:
+        _CACHE[f"{key}|{pose}"] = with_pose(_CACHE[key], pose)
+    return _CACHE[f"{key}|{pose}"]

@@ -25,26 +25,37 @@ def _ransac_options(distance: float, iterations: int, confidence: float):
         reg.RANSACConvergenceCriteria(iterations, confidence)
 
 
-def fpfh_features(points, voxel_size: float, normal_factor: float = 2.0, feature_factor: float = 5.0):
+NORMAL_ORIENTATIONS = ("none", "centroid")
+
+
+def fpfh_features(points, voxel_size: float, normal_factor: float = 2.0, feature_factor: float = 5.0,
+                  orient: str = "none"):
     """Voxel-downsampled cloud and its FPFH features (normals within normal_factor voxels, features
-    within feature_factor voxels)."""
+    within feature_factor voxels). orient: "none" keeps Open3D's normal signs, which depend on the
+    cloud's pose; "centroid" turns every normal towards the cloud's centroid, so the features do not
+    depend on the pose (what clouds in any pose need)."""
     import open3d as o3d
 
+    if orient not in NORMAL_ORIENTATIONS:
+        raise ValueError(f"orient must be one of {NORMAL_ORIENTATIONS}, got {orient!r}")
     pcd = _cloud(points).voxel_down_sample(voxel_size)
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_factor * voxel_size, max_nn=30))
+    if orient == "centroid":
+        pcd.orient_normals_towards_camera_location(np.asarray(pcd.points).mean(0))
     fpfh = o3d.pipelines.registration.compute_fpfh_feature(
         pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=feature_factor * voxel_size, max_nn=100))
     return pcd, fpfh
 
 
 def fpfh_ransac(ref, src, voxel_size: float = 0.05, iterations: int = 50000, confidence: float = 0.999,
-                seed: int = 0, normal_factor: float = 2.0, feature_factor: float = 5.0) -> np.ndarray:
+                seed: int = 0, normal_factor: float = 2.0, feature_factor: float = 5.0,
+                orient: str = "none") -> np.ndarray:
     """Open3D FPFH + RANSAC feature matching, distance 1.5 voxels."""
     import open3d as o3d
 
     o3d.utility.random.seed(seed)
-    ref_pcd, ref_f = fpfh_features(ref, voxel_size, normal_factor, feature_factor)
-    src_pcd, src_f = fpfh_features(src, voxel_size, normal_factor, feature_factor)
+    ref_pcd, ref_f = fpfh_features(ref, voxel_size, normal_factor, feature_factor, orient)
+    src_pcd, src_f = fpfh_features(src, voxel_size, normal_factor, feature_factor, orient)
     dist = 1.5 * voxel_size
     result = o3d.pipelines.registration.registration_ransac_based_on_feature_matching(
         src_pcd, ref_pcd, src_f, ref_f, True, dist, *_ransac_options(dist, iterations, confidence))

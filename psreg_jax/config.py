@@ -56,6 +56,8 @@ class DataConfig:
     train_p_keep_choices: tuple[float, ...] = ()
     num_points: int = 717
     rotation_deg: float = 45.0
+    # object datasets: modelnet45 (Euler angles up to rotation_deg, the papers' protocol) | so3 (any pose)
+    pose: str = "modelnet45"
     point_limit: int = 30000
     # 3DMatch-format training pairs: both clouds cut to a ball of this radius around a random point
     # of their overlap (threedmatch.crop_to_overlap_ball); None = whole fragments
@@ -83,6 +85,7 @@ class DataConfig:
         w = "data."
         checks.choice(w + "dataset", self.dataset, DATASETS)
         checks.choice(w + "protocol", self.protocol, ("rpmnet", "geotransformer"))
+        checks.choice(w + "pose", self.pose, ("modelnet45", "so3"))
         if len(self.p_keep) != 2:
             checks.fail(w + "p_keep", self.p_keep, "must be (src, ref) keep ratios")
         for p in self.p_keep:
@@ -203,6 +206,7 @@ class EvalConfig:
     fpfh_voxel: float = 0.05  # the FPFH + RANSAC baseline (and the fpfh prior); tune: psreg_jax.tune_baselines
     fpfh_normal_factor: float = 2.0  # normals within this many voxels
     fpfh_feature_factor: float = 5.0  # FPFH within this many voxels
+    fpfh_orient: str = "none"  # normal signs: none (Open3D's, pose-dependent) | centroid (towards the centroid)
     icp_distance: float = 0.1  # point-to-plane ICP from identity: max correspondence distance
     # 3DMatch: folder of <split>/<scene>/gt.log + gt.info (the official benchmark files; "" = use
     # <data.root>/metadata/benchmarks when it exists); every row then gets the official recall
@@ -213,6 +217,11 @@ class EvalConfig:
     rr_rmse: float = 0.2  # scans: registered when the RMSE under T_gt^-1 T_est is below this (m)
     inlier_radius: float = 0.1  # scans: IR counts correspondences within this under T_gt (m)
     fmr_inlier_ratio: float = 0.05  # scans: FMR counts pairs with IR above this
+    # a registration whose fitness (psreg_jax.confidence) is below this is reported valid=False;
+    # calibrate on a validation split: experiments/calibrate_confidence.py
+    min_fitness: float = 0.0
+    # ... and one whose fitness margin over a different pose (after a pose search) is below this
+    min_margin: float = 0.0
 
     def __post_init__(self):
         w = "eval."
@@ -227,6 +236,9 @@ class EvalConfig:
         checks.integer_at_least(w + "ransac_iterations", self.ransac_iterations, 1)
         checks.number(w + "ransac_confidence", self.ransac_confidence, lo=0.0, lo_open=True, hi=1.0)
         checks.fraction(w + "fmr_inlier_ratio", self.fmr_inlier_ratio)
+        checks.fraction(w + "min_fitness", self.min_fitness)
+        checks.fraction(w + "min_margin", self.min_margin)
+        checks.choice(w + "fpfh_orient", self.fpfh_orient, ("none", "centroid"))
 
 
 @dataclasses.dataclass(frozen=True)

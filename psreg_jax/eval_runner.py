@@ -105,7 +105,7 @@ def baseline_rows(cfg: Config, sample, methods) -> tuple[list[dict], tuple | Non
     rows, fpfh = [], None
     if "fpfh_ransac" in methods:
         fpfh = _timed(baselines.fpfh_ransac, ref, src, e.fpfh_voxel, e.ransac_iterations, e.ransac_confidence, 0,
-                      e.fpfh_normal_factor, e.fpfh_feature_factor)
+                      e.fpfh_normal_factor, e.fpfh_feature_factor, e.fpfh_orient)
         rows.append(pair_row(cfg, BASELINES["fpfh_ransac"], fpfh[0], sample, fpfh[1]))
     if "icp" in methods:
         t, dt = _timed(baselines.icp_point_to_plane, ref, src, e.icp_distance, e.fpfh_voxel)
@@ -128,6 +128,9 @@ def model_rows(cfg: Config, registrar, sample, fpfh=None) -> list[dict]:
     for m in model_methods(cfg):
         if m.kind == "lgr":
             rows.append(pair_row(cfg, m, res.transform, sample, dt, (res.target_points, res.source_points)))
+            # what a confidence is calibrated on (psreg_jax.confidence)
+            rows[-1].update(valid=bool(res.valid), fitness=float(res.fitness), chosen=res.chosen,
+                            model_inlier_ratio=float(res.inlier_ratio), margin=float(res.margin))
             continue
         sel = order[: m.samples] if m.samples else order
         corr = (res.target_points[sel], res.source_points[sel])
@@ -216,7 +219,9 @@ def evaluate_split(cfg: Config, registrar, split: str, methods, progress: bool =
 def baseline_settings(e) -> str:
     """The classical baselines' settings, printed under every table."""
     return (f"FPFH + RANSAC: voxel {e.fpfh_voxel:g}, normals within {e.fpfh_normal_factor:g} voxels, features within "
-            f"{e.fpfh_feature_factor:g} voxels; RANSAC on correspondences: distance {e.ransac_distance:g} "
+            f"{e.fpfh_feature_factor:g} voxels" + ("" if e.fpfh_orient == "none" else
+                                                    f", normals turned towards the {e.fpfh_orient}")
+            + f"; RANSAC on correspondences: distance {e.ransac_distance:g} "
             f"({e.ransac_iterations} iterations; lengths in the data's units)")
 
 

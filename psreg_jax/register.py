@@ -5,11 +5,14 @@
         [--save-aligned aligned.ply]
 
 SOURCE and TARGET are .ply .pcd .xyz .txt .npy or .pth files; the estimated transform maps SOURCE
-onto TARGET. The default model, `objects`, was trained on real CAD shapes scaled into the unit
-sphere (use --normalize for objects in other units); `scans` is for fragments in metres at 2.5 cm
-voxels. The command warns when a cloud is outside the chosen model's training domain and names
-the model that fits it. 3DMatch needs trained or converted weights (README: importing official
-GeoTransformer weights) through --checkpoint. Errors print one line and exit 2.
+onto TARGET, in their units. Without --model the model is chosen from the clouds: an object in the
+unit sphere goes to `objects` (real CAD shapes; --normalize for objects in other units), anything
+larger is a scan for `scans` (metres, 2.5 cm voxels), its unit (m / cm / mm) inferred from the
+extent and the cloud voxelised at the model's voxel, coarser for a room-sized scan; the `setup:`
+line says what was chosen (--unit, --voxel-size, --model override it). The command warns when a
+cloud is outside the chosen model's training domain and names the model that fits it. 3DMatch
+needs trained or converted weights (README: importing official GeoTransformer weights) through
+--checkpoint. Errors print one line and exit 2.
 """
 
 from __future__ import annotations
@@ -32,17 +35,22 @@ def build_parser():
 
     p.add_argument("--model", choices=list(SHIPPED_MODELS), default=None,
                    help="a shipped model: " + "; ".join(f"{m.name}: {m.summary}" for m in SHIPPED_MODELS.values())
-                        + " (default: objects)")
+                        + " (default: chosen from the clouds' extent)")
     p.add_argument("--checkpoint", help="a training workdir or an export file instead of a shipped model")
     p.add_argument("--prior", default=None,
                    help="prior transform for prior-guided models: 'model' (the config's prior model; the "
                         "'objects' model's default), 'fpfh' (FPFH + RANSAC), 'identity', or a file holding a "
                         "4x4 matrix (.npy or text); default: the model config's prior")
+    p.add_argument("--pose", choices=["any", "near"], default=None,
+                   help="any: search the pose when the estimate fits badly (the object model's default: clouds in "
+                        "any pose); near: do not (faster; pairs already within ~45 degrees)")
     p.add_argument("--iterations", type=int, default=None,
                    help="prior-guided passes, each using the previous estimate as prior (default: config)")
+    p.add_argument("--unit", choices=["m", "cm", "mm"], default=None,
+                   help="the scans' length unit (default: inferred from the extent for the scan model)")
     p.add_argument("--voxel-size", type=float, default=None,
-                   help="voxelise both inputs at this size first, in the model's units (after --normalize); use it "
-                        "when the scale check suggests it")
+                   help="voxelise both inputs at this size first, in the model's units (metres for scans; after "
+                        "--normalize for objects); default: the model's voxel for scans denser than it")
     p.add_argument("--normalize", action="store_true",
                    help="object-sized inputs in any unit: move both clouds into the unit sphere (centre and radius "
                         "of the pair) for the model, and report the transform in the input units")
@@ -99,47 +107,22 @@ def _check_args(args) -> None:
         raise ValueError("--model and --checkpoint: give one of them")
     if args.max_points is not None and args.max_points < 16:
         raise ValueError(f"--max-points must be >= 16, got {args.max_points}")
+    if args.voxel_size is not None and not args.voxel_size > 0:
+        raise ValueError(f"--voxel-size must be > 0, got {args.voxel_size}")
+    if args.unit is not None and args.normalize:
+        raise ValueError("--unit and --normalize: give one of them (--normalize moves an object into the unit sphere)")
 
 
-def _model_inputs(args, source, target):
-    """Thinned / normalised clouds for the model, and the normalisation (centre, scale)."""
+def _thinned(args, source, target):
+    """--max-points: a random subset of each cloud for the model."""
     import numpy as np
 
+    if not args.max_points:
+        return source, target
     rng = np.random.default_rng(0)
-    if args.max_points:
-        source = source[np.sort(rng.permutation(len(source))[: args.max_points])]
-        target = target[np.sort(rng.permutation(len(target))[: args.max_points])]
-    centre, scale = np.zeros(3), 1.0
-    if args.normalize:
-        centre = np.concatenate([source, target]).mean(0)
-        scale = 1.0 / max(np.linalg.norm(source - centre, axis=1).max(), np.linalg.norm(target - centre, axis=1).max())
-        source, target = (source - centre) * scale, (target - centre) * scale
-    return source, target, centre, scale
-
-
-def _voxelize_and_warn(args, reg, source, target):
-    import numpy as np
-
-    from psreg_jax.geometry.grid import grid_subsample
-
-    if args.voxel_size:
-        source = np.asarray(grid_subsample(source.astype(np.float32), args.voxel_size), np.float64)
-        target = np.asarray(grid_subsample(target.astype(np.float32), args.voxel_size), np.float64)
-    if not args.no_scale_check:
-        for w in reg.domain_warnings({"source": source, "target": target}):
-            print(f"warning: {w}", file=sys.stderr)
+    source = source[np.sort(rng.permutation(len(source))[: args.max_points])]
+    target = target[np.sort(rng.permutation(len(target))[: args.max_points])]
     return source, target
-
-
-def _to_input_units(result, centre, scale) -> None:
-    """Back to input units: T = N^-1 T_n N with N(x) = (x - centre) * scale."""
-    from psreg_jax.transforms import normalized_frame_transform
-
-    result.transform = normalized_frame_transform(result.transform, centre, scale)
-    result.target_points = result.target_points / scale + centre
-    result.source_points = result.source_points / scale + centre
-    if result.prior_transform is not None:
-        result.prior_transform = normalized_frame_transform(result.prior_transform, centre, scale)
 
 
 def _write_outputs(args, reg, result, source, target, model_view) -> None:
@@ -176,35 +159,46 @@ def _write_outputs(args, reg, result, source, target, model_view) -> None:
 def run(args) -> int:
     import numpy as np
 
-    from psreg_jax.io import load_points
-    from psreg_jax.transforms import to_normalized_frame
+    from psreg_jax.input_setup import choose_input_setup, choose_model
+    from psreg_jax.io import check_points, load_points
 
     _check_args(args)
-    source_full = load_points(args.source, "source")
-    target_full = load_points(args.target, "target")
-    source, target, centre, scale = _model_inputs(args, source_full, target_full)
+    source_full = check_points(load_points(args.source, "source"), "source")
+    target_full = check_points(load_points(args.target, "target"), "target")
+    source, target = _thinned(args, source_full, target_full)
     prior = _prior(args.prior)
-    from psreg_jax.api import Registrar  # imports jax: after the cheap checks
+    model = args.model
+    if model is None and args.checkpoint is None:
+        model = choose_model(source, target, unit=args.unit, normalize=args.normalize)
+    from psreg_jax.api import input_voxel, load_registrar  # imports jax: after the cheap checks
     from psreg_jax.compile_cache import enable_compile_cache
 
     enable_compile_cache(args.compile_cache)
-    reg = Registrar.load(args.checkpoint, model=args.model)
-    source, target = _voxelize_and_warn(args, reg, source, target)
-    if args.normalize and isinstance(prior, np.ndarray):  # a given prior is in input units
-        prior = to_normalized_frame(prior, centre, scale)
-    result = reg.register_arrays(target, source, prior=prior, iterations=args.iterations)
-    model_view = (target, source, result.prior_transform, result.transform)  # for the expert picture
-    if args.normalize:
-        _to_input_units(result, centre, scale)
+    reg = load_registrar(args.checkpoint, model, args.pose)
+    setup = choose_input_setup(source, target, model=reg.info.get("model", "checkpoint"),
+                               model_voxel=input_voxel(reg), unit=args.unit,
+                               voxel_size=args.voxel_size, normalize=args.normalize, infer="model" in reg.info)
+    print(setup.summary())
+    for note in setup.notes:
+        print(f"warning: {note}", file=sys.stderr)
+    src_m, tgt_m = setup.to_model(source), setup.to_model(target)
+    if not args.no_scale_check:
+        for w in reg.domain_warnings({"source": src_m, "target": tgt_m}):
+            print(f"warning: {w}", file=sys.stderr)
+    result = reg.register_with_setup(target, source, setup, prior=prior, iterations=args.iterations)
+    model_view = (tgt_m, src_m, setup.transform_to_model(result.prior_transform)
+                  if result.prior_transform is not None else None, setup.transform_to_model(result.transform))
     _write_outputs(args, reg, result, source_full, target_full, model_view)
     np.set_printoptions(precision=6, suppress=True)
     if reg.info.get("description"):
         print(f"model: {reg.info['description']}")
     print(f"transform (source -> target):\n{result.transform}")
+    margin = "" if result.margin != result.margin else f"  margin: {result.margin:.3f}"
     print(f"valid: {result.valid}  correspondences: {len(result.scores)}  inlier ratio: {result.inlier_ratio:.3f}  "
-          f"time: {result.timings['total']:.2f} s")
+          f"fitness: {result.fitness:.3f}{margin}  time: {result.timings['total']:.2f} s")
     if not result.valid:
-        print("warning: too few correspondences for a reliable estimate", file=sys.stderr)
+        print("warning: the estimate is not reliable (too few correspondences, or a fitness / margin below the "
+              "model's calibrated thresholds)", file=sys.stderr)
     return 0
 
 

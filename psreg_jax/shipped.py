@@ -58,6 +58,9 @@ class ShippedModel:
     summary: str
     domain: Domain
     how_to_get: str = ""  # what to do when the weights are not in the package
+    input_voxel: float | None = None  # the voxel its training inputs were voxelised at (None: not voxelised)
+    # how `register` runs it, over the config stored with the weights ("prior.select=fitness", ...)
+    inference: tuple[str, ...] = ()
 
     @property
     def path(self) -> pathlib.Path:
@@ -76,7 +79,9 @@ SHIPPED_MODELS: dict[str, ShippedModel] = {
     "objects": ShippedModel(
         "objects", "objects.psreg",
         "PSReg trained on real CAD shapes (furniture + robot links) in the unit sphere, 717-point crops",
-        _OBJECTS),
+        _OBJECTS,
+        # clouds in any pose: a pose search when the estimate fits badly (experiments/results/any_pose.md)
+        inference=("prior.fallback=search",)),
     "scans": ShippedModel(
         "scans", "scans.psreg",
         "PSReg for scan fragments in metres at 2.5 cm voxels, fine-tuned from 'objects' on 1 m crops of real scans",
@@ -84,7 +89,10 @@ SHIPPED_MODELS: dict[str, ShippedModel] = {
                spacing=(0.014, 0.13)),
         how_to_get="the package was installed without it; train it with `python -m psreg_jax.train "
                    "--config=configs/scans.py --workdir=runs/scans` (about 1.5 h on 2 CPU cores) and pass "
-                   "checkpoint='runs/scans'"),
+                   "checkpoint='runs/scans'", input_voxel=0.025,
+        # chosen on the rendered rooms' validation pairs (experiments/results/any_pose.md): FPFH with
+        # pose-independent normals as the prior, and the fittest of the prior and the passes
+        inference=("prior.select=fitness", "eval.fpfh_orient=centroid")),
     "objects_geotransformer": ShippedModel(
         "objects_geotransformer", "objects_geotransformer.psreg",
         "GeoTransformer (no prior) on the same real CAD shapes: the first model, whose estimate is the "

@@ -53,20 +53,22 @@ def score(summary: dict) -> tuple[float, float]:
 
 
 def sweep_fpfh(cfg: Config, samples: list[dict], voxels, normal_factors=NORMAL_FACTORS,
-               feature_factors=FEATURE_FACTORS, progress=None) -> list[dict]:
-    """One row per setting: {voxel, normal_factor, feature_factor, summary}."""
+               feature_factors=FEATURE_FACTORS, progress=None, orients=("none",)) -> list[dict]:
+    """One row per setting: {voxel, normal_factor, feature_factor, [orient,] summary}."""
     e, rows = cfg.eval, []
-    for voxel, nf, ff in itertools.product(voxels, normal_factors, feature_factors):
+    for voxel, nf, ff, orient in itertools.product(voxels, normal_factors, feature_factors, orients):
         pair_rows = []
         for s in samples:
             t0 = time.perf_counter()
             t = baselines.fpfh_ransac(s["ref_points"], s["src_points"], voxel, e.ransac_iterations,
-                                      e.ransac_confidence, 0, nf, ff)
+                                      e.ransac_confidence, 0, nf, ff, orient)
             pair_rows.append(pair_row(cfg, BASELINES["fpfh_ransac"], t, s, time.perf_counter() - t0))
             if progress is not None:
                 progress.update(1)
-        rows.append({"voxel": voxel, "normal_factor": nf, "feature_factor": ff,
-                     "summary": summarize(pair_rows, cfg.data.kind)})
+        row = {"voxel": voxel, "normal_factor": nf, "feature_factor": ff}
+        if len(orients) > 1:
+            row["orient"] = orient
+        rows.append({**row, "summary": summarize(pair_rows, cfg.data.kind)})
     return rows
 
 
@@ -108,20 +110,24 @@ def load_samples(cfg: Config, split: str, max_pairs: int | None) -> list[dict]:
     return [source[int(i)] for i in idx]
 
 
+def _fmt(v) -> str:
+    return v if isinstance(v, str) else f"{v:g}"
+
+
 def table(rows: list[dict], keys: list[str]) -> str:
     kind_rate = "rr" if "rr" in rows[0]["summary"] else "success_rate"
     lines = ["| " + " | ".join(keys) + f" | {kind_rate} | RRE median | RTE median | s/pair |",
              "|---" * (len(keys) + 4) + "|"]
     for r in rows:
         s = r["summary"]
-        lines.append("| " + " | ".join(f"{r[k]:g}" for k in keys) + f" | {100 * s[kind_rate]:.1f} % | "
+        lines.append("| " + " | ".join(_fmt(r[k]) for k in keys) + f" | {100 * s[kind_rate]:.1f} % | "
                      f"{s['rre_median']:.2f} | {s['rte_median']:.4f} | {s['time_s_mean']:.2f} |")
     return "\n".join(lines)
 
 
 def run_sweep(cfg: Config, split: str | None = None, max_pairs: int | None = 40, voxels=None, registrar=None,
               distances=None, progress: bool = True, normal_factors=NORMAL_FACTORS,
-              feature_factors=FEATURE_FACTORS) -> dict:
+              feature_factors=FEATURE_FACTORS, orients=("none",)) -> dict:
     split = validation_split(cfg, split)
     samples = load_samples(cfg, split, max_pairs)
     voxels = tuple(voxels or default_voxels(cfg))
@@ -129,13 +135,15 @@ def run_sweep(cfg: Config, split: str | None = None, max_pairs: int | None = 40,
     if progress:
         from tqdm.auto import tqdm
 
-        total = len(samples) * len(voxels) * len(normal_factors) * len(feature_factors)
+        total = len(samples) * len(voxels) * len(normal_factors) * len(feature_factors) * len(orients)
         bar = tqdm(total=total, desc=f"FPFH sweep on {split}", unit="run", dynamic_ncols=True)
-    fpfh_rows = sweep_fpfh(cfg, samples, voxels, normal_factors, feature_factors, progress=bar)
+    fpfh_rows = sweep_fpfh(cfg, samples, voxels, normal_factors, feature_factors, progress=bar, orients=orients)
     chosen = best(fpfh_rows)
     out = {"config": cfg.name, "split": split, "pairs": len(samples), "fpfh": fpfh_rows,
            "chosen": {"fpfh_voxel": chosen["voxel"], "fpfh_normal_factor": chosen["normal_factor"],
                       "fpfh_feature_factor": chosen["feature_factor"]}}
+    if "orient" in chosen:
+        out["chosen"]["fpfh_orient"] = chosen["orient"]
     if registrar is not None:
         distances = tuple(distances or RANSAC_DISTANCES)
         ransac_rows = sweep_ransac_distance(cfg, registrar, samples, distances)
@@ -143,7 +151,7 @@ def run_sweep(cfg: Config, split: str | None = None, max_pairs: int | None = 40,
         out["chosen"]["ransac_distance"] = best(ransac_rows)["distance"]
     if bar is not None:
         bar.close()
-    out["overrides"] = " ".join(f"--config.eval.{k}={v:g}" for k, v in out["chosen"].items())
+    out["overrides"] = " ".join(f"--config.eval.{k}={_fmt(v)}" for k, v in out["chosen"].items())
     return out
 
 
@@ -159,6 +167,8 @@ def main(argv=None) -> int:
                                          "objects 0.025,0.035,0.05,0.07)")
     parser.add_argument("--normal-factors", default="2,3", help="normal radii in voxels (default 2,3)")
     parser.add_argument("--feature-factors", default="5,8", help="FPFH radii in voxels (default 5,8)")
+    parser.add_argument("--orients", default="none", help="FPFH normal orientations to try: none, centroid "
+                                                          "(default none)")
     parser.add_argument("--workdir", help="a training run: also tune RANSAC on its correspondences")
     parser.add_argument("--checkpoint", help="an export file instead of --workdir")
     parser.add_argument("--model", choices=list(SHIPPED_MODELS), help="a shipped model instead of --workdir")
@@ -176,14 +186,19 @@ def main(argv=None) -> int:
 
             registrar = Registrar.load(args.checkpoint or args.workdir, model=args.model).with_config(cfg)
         floats = lambda text: tuple(float(v) for v in text.split(","))  # noqa: E731
+        orients = tuple(args.orients.split(","))
+        for o in orients:
+            if o not in baselines.NORMAL_ORIENTATIONS:
+                raise ValueError(f"--orients: {o!r} is not one of {', '.join(baselines.NORMAL_ORIENTATIONS)}")
         res = run_sweep(cfg, args.split, args.max_pairs, voxels, registrar, None, True,
-                        floats(args.normal_factors), floats(args.feature_factors))
+                        floats(args.normal_factors), floats(args.feature_factors), orients)
         print(f"FPFH + RANSAC on {res['split']} ({res['pairs']} pairs):")
-        print(table(res["fpfh"], ["voxel", "normal_factor", "feature_factor"]))
+        print(table(res["fpfh"], ["voxel", "normal_factor", "feature_factor"] + (["orient"] if len(orients) > 1
+                                                                                  else [])))
         if "ransac" in res:
             print("\nRANSAC on the model's correspondences:")
             print(table(res["ransac"], ["distance"]))
-        print("\nchosen: " + ", ".join(f"{k} = {v:g}" for k, v in res["chosen"].items()))
+        print("\nchosen: " + ", ".join(f"{k} = {_fmt(v)}" for k, v in res["chosen"].items()))
         print(f"apply with: {res['overrides']}")
         if args.out:
             pathlib.Path(args.out).write_text(json.dumps(res, indent=1))

@@ -262,3 +262,60 @@ def test_an_interrupted_evaluation_resumes_pair_by_pair_to_the_same_rows(modelne
     calls["n"] = 10
     run_evaluation(c, None, tmp_path / "resumed", **kw)
     assert calls["n"] == 15
+
+
+def test_fpfh_with_normals_towards_the_centroid_does_not_depend_on_the_pose():
+    """orient='centroid': the same cloud turned anywhere gets the same FPFH features (the voxel is far
+    below the spacing, so the grid keeps every point); Open3D's own normal signs change with the pose."""
+    from scipy.spatial.transform import Rotation
+
+    from psreg_jax import baselines
+
+    rng = np.random.default_rng(0)
+    u, v = rng.uniform(0, 2 * np.pi, (2, 1500))
+    pts = np.stack([(0.7 + 0.25 * np.cos(v)) * np.cos(u), (0.7 + 0.25 * np.cos(v)) * np.sin(u), 0.25 * np.sin(v)], 1)
+    pts = pts[pts[:, 0] < 0.4]  # a partial view
+    r = Rotation.from_euler("xyz", [100, -40, 150], degrees=True).as_matrix()
+    from scipy.spatial import cKDTree
+
+    feats = {}
+    for orient in ("none", "centroid"):
+        pa, fa = baselines.fpfh_features(pts, 1e-4, 1000.0, 2000.0, orient)
+        pb, fb = baselines.fpfh_features(pts @ r.T + 0.3, 1e-4, 1000.0, 2000.0, orient)
+        back = (np.asarray(pb.points) - 0.3) @ r  # the voxel grid reorders the points: match them
+        d, idx = cKDTree(back).query(np.asarray(pa.points))
+        assert d.max() < 1e-9
+        # per point, the largest bin difference (of histograms summing to 300): its median
+        feats[orient] = np.median(np.abs(np.asarray(fa.data) - np.asarray(fb.data)[:, idx]).max(0))
+    # centroid: equal but for the few points whose normal is perpendicular to the centroid's direction
+    assert feats["centroid"] < 1.0 and feats["none"] > 10.0, feats
+    with pytest.raises(ValueError, match="orient must be one of"):
+        baselines.fpfh_features(pts, 0.05, orient="outward")
+
+
+def test_confidence_calibration_chooses_on_validation_rows_only(tmp_path, capsys):
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
+    import calibrate_confidence
+
+    rng = np.random.default_rng(0)
+    lines = []
+    for i in range(200):
+        ok = bool(i % 2)
+        fit = float(np.clip(rng.normal(0.7 if ok else 0.4, 0.08), 0, 1))
+        lines.append(json.dumps({"digest": "d", "pair": i, "rows": [
+            {"method": "m (LGR)", "success": ok, "fitness": fit, "margin": float("nan")},
+            {"method": "m (RANSAC 50k)", "success": ok}]}))
+    val = tmp_path / "furniture_val.jsonl"
+    val.write_text("\n".join(lines) + "\n")
+    assert calibrate_confidence.main([str(val), "--json"]) == 0
+    table = json.loads(capsys.readouterr().out)
+    chosen = [r for r in table if r["chosen"]]
+    assert len(chosen) == 1 and chosen[0]["false_accept"] <= 0.1 and 0.45 <= chosen[0]["min_fitness"] <= 0.65
+    lower = [r for r in table if r["min_fitness"] < chosen[0]["min_fitness"]]
+    assert all(r["false_accept"] > 0.1 for r in lower)  # the smallest threshold that meets the bound
+    with pytest.raises(SystemExit, match="margin"):
+        calibrate_confidence.main([str(val), "--score", "margin"])  # no pose search: no margins
+    test = tmp_path / "furniture_test.jsonl"
+    test.write_text(val.read_text())
+    with pytest.raises(SystemExit, match="test split"):
+        calibrate_confidence.main([str(test)])

@@ -153,3 +153,34 @@ def test_training_keep_ratio_mix_draws_per_pair_and_leaves_evaluation_alone(mode
     assert make_source(cfg, "test", train=False).protocol.p_keep_choices == ()
     with pytest.raises(ValueError, match="train_p_keep_choices"):
         translate(config_with("data.train_p_keep_choices=(0.0,)"))
+
+
+@pytest.mark.parametrize("name", ["rpmnet", "geotransformer"])
+def test_any_pose_draws_cover_so3_and_the_paper_pose_is_unchanged(name):
+    from psreg_jax.metrics import rotation_error_deg
+
+    raw = _sphere_shape(np.random.default_rng(0))
+    # modelnet45 draws what the Euler-angle protocol always drew (same generator stream)
+    a, b = np.random.default_rng(5), np.random.default_rng(5)
+    old = make_pair(raw, ModelNetProtocol(name=name), a)
+    new = make_pair(raw, ModelNetProtocol(name=name, pose="modelnet45"), b)
+    for k in ("ref_points", "src_points", "transform"):
+        np.testing.assert_array_equal(old[k], new[k])
+    rng = np.random.default_rng(3)
+    proto = ModelNetProtocol(name=name, pose="so3", noise_sigma=0.0)
+    angles, axes = [], []
+    for _ in range(300):
+        s = make_pair(raw, proto, rng)
+        r = s["transform"][:3, :3]
+        angles.append(rotation_error_deg(r, np.eye(3)))
+        rv = Rotation.from_matrix(r).as_rotvec()
+        axes.append(rv / np.linalg.norm(rv))
+        back = s["src_points"] @ r.T + s["transform"][:3, 3]
+        from scipy.spatial import cKDTree
+        assert cKDTree(s["raw_points"]).query(back)[0].max() < 1e-6
+    angles, axes = np.array(angles), np.array(axes)
+    # uniform on SO(3): angle density (1 - cos a) / pi, mean pi / 2 + 2 / pi = 126.5 deg
+    assert abs(angles.mean() - 126.5) < 5.0 and angles.max() > 170 and (angles > 90).mean() > 0.75
+    assert np.abs(axes.mean(0)).max() < 0.15  # axes spread over the sphere
+    with pytest.raises(ValueError, match="unknown pose 'any'"):
+        ModelNetProtocol(pose="any")

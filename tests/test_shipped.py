@@ -109,7 +109,7 @@ def test_protocol_crops_of_unit_sphere_shapes_are_inside_the_objects_domain():
 
 def test_api_and_cli_warn_outside_the_domain(tmp_path):
     from psreg_jax.api import _domain_warnings
-    from psreg_jax.register import _voxelize_and_warn, build_parser
+    from psreg_jax.register import build_parser, run
 
     reg = Registrar.load(model="objects")
     room = _sparse_scan()
@@ -118,14 +118,18 @@ def test_api_and_cli_warn_outside_the_domain(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         _domain_warnings(reg, _object(1), _object(2))
-    args = build_parser().parse_args(["a.npy", "b.npy"])
+    np.save(tmp_path / "a.npy", room)
+    np.save(tmp_path / "b.npy", _object())
+    args = build_parser().parse_args([str(tmp_path / "a.npy"), str(tmp_path / "b.npy"), "--model", "objects",
+                                      "--iterations", "1"])
     import contextlib
     import io
 
-    err = io.StringIO()
-    with contextlib.redirect_stderr(err):
-        _voxelize_and_warn(args, reg, room, _object())
-    assert err.getvalue().count("warning:") == 1 and "source: point spacing" in err.getvalue()
+    err, out = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
+        run(args)
+    assert err.getvalue().count("warning: source") == 1 and "source: point spacing" in err.getvalue()
+    assert "setup: model objects; unit unit sphere" in out.getvalue()
 
 
 def test_cli_model_flag_errors(tmp_path):
@@ -205,3 +209,20 @@ def test_a_geotransformer_model_can_start_from_the_psreg_weights_it_shares():
     unrelated = jax.tree.map(lambda s: np.zeros((3, 3, 3, 3, 3), s.dtype), expected_variables(other))
     with pytest.raises(CheckpointError, match="shares no parameter"):
         pretrained_variables("objects", unrelated, partial=True)
+
+
+def test_how_the_package_runs_its_models_and_the_pose_switch():
+    from psreg_jax.api import with_pose
+
+    objects = Registrar.load(model="objects")
+    assert objects.config.prior.fallback == "search" and objects.info["inference"] == ["prior.fallback=search"]
+    near = with_pose(objects, "near")
+    assert near.config.prior.fallback == "none" and near.variables is objects.variables
+    assert with_pose(objects, "any") is objects and with_pose(objects, None) is objects
+    with pytest.raises(ValueError, match="pose 'sideways'"):
+        with_pose(objects, "sideways")
+    # loaded from its file rather than by name: the config stored with the weights, unchanged
+    assert Registrar.load(shipped.SHIPPED_MODELS["objects"].path).config.prior.fallback == "none"
+    if shipped.SHIPPED_MODELS["scans"].path.is_file():
+        scans = Registrar.load(model="scans")
+        assert scans.config.prior.select == "fitness" and scans.config.eval.fpfh_orient == "centroid"

@@ -217,3 +217,86 @@ def test_prior_sources_by_name(tiny):
         reg.prior_source("file")
     with pytest.raises(ValueError, match="got 'bogus'"):
         reg.prior_source("bogus")
+
+
+def _with_prior(c, **kw):
+    c = c.copy_and_resolve_references()
+    for k, v in kw.items():
+        c.prior[k] = v
+    return c
+
+
+def test_fitness_selection_returns_the_candidate_that_fits_best(tiny):
+    from psreg_jax.confidence import AlignmentFitness
+
+    _, variables, c = tiny
+    ref, src, t = fragment_pair(1500, seed=5)
+    fit = AlignmentFitness(ref, src)
+    assert fit(t) > 0.3 and fit(np.eye(4)) < 0.5 * fit(t)
+    last = psreg_jax.register(src, ref, params=variables, config=_with_prior(c), prior=t, iterations=2)
+    best = psreg_jax.register(src, ref, params=variables, config=_with_prior(c, select="fitness"), prior=t,
+                              iterations=2)
+    assert last.chosen == "pass 2" and best.chosen in ("prior", "pass 1", "pass 2")
+    assert best.fitness == pytest.approx(fit(best.transform))
+    assert best.fitness >= max(fit(t), last.fitness) - 1e-9
+    if best.chosen == "prior":
+        np.testing.assert_array_equal(best.transform, t)
+    assert json.loads(json.dumps(best.to_json()))["chosen"] == best.chosen
+
+
+def test_canonical_frame_makes_the_input_pose_irrelevant(tiny):
+    """prior.canonical: the model sees the source moved by the prior, so the same pair in another
+    pose with the prior moved along gives the same relative estimate."""
+    from scipy.spatial.transform import Rotation
+
+    _, variables, c = tiny
+    ref, src, t = fragment_pair(1500, seed=5)
+    noisy = t.copy()
+    noisy[:3, :3] = Rotation.from_rotvec([0.05, -0.03, 0.02]).as_matrix() @ t[:3, :3]
+    cfg = _with_prior(c, canonical=True)
+    results = []
+    for seed in range(3):
+        pose = np.eye(4)
+        pose[:3, :3] = Rotation.random(random_state=seed).as_matrix()
+        pose[:3, 3] = [seed, -seed, 0.5]
+        moved = src @ pose[:3, :3].T + pose[:3, 3]
+        prior = noisy @ np.linalg.inv(pose)  # the same prior for the moved source
+        r = psreg_jax.register(moved, ref, params=variables, config=cfg, prior=prior, iterations=2)
+        results.append(r.transform @ pose)  # the estimate for the original source
+        from scipy.spatial import cKDTree
+
+        assert cKDTree(moved).query(r.source_points)[0].max() < 0.05  # correspondences in the input frame
+    for other in results[1:]:
+        np.testing.assert_allclose(other, results[0], atol=1e-3)
+
+
+def test_a_wrong_pose_is_reported_invalid_below_the_calibrated_fitness(tiny):
+    _, variables, c = tiny
+    ref, src, t = fragment_pair(1500, seed=5)
+    cfg = _with_prior(c, select="fitness")
+    cfg.eval.min_fitness = 0.5
+    wrong = np.eye(4)  # the source was moved by a random motion: identity is a wrong pose
+    bad = psreg_jax.register(src, ref, params=variables, config=cfg, prior=wrong, iterations=1)
+    good = psreg_jax.register(src, ref, params=variables, config=cfg, prior=t, iterations=1)
+    assert bad.fitness < 0.5 and not bad.valid
+    assert good.fitness >= 0.5 and good.valid and good.chosen == "prior"
+
+
+def test_search_tie_prefers_the_smallest_motion_among_equal_fits():
+    from scipy.spatial.transform import Rotation
+
+    from psreg_jax.confidence import fitness_margin, select_by_fitness
+
+    def turn(deg):
+        t = np.eye(4)
+        t[:3, :3] = Rotation.from_euler("z", deg, degrees=True).as_matrix()
+        return t
+
+    cands = [("flip", turn(170)), ("near", turn(10)), ("quarter", turn(90))]
+    fit = {170: 0.80, 10: 0.77, 90: 0.50}
+    score = lambda t: fit[int(round(Rotation.from_matrix(t[:3, :3]).magnitude() * 180 / np.pi))]  # noqa: E731
+    assert select_by_fitness(cands, score)[0] == 0
+    assert select_by_fitness(cands, score, tie=0.05)[0] == 1  # within 0.05 of the best: the smaller turn
+    assert select_by_fitness(cands, score, tie=0.01)[0] == 0
+    best, scores = select_by_fitness(cands, score)
+    assert fitness_margin(cands, scores, best) == pytest.approx(0.80 - 0.77)  # the flip vs the other pose

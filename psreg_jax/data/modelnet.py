@@ -24,6 +24,21 @@ from psreg_jax.transforms import apply_transform_np
 ASYMMETRIC_EXCLUDED = (5, 6, 9, 10, 15, 19, 34, 37)  # bottle bowl cone cup flower_pot lamp tent vase
 
 
+POSES = ("modelnet45", "so3")
+
+
+def draw_rotation(protocol: "ModelNetProtocol", rng: np.random.Generator, order: str) -> np.ndarray:
+    """[3, 3]: Euler angles uniform in [0, rotation_deg] (`order`: the protocol's convention), or
+    uniform on SO(3) for pose so3."""
+    if protocol.pose == "so3":
+        return Rotation.random(random_state=rng).as_matrix()
+    ang = rng.uniform(size=3) * np.deg2rad(protocol.rotation_deg)
+    if order == "xyz":
+        return (Rotation.from_euler("x", ang[0]).as_matrix() @ Rotation.from_euler("y", ang[1]).as_matrix()
+                @ Rotation.from_euler("z", ang[2]).as_matrix())
+    return Rotation.from_euler(order, ang).as_matrix()
+
+
 @dataclasses.dataclass(frozen=True)
 class ModelNetProtocol:
     """One registration protocol; defaults are RPM-Net/Predator's ModelNet (p_keep 0.7)."""
@@ -34,6 +49,9 @@ class ModelNetProtocol:
     p_keep_choices: tuple[float, ...] = ()
     num_points: int = 717
     rotation_deg: float = 45.0
+    # modelnet45: the source turned by Euler angles of at most rotation_deg (the papers' protocol);
+    # so3: a rotation uniform on SO(3) (any pose)
+    pose: str = "modelnet45"
     translation: float = 0.5
     noise_sigma: float = 0.01
     noise_clip: float = 0.05
@@ -41,6 +59,8 @@ class ModelNetProtocol:
     def __post_init__(self):
         if self.name not in ("rpmnet", "geotransformer"):
             raise ValueError(f"unknown ModelNet protocol {self.name!r} (rpmnet | geotransformer)")
+        if self.pose not in POSES:
+            raise ValueError(f"unknown pose {self.pose!r} ({' | '.join(POSES)})")
         if not all(0.0 < p <= 1.0 for p in (*self.p_keep, *self.p_keep_choices)):
             raise ValueError(f"p_keep must lie in (0, 1], got {self.p_keep} / choices {self.p_keep_choices}")
 
@@ -142,17 +162,14 @@ def make_pair(raw: np.ndarray, protocol: ModelNetProtocol, rng: np.random.Genera
     if protocol.name == "rpmnet":
         ref = raw[crop_rpmnet(raw, p_keep[1], rng)]
         src = raw[crop_rpmnet(raw, p_keep[0], rng)]
-        ang = rng.uniform(size=3) * np.deg2rad(protocol.rotation_deg)
-        r = (Rotation.from_euler("x", ang[0]).as_matrix() @ Rotation.from_euler("y", ang[1]).as_matrix()
-             @ Rotation.from_euler("z", ang[2]).as_matrix())
+        r = draw_rotation(protocol, rng, "xyz")
         t = rng.uniform(-protocol.translation, protocol.translation, 3)
         src = apply_transform_np(src, _rigid(r, t))
         gt = np.linalg.inv(_rigid(r, t))  # source -> reference
     else:
         raw = raw - raw.mean(0)
         raw = raw / np.linalg.norm(raw, axis=1).max()
-        ang = rng.uniform(size=3) * np.deg2rad(protocol.rotation_deg)
-        r = Rotation.from_euler("zyx", ang).as_matrix()
+        r = draw_rotation(protocol, rng, "zyx")
         t = rng.uniform(-protocol.translation, protocol.translation, 3)
         gt = _rigid(r, t)  # T maps src -> ref; src = T^-1 raw
         src_full = (raw - t) @ r

@@ -34,7 +34,7 @@ def protocol(c: Config, train: bool = False):
 
     choices = tuple(c.data.train_p_keep_choices) if train else ()
     return ModelNetProtocol(name=c.data.protocol, p_keep=tuple(c.data.p_keep), p_keep_choices=choices,
-                            num_points=c.data.num_points, rotation_deg=c.data.rotation_deg)
+                            num_points=c.data.num_points, rotation_deg=c.data.rotation_deg, pose=c.data.pose)
 
 
 def make_source(c: Config, split: str | None = None, train: bool = True):

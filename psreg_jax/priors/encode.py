@@ -58,6 +58,21 @@ class PriorConfig:
     iterations: int = 1  # passes at evaluation; PEAL/PSReg: 7 (the prior + 6 updates)
     safeguard_min_points: int = 50  # training: fewer prior point matches -> use the ground truth
     safeguard_radius: float = 0.0375
+    # evaluation: run the model on the source moved by the prior (a rotation-variant network then sees
+    # nearly aligned clouds whatever the input pose); the estimate is composed back
+    canonical: bool = False
+    # evaluation: which estimate a registration returns: the last pass's (last), or the one of the
+    # prior and the passes that puts the most source points on the target surface (fitness)
+    select: str = "last"
+    # evaluation: when the chosen estimate's fitness is below fallback_below, search the pose
+    # (Registrar.pose_search: FPFH with pose-independent normals and the prior model over the
+    # rotations of search_group, scipy's T 12 | O 24 | I 60), run the passes from the best in the
+    # canonical frame, and return the fittest of every estimate (search: any input pose)
+    fallback: str = "none"
+    fallback_below: float = 0.6
+    search_group: str = "O"
+    # after a search: of the estimates within search_tie of the best fitness, the smallest rotation
+    search_tie: float = 0.0
 
     def __post_init__(self):
         w = "prior."
@@ -74,6 +89,11 @@ class PriorConfig:
         checks.integer_at_least(w + "iterations", self.iterations, 1)
         checks.integer_at_least(w + "safeguard_min_points", self.safeguard_min_points, 0)
         checks.positive(w + "safeguard_radius", self.safeguard_radius)
+        checks.choice(w + "select", self.select, ("last", "fitness"))
+        checks.choice(w + "fallback", self.fallback, ("none", "search"))
+        checks.fraction(w + "fallback_below", self.fallback_below)
+        checks.choice(w + "search_group", self.search_group, ("T", "O", "I"))
+        checks.fraction(w + "search_tie", self.search_tie)
 
 
 def prior_arrays(pair, prior_transform, config: PriorConfig = PriorConfig()) -> dict:

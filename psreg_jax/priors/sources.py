@@ -70,15 +70,15 @@ class FPFHRansacPrior:
     """Open3D FPFH + RANSAC feature matching (the classical baseline)."""
 
     def __init__(self, voxel_size: float = 0.05, max_iterations: int = 50000, confidence: float = 0.999,
-                 seed: int = 0, normal_factor: float = 2.0, feature_factor: float = 5.0):
+                 seed: int = 0, normal_factor: float = 2.0, feature_factor: float = 5.0, orient: str = "none"):
         self.voxel_size, self.max_iterations, self.confidence, self.seed = voxel_size, max_iterations, confidence, seed
-        self.normal_factor, self.feature_factor = normal_factor, feature_factor
+        self.normal_factor, self.feature_factor, self.orient = normal_factor, feature_factor, orient
 
     def __call__(self, ref, src, **_):
         from psreg_jax.baselines import fpfh_ransac
 
         return fpfh_ransac(ref, src, self.voxel_size, self.max_iterations, self.confidence, self.seed,
-                           self.normal_factor, self.feature_factor)
+                           self.normal_factor, self.feature_factor, self.orient)
 
 
 class ModelPrior:
@@ -120,7 +120,8 @@ def make_prior_source(name, config=None) -> Callable:
     if name == "fpfh":
         e = getattr(config, "eval", None)
         return FPFHRansacPrior(0.05) if e is None else FPFHRansacPrior(
-            e.fpfh_voxel, e.ransac_iterations, e.ransac_confidence, 0, e.fpfh_normal_factor, e.fpfh_feature_factor)
+            e.fpfh_voxel, e.ransac_iterations, e.ransac_confidence, 0, e.fpfh_normal_factor, e.fpfh_feature_factor,
+            e.fpfh_orient)
     if name == "file":
         if config is None or not config.prior.file_root:
             raise ValueError("prior 'file' needs prior.file_root (a folder of <scene>/<i>_<j>.npz)")

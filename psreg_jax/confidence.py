@@ -1,0 +1,66 @@
+"""How far to trust an estimate, from the clouds alone (NumPy, outside jit).
+
+    fit = AlignmentFitness(target, source)        # a KD-tree of the target, built once
+    fit(transform)                                # fraction of source points on the target surface
+
+`fitness` is the fraction of (up to `max_points`) source points whose nearest target point lies
+within `radius` once moved by the estimate: about the overlap ratio for a right estimate, less for
+a wrong one. `radius` defaults to 1.5x the larger median point spacing of the two clouds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class AlignmentFitness:
+    def __init__(self, target: np.ndarray, source: np.ndarray, radius: float | None = None,
+                 max_points: int = 4096, seed: int = 0):
+        from scipy.spatial import cKDTree
+
+        from psreg_jax.io import median_spacing
+
+        target, source = np.asarray(target, np.float64), np.asarray(source, np.float64)
+        if radius is None:
+            radius = 1.5 * max(median_spacing(target), median_spacing(source))
+        self.radius = float(radius)
+        rng = np.random.default_rng(seed)
+        self.source = source if len(source) <= max_points else source[rng.choice(len(source), max_points, replace=False)]
+        self.tree = cKDTree(target)
+
+    def __call__(self, transform: np.ndarray) -> float:
+        t = np.asarray(transform, np.float64)
+        moved = self.source @ t[:3, :3].T + t[:3, 3]
+        d = self.tree.query(moved, k=1, distance_upper_bound=self.radius)[0]
+        return float(np.mean(np.isfinite(d)))
+
+
+def select_by_fitness(candidates: list[tuple[str, np.ndarray]], fitness: AlignmentFitness,
+                      tie: float = 0.0) -> tuple[int, list[float]]:
+    """Index of the candidate (name, transform) with the highest fitness (ties: the later one), and
+    every candidate's fitness. tie > 0: of the candidates within `tie` of the best fitness, the one
+    that turns the source least (a symmetric shape fits several poses equally; the smallest motion
+    is the likelier one for clouds that were roughly aligned to begin with)."""
+    from psreg_jax.metrics import rotation_error_deg
+
+    scores = [fitness(t) for _, t in candidates]
+    best = max(range(len(candidates)), key=lambda i: (scores[i], i))
+    if tie > 0:
+        pool = [i for i in range(len(candidates)) if scores[i] >= scores[best] - tie]
+        best = min(pool, key=lambda i: (rotation_error_deg(candidates[i][1][:3, :3], np.eye(3)), -i))
+    return best, scores
+
+
+DISTINCT_DEG = 30.0
+
+
+def fitness_margin(candidates: list[tuple[str, np.ndarray]], scores: list[float], best: int,
+                   distinct_deg: float = DISTINCT_DEG) -> float:
+    """How much better the chosen candidate fits than the best one that is a different pose (its
+    rotation more than distinct_deg away): near 0 for a symmetric or ambiguous shape, where another
+    pose fits as well; the chosen fitness itself when no candidate disagrees."""
+    from psreg_jax.metrics import rotation_error_deg
+
+    r_best = candidates[best][1][:3, :3]
+    far = [s for (_, t), s in zip(candidates, scores) if rotation_error_deg(t[:3, :3], r_best) > distinct_deg]
+    return float(scores[best] - max(far, default=0.0))

@@ -1,0 +1,56 @@
+"""Clouds in any pose: the default register's pose search."""
+
+import warnings
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from psreg_jax.data.modelnet import ModelNetProtocol, make_pair
+from psreg_jax.metrics import rotation_error_deg
+
+
+def asymmetric_object(n=2048, seed=0):
+    """A desk-like assembly of boxes (no symmetry), surface-sampled, in the unit sphere."""
+    rng = np.random.default_rng(seed)
+    boxes = [((0, 0, 0.7), (1.2, 0.6, 0.05)), ((-0.55, 0, 0.35), (0.05, 0.55, 0.7)),
+             ((0.35, 0.0, 0.3), (0.45, 0.55, 0.6)), ((-0.3, 0.2, 0.95), (0.08, 0.08, 0.5)),
+             ((-0.3, 0.2, 1.2), (0.3, 0.2, 0.04))]
+    areas = [2 * (s[0] * s[1] + s[1] * s[2] + s[0] * s[2]) for _, s in boxes]
+    pts = []
+    for (c, s), a in zip(boxes, areas):
+        m = int(n * 3 * a / sum(areas))
+        p = rng.uniform(-0.5, 0.5, (m, 3))
+        axis = rng.integers(0, 3, m)
+        p[np.arange(m), axis] = np.sign(p[np.arange(m), axis]) * 0.5
+        pts.append(np.asarray(c) + p * np.asarray(s))
+    pts = np.concatenate(pts)
+    pts = pts[rng.permutation(len(pts))[:n]]
+    pts -= pts.mean(0)
+    return (pts / np.linalg.norm(pts, axis=1).max()).astype(np.float32)
+
+
+def _relative(result, turn):
+    """The estimate for the unturned source, from one for the source turned by `turn`."""
+    t = result.transform.copy()
+    t[:3, :3] = t[:3, :3] @ turn
+    return t
+
+
+@pytest.mark.slow
+def test_the_default_register_gives_the_same_result_in_any_pose():
+    import psreg_jax
+
+    pair = make_pair(asymmetric_object(), ModelNetProtocol(p_keep=(0.7, 0.7)), np.random.default_rng(1))
+    ref, src, gt = pair["ref_points"], pair["src_points"], pair["transform"]
+    estimates = []
+    for seed in range(3):
+        turn = Rotation.random(random_state=seed).as_matrix()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            r = psreg_jax.register(src @ turn.T, ref)
+        assert r.setup.model == "objects" and r.valid, (r.chosen, r.fitness)
+        estimates.append(_relative(r, turn))
+    for t in estimates:
+        assert rotation_error_deg(t[:3, :3], gt[:3, :3]) < 5.0
+        assert rotation_error_deg(t[:3, :3], estimates[0][:3, :3]) < 3.0
