@@ -283,29 +283,64 @@ def test_the_baseline_sweep_reads_only_the_validation_split(corpus, monkeypatch,
     assert code == 2 and err.count("\n") == 0 and "eval_splits" in err
 
 
-@pytest.mark.slow
-def test_the_3dmatch_config_trains_and_the_gt_info_evaluator_scores_on_the_corpus(corpus, tmp_path):
-    """configs/geotransformer_3dmatch.py (the 3DMatch first model) as users run it, pointed at a tiny
-    corpus: two training steps, then the evaluation with the official gt.info recall."""
+def _run(*args, timeout=900):
     import subprocess
     import sys
 
+    res = subprocess.run([sys.executable, "-m", *map(str, args)], capture_output=True, text=True, timeout=timeout)
+    assert res.returncode == 0, res.stderr[-2000:]
+    return res
+
+
+@pytest.fixture(scope="module")
+def first_model(corpus, tmp_path_factory):
+    """configs/geotransformer_3dmatch.py (the 3DMatch first model) as users run it, pointed at the
+    tiny corpus: two training steps, exported."""
     base, _ = corpus
-    root = f"--config.data.root={base / 'out'}"
-    cfg = "--config=configs/geotransformer_3dmatch.py"
-    work = tmp_path / "run"
-    train = subprocess.run([sys.executable, "-m", "psreg_jax.train", cfg, root, f"--workdir={work}",
-                            "--config.train.num_steps=2", "--config.train.ckpt_every=2", "--config.train.log_every=1"],
-                           capture_output=True, text=True, timeout=900)
-    assert train.returncode == 0, train.stderr[-2000:]
+    work = tmp_path_factory.mktemp("geotr") / "run"
+    _run("psreg_jax.train", "--config=configs/geotransformer_3dmatch.py", f"--config.data.root={base / 'out'}",
+         f"--workdir={work}", "--config.train.num_steps=2", "--config.train.ckpt_every=2", "--config.train.log_every=1")
     assert (work / "checkpoints" / "2").is_dir()
+    export = work.parent / "geotr.psreg"
+    _run("psreg_jax.export", f"--workdir={work}", f"--out={export}")
+    return work, export
+
+
+@pytest.mark.slow
+def test_the_3dmatch_config_trains_and_the_gt_info_evaluator_scores_on_the_corpus(corpus, first_model, tmp_path):
+    """The first model's two steps, then the evaluation with the official gt.info recall."""
+    base, _ = corpus
+    work, _ = first_model
     out = tmp_path / "eval"
-    ev = subprocess.run([sys.executable, "-m", "psreg_jax.evaluate", cfg, root, f"--workdir={work}", f"--out={out}",
-                         "--splits=3DMatch", "--max-pairs=2", "--methods=model,fpfh_ransac"],
-                        capture_output=True, text=True, timeout=900)
-    assert ev.returncode == 0, ev.stderr[-2000:]
+    _run("psreg_jax.evaluate", "--config=configs/geotransformer_3dmatch.py", f"--config.data.root={base / 'out'}",
+         f"--workdir={work}", f"--out={out}", "--splits=3DMatch", "--max-pairs=2", "--methods=model,fpfh_ransac")
     res = json.loads((out / "results.json").read_text())
     summary = res["splits"]["3DMatch"]["summary"]
     assert {"FPFH + RANSAC", "geotransformer_3dmatch (LGR)"} <= set(summary)
     assert all(s["pairs"] == 2 and "rr_official" in s for s in summary.values())
     assert "FPFH + RANSAC: voxel" in (out / "results.md").read_text()
+
+
+@pytest.mark.slow
+def test_psreg_trains_on_the_dumped_priors_of_its_first_model(corpus, first_model, tmp_path):
+    """The paper's two stages with configs/3dmatch.py on the tiny corpus: the first model's
+    estimates dumped for every split, PSReg trained two steps on them, evaluated with gt.info."""
+    base, _ = corpus
+    _, export = first_model
+    root = f"--config.data.root={base / 'out'}"
+    priors = tmp_path / "priors"
+    _run("psreg_jax.priors.dump", "--config=configs/3dmatch.py", root, f"--checkpoint={export}",
+         "--split=train,val,3DMatch", f"--out={priors}")
+    dumped = json.loads((priors / "train.json").read_text())
+    assert dumped and len(list(priors.rglob("*.npz"))) > 0
+    work = tmp_path / "psreg"
+    prior_flags = [f"--config.prior.file_root={priors}", f"--config.prior.model_checkpoint={export}"]
+    _run("psreg_jax.train", "--config=configs/3dmatch.py", root, f"--workdir={work}", *prior_flags,
+         "--config.train.num_steps=2", "--config.train.ckpt_every=2", "--config.train.log_every=1")
+    assert (work / "checkpoints" / "2").is_dir()
+    out = tmp_path / "eval"
+    _run("psreg_jax.evaluate", "--config=configs/3dmatch.py", root, *prior_flags, f"--workdir={work}",
+         f"--out={out}", "--splits=3DMatch", "--max-pairs=2", "--methods=model")
+    summary = json.loads((out / "results.json").read_text())["splits"]["3DMatch"]["summary"]
+    (label,) = [k for k in summary if k.endswith("(LGR)")]
+    assert summary[label]["pairs"] == 2 and "rr_official" in summary[label]
