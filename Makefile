@@ -36,8 +36,9 @@ test: $(STAMP)
 test-slow: $(STAMP)
 	$(ALLOC) $(BIN)/python -m pytest -q -m "slow and not heavy" -n 2 --dist load
 
-# not in CI: the multi-process kill-and-resume run, the expert-parallel gradients, the tiny ablation and
-# two notebooks (~20 min here)
+# not in CI: the multi-process kill-and-resume runs, the kernel-switch resume, the expert-parallel
+# gradients, the tiny ablation, PSReg on a first model's dumped priors on a tiny rendered corpus, a
+# room-sized scan and two notebooks (~30 min here)
 test-heavy: $(STAMP)
 	$(ALLOC) $(BIN)/python -m pytest -q -m heavy -n 2 --dist load
 

@@ -9,9 +9,13 @@ from nbclient import NotebookClient
 NOTEBOOKS = sorted((pathlib.Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
 
 
-# all three run in CI's slow step (quickstart ~1 min, jax_integration ~1.3 min, train_small ~0.7 min here)
-@pytest.mark.slow
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+# the quickstart runs in CI's slow step (~1 min here); jax_integration (~1.3 min) and train_small (~0.7 min)
+# in the heavy tier (make test-heavy)
+TIER = {"quickstart": pytest.mark.slow}
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=TIER.get(p.stem, pytest.mark.heavy)) for p in NOTEBOOKS],
+                         ids=lambda p: p.stem)
 def test_notebook_executes(path, tmp_path, monkeypatch):
     monkeypatch.setenv("MPLBACKEND", "Agg")
     nb = nbformat.read(path, as_version=4)

@@ -321,7 +321,7 @@ def test_the_3dmatch_config_trains_and_the_gt_info_evaluator_scores_on_the_corpu
     assert "FPFH + RANSAC: voxel" in (out / "results.md").read_text()
 
 
-@pytest.mark.slow
+@pytest.mark.heavy  # the full 3DMatch PSReg training step compiles (~5-10 min here; make test-heavy)
 def test_psreg_trains_on_the_dumped_priors_of_its_first_model(corpus, first_model, tmp_path):
     """The paper's two stages with configs/3dmatch.py on the tiny corpus: the first model's
     estimates dumped for every split, PSReg trained two steps on them, evaluated with gt.info."""

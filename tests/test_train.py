@@ -326,7 +326,7 @@ def test_a_second_process_on_the_same_workdir_hits_the_persistent_compile_cache(
     assert int(line.split("compile cache: ")[1].split(" hits")[0]) > 0, line
 
 
-@pytest.mark.slow  # three training processes (~2 min here)
+@pytest.mark.heavy  # three training processes, each compiling (~2-4 min here; make test-heavy)
 def test_a_resume_with_the_kernels_switched_off_or_on_recompiles_and_says_why(tmp_path):
     """The exported step is keyed by what model.cpu_kernels resolved to: a workdir trained with the
     CPU kernels resumes with PSREG_KERNELS=0 (and back), in another compile-cache folder too, by
@@ -443,7 +443,7 @@ def test_a_run_with_pipeline_workers_killed_mid_run_resumes_to_the_same_losses(t
     assert all(a[s] == b[s] for s in a), (a, b)
 
 
-@pytest.mark.slow  # four training processes (~2 min here)
+@pytest.mark.heavy  # four training processes (~2 min here; make test-heavy)
 def test_the_kill_loop_survives_its_kills_with_identical_losses(tmp_path):
     proc = subprocess.run([sys.executable, str(REPO / "experiments" / "kill_loop.py"), "--steps", "5", "--kills", "2",
                            "--workdir", str(tmp_path), "--json", "--config.model.blocks=('self','cross')"],
