@@ -179,14 +179,14 @@ def evaluation_digest(cfg: Config, registrar, methods) -> str:
 
 def evaluate_split(cfg: Config, registrar, split: str, methods, progress: bool = True,
                    max_pairs: int | None = None, partial_dir: pathlib.Path | None = None) -> dict[str, Any]:
-    """Every method on `split`, or on max_pairs of its pairs spread evenly over it (so they span its
-    scenes). With partial_dir, finished pairs are kept there and a rerun skips them (resume after
+    """Every method on `split`, or on max_pairs of its pairs drawn per scene (`data.subsets.pair_subset`,
+    seeded, so they span its scenes). With partial_dir, finished pairs are kept there and a rerun skips them (resume after
     an interruption)."""
     from psreg_jax.data.registry import make_source
+    from psreg_jax.data.subsets import pair_subset
 
     source = make_source(cfg, split, train=False)
-    n = len(source) if max_pairs is None else min(len(source), max_pairs)
-    indices = np.unique(np.linspace(0, len(source) - 1, n).round().astype(int)) if n else np.zeros(0, int)
+    indices = pair_subset(source, max_pairs)
     log = PairLog(partial_dir, split, evaluation_digest(cfg, registrar, methods))
     rows: list[dict] = []
     bar = None

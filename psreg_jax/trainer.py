@@ -36,6 +36,7 @@ from psreg_jax.compile_cache import CompileTimer
 from psreg_jax.config import Config, translate
 from psreg_jax.data.pipeline import make_dataset
 from psreg_jax.data.registry import make_source
+from psreg_jax.data.subsets import pair_subset
 from psreg_jax.distributed import BATCH_AXES
 from psreg_jax.geometry.pyramid import repad_batch
 from psreg_jax.inference import forward_pair, init_variables
@@ -409,13 +410,13 @@ class MetricLog:
             self.writer.close()
 
 
-class SpreadPairs:
-    """`n` pairs of a source at evenly spaced indices (all of it when n >= its length), so that a
-    validation subset spans the split's scenes rather than the first one."""
+class SubsetPairs:
+    """`n` pairs of a source drawn per scene (`data.subsets.pair_subset`; all of it when n >= its
+    length), so that a validation subset spans the split's scenes rather than the first one."""
 
     def __init__(self, source, n: int):
         self.source = source
-        self.indices = np.linspace(0, len(source) - 1, min(n, len(source))).round().astype(int) if len(source) else []
+        self.indices = pair_subset(source, n)
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -425,12 +426,12 @@ class SpreadPairs:
 
 
 class Validator:
-    """Periodic validation on train.eval_pairs pairs of data.val_split spread over the split
+    """Periodic validation on train.eval_pairs pairs of data.val_split drawn per scene
     (preprocessed once); RR counts the pairs whose source RMSE under T_gt^-1 T_est is below
     eval.rr_rmse."""
 
     def __init__(self, cfg: Config, mesh: Mesh | None = None):
-        source = SpreadPairs(make_source(cfg, cfg.data.val_split, train=False), cfg.train.eval_pairs)
+        source = SubsetPairs(make_source(cfg, cfg.data.val_split, train=False), cfg.train.eval_pairs)
         n = len(source)
         if n == 0:
             raise ValueError(f"data.val_split {cfg.data.val_split!r} has no pairs to validate on")

@@ -101,13 +101,12 @@ def best(rows: list[dict]) -> dict:
 
 def load_samples(cfg: Config, split: str, max_pairs: int | None) -> list[dict]:
     from psreg_jax.data.registry import make_source
+    from psreg_jax.data.subsets import pair_subset
 
     source = make_source(cfg, validation_split(cfg, split), train=False)
-    n = len(source) if max_pairs is None else min(len(source), max_pairs)
-    if n == 0:
+    if len(source) == 0:
         raise ValueError(f"validation split {split!r} has no pairs")
-    idx = np.linspace(0, len(source) - 1, n).round().astype(int)  # spread over the split's scenes
-    return [source[int(i)] for i in idx]
+    return [source[int(i)] for i in pair_subset(source, max_pairs)]  # drawn per scene, seeded
 
 
 def _fmt(v) -> str:
