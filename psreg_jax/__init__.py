@@ -4,7 +4,11 @@
     result = psreg_jax.register(source, target)   # arrays [N, 3] or file paths
     result.transform                               # [4, 4], source -> target
 
-JAX users: `psreg_jax.inference.registration_fn(model_config)` is the pure jitted core.
+JAX users: the model as (config, variables) and the pure jitted core:
+
+    config, variables = psreg_jax.load_model("objects")
+    batch = psreg_jax.prepare_batch(config, [(ref, src)], prior_transforms=[T_p])
+    out = psreg_jax.registration_fn(config)(variables, batch)   # inside your jit / vmap / grad
 """
 
 __version__ = "0.1.0"
@@ -22,4 +26,8 @@ def __getattr__(name):  # lazy: importing the package stays cheap (no jax import
         from psreg_jax import api
 
         return getattr(api, name)
+    if name in ("load_model", "prepare_batch", "registration_fn"):
+        from psreg_jax import functional
+
+        return getattr(functional, name)
     raise AttributeError(f"module 'psreg_jax' has no attribute {name!r}")

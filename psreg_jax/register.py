@@ -11,7 +11,7 @@ larger is a scan for `scans` (metres, 2.5 cm voxels), its unit (m / cm / mm) inf
 extent and the cloud voxelised at the model's voxel, coarser for a room-sized scan; the `setup:`
 line says what was chosen (--unit, --voxel-size, --model override it). The command warns when a
 cloud is outside the chosen model's training domain and names the model that fits it. 3DMatch
-needs trained or converted weights (README: importing official GeoTransformer weights) through
+needs trained or converted weights (docs/official_weights.md) through
 --checkpoint. Errors print one line and exit 2.
 """
 
