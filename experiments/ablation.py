@@ -204,7 +204,8 @@ def prepare_prior(base, seed, args, out: pathlib.Path) -> dict:
     """Train the prior model row; export it; dump its priors where the dataset has fixed pairs."""
     from psreg_jax.api import Registrar
     from psreg_jax.checkpoints import export_params
-    from psreg_jax.priors.dump import FORMAT_DATASETS, dump_priors
+    from psreg_jax.cli.dump_priors import dump_priors
+    from psreg_jax.priors.files import FORMAT_DATASETS
 
     result = run_row(base, PRIOR_MODEL, seed, args, None, out)
     workdir = out / f"{PRIOR_MODEL}_s{seed}"

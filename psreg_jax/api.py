@@ -22,7 +22,7 @@ import numpy as np
 from psreg_jax.checkpoints import CheckpointError, check_compatible, load_model
 from psreg_jax.config import Config, translate
 from psreg_jax.metrics import inlier_ratio
-from psreg_jax.priors.sources import make_prior_source
+from psreg_jax.priors.sources import ModelPrior, make_prior_source
 
 # the most points per cloud a registration runs on: the padded pyramid and the model's memory grow
 # with it (a 3DMatch fragment at 2.5 cm holds 15k-60k points)
@@ -152,9 +152,9 @@ class Registrar:
         (None = the config's prior.eval_source); named sources are built once."""
         prior = self.config.prior.eval_source if prior is None else prior
         if not isinstance(prior, str):
-            return make_prior_source(prior, self.config)
+            return make_prior_source(prior, self.config, load_prior_model)
         if prior not in self._prior_sources:
-            self._prior_sources[prior] = make_prior_source(prior, self.config)
+            self._prior_sources[prior] = make_prior_source(prior, self.config, load_prior_model)
         return self._prior_sources[prior]
 
     def register_arrays(self, target: np.ndarray, source: np.ndarray, prior=None, iterations: int | None = None,
@@ -260,7 +260,7 @@ class Registrar:
         from scipy.spatial.transform import Rotation
 
         from psreg_jax.confidence import AlignmentFitness, select_by_fitness
-        from psreg_jax.priors.sources import FPFHRansacPrior, ModelPrior
+        from psreg_jax.priors.sources import FPFHRansacPrior
 
         cfg = self.config
         fitness = fitness or AlignmentFitness(target, source)
@@ -326,6 +326,16 @@ class Registrar:
 
 
 _CACHE: dict[str, Registrar] = {}
+
+
+def load_prior_model(checkpoint) -> ModelPrior:
+    """A prior model (one without a prior of its own) from a workdir, an export file or a shipped
+    model's name (e.g. 'objects_geotransformer'), as a prior source."""
+    from psreg_jax.shipped import SHIPPED_MODELS
+
+    if str(checkpoint) in SHIPPED_MODELS:
+        return ModelPrior(Registrar.load(model=str(checkpoint)))
+    return ModelPrior(Registrar.load(checkpoint))
 
 
 def _domain_warnings(reg: Registrar, source: np.ndarray, target: np.ndarray) -> None:

@@ -31,6 +31,7 @@ import orbax.checkpoint as ocp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from psreg_jax import distributed
+from psreg_jax.api import load_prior_model
 from psreg_jax.batch import LoadedBatch, PairBatch
 from psreg_jax.compile_cache import CompileTimer
 from psreg_jax.config import Config, translate
@@ -436,7 +437,7 @@ class Validator:
         if n == 0:
             raise ValueError(f"data.val_split {cfg.data.val_split!r} has no pairs to validate on")
         one = dataclass_replace(cfg, batch_size=1)
-        self.batches = list(itertools.islice(make_dataset(source, one, train=False), n))
+        self.batches = list(itertools.islice(make_dataset(source, one, train=False, load_prior_model=load_prior_model), n))
         self.gts = [np.asarray(b.batch.targets.transform[0], np.float64) for b in self.batches]
         pyr = [b.batch.pyramid for b in self.batches]  # the source cloud of each pair (cloud axis 1)
         self.sources = [np.asarray(p.points[0][0, 1], np.float64)[np.asarray(p.masks[0][0, 1])] for p in pyr]
@@ -641,7 +642,8 @@ def _locked_train(cfg: Config, workdir: pathlib.Path, progress: bool, t_start: f
 def _train_and_evaluate(cfg: Config, workdir: pathlib.Path, progress: bool, t_start: float, mesh: Mesh,
                         prewarmer) -> dict:
     source = make_source(cfg)
-    dataset = make_dataset(source, cfg, train=True, shard=(jax.process_index(), jax.process_count()))
+    dataset = make_dataset(source, cfg, train=True, shard=(jax.process_index(), jax.process_count()),
+                           load_prior_model=load_prior_model)
     steps_per_epoch = cfg.optim.steps_per_epoch or math.ceil(len(source) / cfg.data.batch_size)
     tx = make_optimizer(cfg, steps_per_epoch)
     it = iter(dataset)

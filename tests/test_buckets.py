@@ -8,7 +8,8 @@ import pytest
 from psreg_jax.config import config_with
 from psreg_jax.data.synthetic import fragment_pair
 from psreg_jax.geometry import BucketRule, PyramidConfig, build_pair_pyramid, collate_pairs
-from psreg_jax.geometry.buckets import bucket_ladder, ladder_report, main, pair_counts
+from psreg_jax.cli.fit_buckets import main
+from psreg_jax.geometry.buckets import bucket_ladder, ladder_report, pair_counts
 from psreg_jax.geometry.pyramid import pair_bucket_sizes
 
 

@@ -7,12 +7,14 @@ import pickle
 import numpy as np
 import pytest
 
+from psreg_jax.api import load_prior_model
 from psreg_jax.config import apply_overrides, load_config_file, translate
 from psreg_jax.data.pipeline import ModelPriors, augment, make_dataset
 from psreg_jax.data.registry import make_source
 from psreg_jax.data.synthetic import SyntheticPairs
 from psreg_jax.geometry import build_pair_pyramid
-from psreg_jax.priors.dump import dump_priors, main as dump_main, prior_path, write_prior
+from psreg_jax.cli.dump_priors import dump_priors, main as dump_main
+from psreg_jax.priors.files import prior_path, write_prior
 from psreg_jax.priors.encode import prior_arrays
 from psreg_jax.priors.sources import NpzPriorFile
 
@@ -65,7 +67,7 @@ def prior_model(tmp_path_factory):
 
 
 def _batches(cfg, n=2):
-    it = iter(make_dataset(make_source(cfg, "train"), cfg, train=True))
+    it = iter(make_dataset(make_source(cfg, "train"), cfg, train=True, load_prior_model=load_prior_model))
     return [next(it) for _ in range(n)]
 
 
@@ -187,7 +189,7 @@ def test_model_priors_run_the_first_model_on_the_augmented_pair(scan_root, prior
     path, registrar = prior_model
     sample = make_source(scan_config(scan_root), "train", train=False)[0]
     sample = augment(sample, np.random.default_rng(0), 1.0, 0.005)
-    priors = ModelPriors(str(path))
+    priors = ModelPriors(str(path), load_prior_model)
     out = priors(sample)
     expected = registrar.register_arrays(sample["ref_points"], sample["src_points"]).transform
     np.testing.assert_allclose(out["prior_transform"], expected, atol=1e-6)

@@ -283,7 +283,7 @@ def test_model_prior_feeds_the_prior_guided_model(setup, pair_and_gt, tmp_path):
     pass runs under exactly the transform that model estimates on its own."""
     import dataclasses
 
-    from psreg_jax.api import Registrar
+    from psreg_jax.api import Registrar, load_prior_model
     from psreg_jax.checkpoints import export_params
     from psreg_jax.model.config import MoEConfig
     from psreg_jax.priors.sources import ModelPrior
@@ -295,7 +295,7 @@ def test_model_prior_feeds_the_prior_guided_model(setup, pair_and_gt, tmp_path):
     ref, src, _ = pair_and_gt
     pair = build_pair_pyramid(ref, src, c.pyramid)
     export_params(tmp_path / "prior.psreg", init_variables(base.model, collate_pairs([pair], c.bucket), seed=3), base)
-    expected = ModelPrior.load(tmp_path / "prior.psreg")(ref, src)
+    expected = load_prior_model(tmp_path / "prior.psreg")(ref, src)
     guided = dataclasses.replace(c, prior=dataclasses.replace(c.prior, eval_source="model",
                                                               model_checkpoint=str(tmp_path / "prior.psreg")))
     result = Registrar(variables, guided).register_arrays(ref, src, iterations=1)

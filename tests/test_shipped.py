@@ -54,6 +54,7 @@ def test_every_shipped_model_is_described_and_the_default_loads():
 def test_the_object_model_takes_its_prior_from_the_shipped_first_model():
     """The paper's two stages at inference: 'objects' (PSReg) starts from the estimate of
     'objects_geotransformer' (no prior of its own), found by its shipped name."""
+    from psreg_jax.api import load_prior_model
     from psreg_jax.priors.sources import ModelPrior
 
     reg = Registrar.load(model="objects")
@@ -62,7 +63,7 @@ def test_the_object_model_takes_its_prior_from_the_shipped_first_model():
     prior = reg.prior_source(None)
     assert isinstance(prior, ModelPrior) and prior.registrar.info["model"] == "objects_geotransformer"
     assert not prior.registrar.config.model.needs_prior
-    assert ModelPrior.load("objects_geotransformer").registrar.info["model"] == "objects_geotransformer"
+    assert load_prior_model("objects_geotransformer").registrar.info["model"] == "objects_geotransformer"
 
 
 def test_unknown_or_missing_models_are_one_line_errors(monkeypatch, tmp_path):

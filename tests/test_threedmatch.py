@@ -161,7 +161,7 @@ def test_crop_radius_crops_training_draws_only_and_before_the_point_limit(root):
 
 def test_the_bucket_ladder_can_measure_training_crops(root):
     from psreg_jax.config import psreg_config, translate
-    from psreg_jax.geometry.buckets import dataset_counts
+    from psreg_jax.cli.fit_buckets import dataset_counts
 
     c = psreg_config()
     c.data.root, c.data.crop_radius = str(root), 0.5

@@ -29,7 +29,9 @@ import zipfile
 
 from tqdm.auto import tqdm
 
+from psreg_jax.cache_dir import default_cache_dir  # noqa: F401 (also psreg_jax.data.fetch.default_cache_dir)
 from psreg_jax.data import packaged
+from psreg_jax.data.debian import FURNITURE_DIR, DebianPackageError, deb_data
 
 DEBIAN = "http://deb.debian.org/debian/pool/main"
 CGAL_DEB = ("libcgal-demo_5.5.1-2_all.deb", f"{DEBIAN}/c/cgal/libcgal-demo_5.5.1-2_all.deb",
@@ -40,7 +42,6 @@ PCL_DEB = ("python3-pcl_0.3.0~rc1+dfsg-14+b2_amd64.deb",
 FURNITURE_DEB = ("sweethome3d-furniture_1.8-1_all.deb",
                  f"{DEBIAN}/s/sweethome3d-furniture/sweethome3d-furniture_1.8-1_all.deb",
                  "3ccb90c63f9525e887a767b9cd5c8b6933b8b6b2973a615a5359ee68a2118668")
-FURNITURE_DIR = "usr/share/sweethome3d/furniture/"
 PYBULLET = "pybullet==3.2.7"
 PCL_EXAMPLES = "usr/share/doc/python3-pcl/examples/"
 # digest over the sorted (name, sha256) of the files each source contributes (see `_tree_digest`)
@@ -58,13 +59,6 @@ BUILD_VERSION = 2  # bump when packaged.py's sampling or cutting protocol change
 
 class FetchError(RuntimeError):
     """A package that could not be obtained (message says how to provide it by hand)."""
-
-
-def default_cache_dir() -> pathlib.Path:
-    if os.environ.get("PSREG_CACHE"):
-        return pathlib.Path(os.environ["PSREG_CACHE"])
-    base = os.environ.get("XDG_CACHE_HOME") or pathlib.Path.home() / ".cache"
-    return pathlib.Path(base) / "psreg_jax"
 
 
 def _sha256(data: bytes) -> str:
@@ -99,19 +93,11 @@ def _download(name: str, url: str, sha256: str, downloads: pathlib.Path) -> path
 
 
 def _deb_data(deb: pathlib.Path) -> tarfile.TarFile:
-    """The data.tar.* member of a Debian package (an `ar` archive), opened as a tar file."""
-    raw = deb.read_bytes()
-    if not raw.startswith(b"!<arch>\n"):
-        raise FetchError(f"{deb}: not a Debian package")
-    pos = 8
-    while pos < len(raw):
-        name = raw[pos:pos + 16].decode().strip().rstrip("/")
-        size = int(raw[pos + 48:pos + 58].decode().strip())
-        body = raw[pos + 60:pos + 60 + size]
-        if name.startswith("data.tar"):
-            return tarfile.open(fileobj=io.BytesIO(body), mode="r:*")
-        pos += 60 + size + (size % 2)
-    raise FetchError(f"{deb}: no data.tar member")
+    """The data.tar.* member of a downloaded Debian package (FetchError if it is not one)."""
+    try:
+        return deb_data(deb)
+    except DebianPackageError as e:
+        raise FetchError(str(e)) from None
 
 
 def _pybullet_wheel(downloads: pathlib.Path) -> pathlib.Path:

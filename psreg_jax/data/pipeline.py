@@ -101,26 +101,31 @@ class ModelPriors:
     """prior.train_source = 'model': the prior model (prior.model_checkpoint) registers every
     augmented training pair. Loaded on first use in each process (pickles as its path, so grain
     workers load their own); one pair at a time (grain's reader threads would otherwise load and
-    compile it several times over)."""
+    compile it several times over).
 
-    def __init__(self, checkpoint: str):
+    load_prior_model: checkpoint -> prior source (`psreg_jax.api.load_prior_model`); a module-level
+    function, so that it pickles by name."""
+
+    def __init__(self, checkpoint: str, load_prior_model=None):
         if not checkpoint:
             raise ValueError("prior.train_source = 'model' needs prior.model_checkpoint: an export or workdir "
                              "of the prior model (e.g. one trained with configs/geotransformer_*.py)")
-        self.checkpoint, self._prior, self._lock = checkpoint, None, threading.Lock()
+        if load_prior_model is None:
+            raise ValueError("prior.train_source = 'model' needs load_prior_model (psreg_jax.api.load_prior_model) "
+                             "to load the prior model")
+        self.checkpoint, self.load_prior_model = checkpoint, load_prior_model
+        self._prior, self._lock = None, threading.Lock()
 
     def __getstate__(self):
-        return {"checkpoint": self.checkpoint}
+        return {"checkpoint": self.checkpoint, "load_prior_model": self.load_prior_model}
 
     def __setstate__(self, state):
-        self.__init__(state["checkpoint"])
+        self.__init__(state["checkpoint"], state["load_prior_model"])
 
     def __call__(self, sample: dict) -> dict:
         with self._lock:
             if self._prior is None:
-                from psreg_jax.priors.sources import ModelPrior
-
-                self._prior = ModelPrior.load(self.checkpoint)
+                self._prior = self.load_prior_model(self.checkpoint)
             prior = self._prior(sample["ref_points"], sample["src_points"])
         return {**sample, "prior_transform": prior}
 
@@ -175,8 +180,12 @@ def collate(elements: Sequence[dict], rule: BucketRule) -> LoadedBatch:
 
 
 def make_dataset(source, cfg: Config, train: bool = True, shuffle: bool = True,
-                 num_epochs: int | None = None, shard: tuple[int, int] = (0, 1)) -> grain.IterDataset:
+                 num_epochs: int | None = None, shard: tuple[int, int] = (0, 1),
+                 load_prior_model=None) -> grain.IterDataset:
     """The full pipeline as a grain IterDataset of `LoadedBatch`es (num_epochs None = forever).
+
+    load_prior_model: how prior.train_source = 'model' loads its prior model
+    (`psreg_jax.api.load_prior_model`).
 
     shard (index, count): this process's share of every global batch of data.batch_size pairs
     (batches of data.batch_size / count): element j of the global stream goes to process j % count,
@@ -194,7 +203,8 @@ def make_dataset(source, cfg: Config, train: bool = True, shuffle: bool = True,
     # the first model's prior: read with the pair (file), or computed on the augmented pair (model);
     # inside the same maps, so that every source gets the same per-element random streams
     with_file = FilePriors(cfg.prior.file_root) if cfg.prior.train_source == "file" else (lambda s: s)
-    with_model = ModelPriors(cfg.prior.model_checkpoint) if cfg.prior.train_source == "model" else (lambda s: s)
+    with_model = (ModelPriors(cfg.prior.model_checkpoint, load_prior_model) if cfg.prior.train_source == "model"
+                  else (lambda s: s))
     ds = ds.random_map(lambda i, rng: with_file(load_sample(source, int(i), rng if train else None)))
     if train and d.augment:
         ds = ds.random_map(lambda s, rng: augment(s, rng, d.rotation, d.noise))

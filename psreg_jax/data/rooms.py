@@ -108,10 +108,10 @@ def catalog_extras(deb: pathlib.Path) -> dict[str, dict]:
     import re
     import zipfile
 
-    from psreg_jax.data.fetch import FURNITURE_DIR, _deb_data
+    from psreg_jax.data.debian import FURNITURE_DIR, deb_data
 
     out: dict[str, dict] = {}
-    with _deb_data(deb) as tar:
+    with deb_data(deb) as tar:
         for m in tar.getmembers():
             name = m.name.removeprefix("./")
             if not (m.isfile() and name.startswith(FURNITURE_DIR) and name.endswith(".sh3f")):

@@ -1,10 +1,8 @@
 """A bucket ladder from a dataset's pyramid sizes: at most K padded shapes for a whole epoch.
 
-    python -m psreg_jax.geometry.buckets --config CFG [--config.x=y ...] [--split train]
-        [--max-shapes 6] [--sample 256] [--slack 0.05] [--train-draws K]
+    python -m psreg_jax.geometry.buckets --config CFG ...   (psreg_jax/cli/fit_buckets.py)
 
---train-draws K measures K training draws of every pair (crops, point limits) instead of the
-evaluation samples: for configs whose training pairs differ from the stored ones (data.crop_radius).
+fits one to a dataset split.
 
 Per-stage rounding (`bucket_multiple`) gives a new shape for almost every real fragment, and a
 geometric ladder per stage multiplies shapes across stages (their point ratios vary: a sparse
@@ -18,7 +16,6 @@ The result goes into `pyramid.bucket_shapes`; a pair beyond the ladder falls bac
 from __future__ import annotations
 
 import math
-import sys
 from typing import Sequence
 
 import numpy as np
@@ -81,57 +78,7 @@ def ladder_report(counts, rule: BucketRule) -> dict:
             "padding_all_stages": float(sizes.sum() / counts.sum() - 1.0)}
 
 
-def dataset_counts(cfg, split: str, sample: int | None = None, seed: int = 0, train_draws: int = 0) -> np.ndarray:
-    """Pyramid counts of (a sample of) a dataset split, without augmentation (progress on stderr):
-    the evaluation samples, or `train_draws` training draws of each pair (random crops and limits)."""
-    from tqdm import tqdm
+if __name__ == "__main__":  # python -m psreg_jax.geometry.buckets: the command lives in psreg_jax.cli
+    import runpy
 
-    from psreg_jax.data.pipeline import load_sample
-    from psreg_jax.data.registry import make_source
-
-    source = make_source(cfg, split, train=train_draws > 0)
-    index = np.arange(len(source))
-    if sample and sample < len(index):
-        index = np.sort(np.random.default_rng(seed).choice(index, sample, replace=False))
-    rng = np.random.default_rng(seed)
-    pairs = []
-    for i in tqdm(np.repeat(index, max(train_draws, 1)), desc=f"pyramids of {split}", file=sys.stderr):
-        s = load_sample(source, int(i), rng if train_draws else None)
-        pairs.append(build_pair_pyramid(s["ref_points"], s["src_points"], cfg.pyramid))
-    return pair_counts(pairs)
-
-
-def main(argv=None):
-    from psreg_jax.cli import ArgumentParser, add_config_flags, load_config, parse_args, run_main
-
-    parser = ArgumentParser(description=__doc__.splitlines()[0])
-    add_config_flags(parser)
-    parser.add_argument("--split", default=None, help="dataset split (default: data.train_split)")
-    parser.add_argument("--max-shapes", type=int, default=6)
-    parser.add_argument("--sample", type=int, default=256, help="pairs to measure (0 = all)")
-    parser.add_argument("--train-draws", type=int, default=0,
-                        help="measure this many training draws per pair (random crops) instead of the stored pairs")
-    parser.add_argument("--slack", type=float, default=0.05, help="headroom for augmentation, fraction")
-    parser.add_argument("--multiple", type=int, default=16, help="rounding of every stage's size")
-
-    args, overrides = parse_args(parser, argv)
-
-    def run():
-        _, cfg = load_config(args.config, overrides)
-        counts = dataset_counts(cfg, args.split or cfg.data.train_split, args.sample or None,
-                                train_draws=args.train_draws)
-        shapes = bucket_ladder(counts, args.max_shapes, args.multiple, args.slack)
-        report = ladder_report(counts, BucketRule(cfg.bucket.multiple, cfg.bucket.growth, shapes))
-        before = ladder_report(counts, BucketRule(cfg.bucket.multiple, cfg.bucket.growth))
-        print(f"{report['pairs']} pairs: {before['shapes']} shapes with the rule alone "
-              f"(padding {100 * before['padding_stage0']:.1f} % at stage 0), {report['shapes']} with the ladder "
-              f"(padding {100 * report['padding_stage0']:.1f} % at stage 0, "
-              f"{100 * report['padding_all_stages']:.1f} % over all stages)")
-        print(f"c.pyramid.bucket_shapes = {shapes!r}")
-        return 0
-
-    return run_main("buckets", run, args.debug)
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    runpy.run_module("psreg_jax.cli.fit_buckets", run_name="__main__", alter_sys=True)

@@ -174,7 +174,7 @@ def _point_weighting_fwd(q_points, s_points, neighbors, kernel_points, feats, si
 
 
 def _point_weighting_bwd(sigma, residuals, g):
-    from psreg_jax.model.kpconv import SHADOW_COORDINATE, linear_influence, pad_shadow
+    from psreg_jax.kernels.reference import SHADOW_COORDINATE, linear_influence, pad_shadow
 
     q_points, s_points, neighbors, kernel_points, feats = residuals
     g = g.astype(jnp.float32)
@@ -202,7 +202,7 @@ def kpconv_point_weighting(q_points, s_points, neighbors, kernel_points, feats, 
     q_points [2, M, 3], s_points [2, N, 3], neighbors [2, M, H] int32 (rows outside [0, N), e.g.
     the shadow index N, contribute nothing), kernel_points [K, 3], feats [2, N, C] -> [2, M, K, C]
     float32 (one leading cloud axis; vmap for more). Differentiable in feats, the points and the
-    kernel points (the geometry's gradient through the XLA formulation, psreg_jax.model.kpconv).
+    kernel points (the geometry's gradient through the XLA formulation, kernels/reference.py).
     """
     _require()
     if (q_points.ndim != 3 or neighbors.shape[:2] != q_points.shape[:2] or s_points.shape[:2] != feats.shape[:2]
@@ -338,7 +338,7 @@ _group_norm.defvjp(_group_norm_fwd, _group_norm_bwd)
 
 def group_norm(x, mask, num_groups: int, scale, bias, eps: float):
     """GroupNorm of x [.., C] over the valid rows (mask [..], bool or 0/1) of all leading axes
-    together, as psreg_jax.model.layers.group_norm; float32; padded rows come out 0.
+    together, as the model's XLA GroupNorm (model/layers.py); float32; padded rows come out 0.
     Differentiable in x, scale [C] and bias [C] (two-pass statistics, analytic backward)."""
     _require()
     if x.ndim < 2 or mask.shape != x.shape[:-1] or scale.shape != x.shape[-1:] or bias.shape != x.shape[-1:]:

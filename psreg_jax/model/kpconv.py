@@ -12,21 +12,9 @@ import jax
 import jax.numpy as jnp
 
 from psreg_jax import kernels
+from psreg_jax.kernels.reference import SHADOW_COORDINATE, gather_rows, linear_influence, pad_shadow  # noqa: F401
 from psreg_jax.model.kernel_points import init_kernel_points
 from psreg_jax.model.layers import GroupNorm, Linear, LinearWeights, leaky_relu, torch_uniform
-
-SHADOW_COORDINATE = 1e6
-
-
-def pad_shadow(x, value: float = 0.0):
-    """Append the shadow row: [..., N, C] -> [..., N + 1, C]."""
-    pad = [(0, 0)] * (x.ndim - 2) + [(0, 1), (0, 0)]
-    return jnp.pad(x, pad, constant_values=value)
-
-
-def gather_rows(x, index):
-    """x [2, N, C], index [2, M, ...] -> [2, M, ..., C] (per cloud)."""
-    return jax.vmap(lambda a, i: a[i])(x, index)
 
 
 def resolve_impl(impl: str, dtype) -> str:
@@ -42,16 +30,6 @@ def resolve_impl(impl: str, dtype) -> str:
     if impl == "kernel" or kernels.kernels_available():
         return "kernel"
     return "xla"
-
-
-def linear_influence(q_points, s_points, neighbors, kernel_points, sigma: float):
-    """[2, M, K, H] = max(1 - |s[nbr] - q - kp| / sigma, 0); s_points [2, N + 1, 3] with the shadow row."""
-    rel = gather_rows(s_points, neighbors) - q_points[:, :, None, :]  # [2, M, H, 3]
-    # per-coordinate differences (XLA vectorises a trailing axis of 3 badly), laid out [K, H] so
-    # the weighting is a plain [K, H] x [H, C] product per point: its forward is 1.4x faster
-    # than the [H, K] layout's transposed one on XLA:CPU, its backward the same
-    sq = sum((rel[:, :, None, :, c] - kernel_points[:, c, None]) ** 2 for c in range(3))  # [2, M, K, H]
-    return jnp.maximum(1.0 - jnp.sqrt(sq) / sigma, 0.0)
 
 
 def kpconv(q_points, s_points, s_feats, neighbors, kernel_points, weights, sigma: float, impl: str = "xla"):

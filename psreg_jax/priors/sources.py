@@ -91,24 +91,15 @@ class ModelPrior:
             raise ValueError("the prior model must not itself need a prior (moe='prior'/one_way_attention)")
         self.registrar = registrar
 
-    @classmethod
-    def load(cls, checkpoint) -> "ModelPrior":
-        """From a workdir, an export file or a shipped model's name (e.g. 'objects_geotransformer')."""
-        from psreg_jax.api import Registrar
-        from psreg_jax.shipped import SHIPPED_MODELS
-
-        if str(checkpoint) in SHIPPED_MODELS:
-            return cls(Registrar.load(model=str(checkpoint)))
-        return cls(Registrar.load(checkpoint))
-
     def __call__(self, ref, src, **_):
         return self.registrar.register_arrays(ref, src).transform.astype(np.float64)
 
 
-def make_prior_source(name, config=None) -> Callable:
+def make_prior_source(name, config=None, load_prior_model: Callable | None = None) -> Callable:
     """A prior source by name ('none'/'identity', 'gt', 'file', 'fpfh', 'model'), a [4, 4] array or a
     callable; `config` (a typed `Config`) supplies prior.file_root, prior.model_checkpoint and the
-    FPFH settings."""
+    FPFH settings; `load_prior_model` (checkpoint or shipped name -> ModelPrior, e.g.
+    `psreg_jax.api.load_prior_model`) loads the prior model of 'model'."""
     if callable(name):
         return name
     if isinstance(name, (np.ndarray, list, tuple)):
@@ -131,7 +122,10 @@ def make_prior_source(name, config=None) -> Callable:
             raise ValueError("this config takes its prior from a prior model (prior.eval_source = 'model'): "
                              "set prior.model_checkpoint to an export of it, or pass prior='fpfh', "
                              "'identity' or a [4, 4] array")
-        return ModelPrior.load(config.prior.model_checkpoint)
+        if load_prior_model is None:
+            raise ValueError("prior 'model' needs load_prior_model (psreg_jax.api.load_prior_model) to load "
+                             f"{config.prior.model_checkpoint!r}")
+        return load_prior_model(config.prior.model_checkpoint)
     raise ValueError(f"prior must be 'fpfh', 'identity', 'none', 'gt', 'file', 'model', a [4, 4] array or a "
                      f"callable, got {name!r}")
 
