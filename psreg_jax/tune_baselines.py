@@ -19,7 +19,6 @@ import pathlib
 import sys
 import time
 
-import numpy as np
 
 from psreg_jax import baselines
 from psreg_jax.config import Config

@@ -19,7 +19,6 @@ import argparse
 import hashlib
 import io
 import json
-import os
 import pathlib
 import subprocess
 import sys

@@ -20,7 +20,7 @@ from typing import Sequence
 
 import numpy as np
 
-from psreg_jax.geometry.pyramid import BucketRule, build_pair_pyramid
+from psreg_jax.geometry.pyramid import BucketRule
 
 
 def pair_counts(pairs) -> np.ndarray:

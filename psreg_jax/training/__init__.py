@@ -1,0 +1,1 @@
+"""Training, in parts; `psreg_jax.trainer` gathers the public names."""
