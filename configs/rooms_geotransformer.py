@@ -5,7 +5,7 @@ attention), started from the shipped `objects_geotransformer` and trained on the
 corpus (`python -m psreg_jax.data.fetch --only rooms`): pairs cut to a 1.25 m ball around a
 random point of their overlap (the scale of the scans the shipped `scans` model registers), at most
 5000 points per cloud, any rotation of one cloud (GeoTransformer's augmentation). Validation:
-48 pairs spread over the validation rooms, cut the same way but fixed per pair
+48 pairs drawn per validation room, cut the same way but fixed per pair
 (`data.crop_eval`); the best checkpoint is the one with the best registration recall.
 
     python -m psreg_jax.train --config=configs/rooms_geotransformer.py --workdir=runs/rooms_geotransformer

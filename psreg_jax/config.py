@@ -153,7 +153,7 @@ class TrainConfig:
     max_seconds_excludes_compile: bool = False
     tensorboard: bool = True
     eval_every: int | None = None  # validate on data.val_split this often; keeps the best checkpoint
-    eval_pairs: int = 32  # validation pairs per evaluation (evenly spread over the split)
+    eval_pairs: int = 32  # validation pairs per evaluation (drawn per scene with a fixed seed: data.subsets)
     # which validation figure picks the best checkpoint (lower is better): loss | rre_median |
     # rte_median | rr_error (1 - registration recall by RMSE, eval.rr_rmse)
     best_metric: str = "loss"

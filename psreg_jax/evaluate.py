@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     parser.add_argument("--model", choices=list(SHIPPED_MODELS), help="a shipped model instead of --workdir")
     parser.add_argument("--splits", help="comma-separated evaluation splits (default: data.eval_splits)")
     parser.add_argument("--methods", help="comma-separated: model, fpfh_ransac, icp (default: eval.methods)")
-    parser.add_argument("--max-pairs", type=int, help="evaluate at most this many pairs per split, spread evenly over it")
+    parser.add_argument("--max-pairs", type=int, help="evaluate at most this many pairs per split, drawn per scene with a fixed seed (a larger N keeps the pairs of a smaller one)")
     parser.add_argument("--set", dest="override", action="append", metavar="KEY=VALUE",
                         help="override a config value, e.g. --set data.root=/data/3dmatch (= --config.data.root=...)")
     parser.add_argument("--score-logs", metavar="EST_DIR", help="folder of <scene>/est.log")

@@ -160,7 +160,7 @@ def main(argv=None) -> int:
     parser = ArgumentParser(prog="python -m psreg_jax.tune_baselines", description=__doc__)
     add_config_flags(parser)
     parser.add_argument("--split", help="the validation split to sweep on (default: data.val_split)")
-    parser.add_argument("--max-pairs", type=int, default=40, help="pairs of the split, spread evenly (default 40)")
+    parser.add_argument("--max-pairs", type=int, default=40, help="pairs of the split, drawn per scene with a fixed seed (default 40)")
     parser.add_argument("--voxels", help="comma-separated FPFH voxel sizes (default: scans 0.025,0.0375,0.05,0.075; "
                                          "objects 0.025,0.035,0.05,0.07)")
     parser.add_argument("--normal-factors", default="2,3", help="normal radii in voxels (default 2,3)")
