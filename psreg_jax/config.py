@@ -20,6 +20,7 @@ import dataclasses
 import difflib
 import enum
 import importlib.util
+import inspect
 import json
 import pathlib
 import types
@@ -490,9 +491,28 @@ def modelnet_config() -> ml_collections.ConfigDict:
     return c
 
 
-def load_config_file(path: str | pathlib.Path) -> ml_collections.ConfigDict:
-    """Load `get_config()` from a config file (what `--config=FILE` does)."""
-    path = pathlib.Path(path)
+# config files that became variants of another: old name -> (file, variant); `--config=configs/OLD.py`
+# keeps working without the file
+CONFIG_ALIASES = {
+    "peal_3dmatch.py": ("3dmatch.py", "peal"),
+    "psreg_vanilla_smoe.py": ("3dmatch.py", "vanilla_smoe"),
+    "psreg_bc.py": ("3dmatch.py", "bc"),
+    "psreg_oc.py": ("3dmatch.py", "oc"),
+    "psreg_tau01.py": ("3dmatch.py", "tau01"),
+    "psreg_tau03.py": ("3dmatch.py", "tau03"),
+}
+
+
+def load_config_file(path: str | pathlib.Path, variant: str | None = None) -> ml_collections.ConfigDict:
+    """Load `get_config()` from a config file (what `--config=FILE` does); `FILE:VARIANT` (or
+    `variant=`) calls `get_config(VARIANT)`. An old config name of CONFIG_ALIASES loads its variant."""
+    text = str(path)
+    if variant is None and ":" in pathlib.Path(text).name:
+        text, _, variant = text.rpartition(":")
+    path = pathlib.Path(text)
+    if not path.is_file() and path.name in CONFIG_ALIASES and variant is None:
+        target, variant = CONFIG_ALIASES[path.name]
+        path = path.with_name(target)
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
     spec = importlib.util.spec_from_file_location(f"psreg_config_{path.stem}", path)
@@ -500,7 +520,14 @@ def load_config_file(path: str | pathlib.Path) -> ml_collections.ConfigDict:
     spec.loader.exec_module(module)
     if not hasattr(module, "get_config"):
         raise ConfigError(f"{path} defines no get_config()")
-    return module.get_config()
+    if variant is None:
+        return module.get_config()
+    known = getattr(module, "VARIANTS", None)
+    if known is not None and variant not in known:
+        raise ConfigError(f"{path} has no variant {variant!r}; it has {', '.join(sorted(known))}")
+    if not inspect.signature(module.get_config).parameters:
+        raise ConfigError(f"{path} takes no variant (its get_config() has no argument), got {variant!r}")
+    return module.get_config(variant)
 
 
 def parse_value(text: str):

@@ -154,3 +154,20 @@ def test_compile_cache_off_switch():
     finally:
         jax.config.update("jax_enable_compilation_cache", before[0])
         jax.config.update("jax_compilation_cache_dir", before[1])
+
+
+def test_config_variants_and_the_old_names_of_the_ablation_configs():
+    from psreg_jax.config import CONFIG_ALIASES, ConfigError, load_config_file
+
+    for old, (target, variant) in CONFIG_ALIASES.items():
+        assert not (REPO / "configs" / old).exists()
+        via_old = load_config_file(REPO / "configs" / old)
+        assert via_old.to_json_best_effort(sort_keys=True) == load_config_file(
+            f"{REPO / 'configs' / target}:{variant}").to_json_best_effort(sort_keys=True)
+        assert via_old.name == old.removesuffix(".py")
+    assert load_config_file(REPO / "configs" / "3dmatch.py:peal").model.moe == "none"
+    assert load_config_file(REPO / "configs" / "3dmatch.py:tau03").prior.tau_o == 0.3
+    with pytest.raises(ConfigError, match="no variant 'nope'; it has bc, oc, peal"):
+        load_config_file(REPO / "configs" / "3dmatch.py:nope")
+    with pytest.raises(ConfigError, match="takes no variant"):
+        load_config_file(REPO / "configs" / "demo.py:x")
