@@ -27,7 +27,7 @@ def get_config():
     for key in ("dataset", "train_split", "val_split", "eval_splits", "crop_radius", "crop_eval", "point_limit"):
         c.data[key] = first.data[key]
     c.pyramid.bucket_shapes = first.pyramid.bucket_shapes
-    for key in ("fpfh_voxel", "fpfh_normal_factor", "fpfh_feature_factor"):
+    for key in ("fpfh_voxel", "fpfh_normal_factor", "fpfh_feature_factor", "fpfh_orient"):
         c.eval[key] = first.eval[key]
     c.prior.train_source = "file"
     c.prior.eval_source = "model"

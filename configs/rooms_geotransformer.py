@@ -40,12 +40,14 @@ def get_config():
     c.prior.eval_source = "none"
     c.prior.model_checkpoint = ""
     c.prior.iterations = 1
-    # the FPFH + RANSAC baseline tuned on 24 validation pairs (cut the same way): python -m
-    # psreg_jax.tune_baselines --config=configs/rooms_geotransformer.py --max-pairs 24 --normal-factors 2,3
-    # --feature-factors 5,8   (RR 66.7 %; the untuned 0.05 / 2 / 5: 41.7 %)
+    # the FPFH + RANSAC baseline tuned on 48 validation pairs drawn per room (cut the same way): python -m
+    # psreg_jax.tune_baselines --config=configs/rooms_geotransformer.py --max-pairs 48 --voxels 0.05,0.075,0.1
+    # --normal-factors 2,3 --feature-factors 5,8 --orients none,centroid   (RR 54.2 %; the 0.075 / 3 / 8 with
+    # Open3D's normals chosen before on 24 evenly spaced pairs: 43.8 %)
     c.eval.fpfh_voxel = 0.075
-    c.eval.fpfh_normal_factor = 3.0
-    c.eval.fpfh_feature_factor = 8.0
+    c.eval.fpfh_normal_factor = 2.0
+    c.eval.fpfh_feature_factor = 5.0
+    c.eval.fpfh_orient = "centroid"
     c.train.init_from = "objects_geotransformer"
     c.train.init_from_partial = False
     c.train.eval_every = 500
