@@ -270,13 +270,40 @@ class Registrar:
         candidates = [("fpfh", np.asarray(fpfh(target, source), np.float64))]
         first = self.prior_source("model") if cfg.prior.model_checkpoint else None
         if isinstance(first, ModelPrior):
-            for k, r in enumerate(Rotation.create_group(cfg.prior.search_group).as_matrix()):
+            rotations = Rotation.create_group(cfg.prior.search_group).as_matrix()
+            estimates = first.registrar.estimate_many(target, [source @ r.T for r in rotations])
+            for k, (r, t) in enumerate(zip(rotations, estimates)):
                 turn = np.eye(4)
                 turn[:3, :3] = r
-                t = first.registrar.register_arrays(target, source @ r.T).transform.astype(np.float64)
                 candidates.append((f"rotation {k}", t @ turn))
         best, _ = select_by_fitness(candidates, fitness)
         return candidates[best][1]
+
+    def estimate_many(self, target: np.ndarray, sources: list[np.ndarray], batch_size: int = 8) -> list[np.ndarray]:
+        """[4, 4] estimates (float64) of a model without prior for several sources [M_i, 3] onto one
+        target [N, 3]: the target's pyramid is built once, and the pairs run `batch_size` at a time
+        through one compiled shape (the last batch filled up with repeats)."""
+        from psreg_jax.geometry import PairPyramid, collate_pairs
+        from psreg_jax.geometry.pyramid import build_cloud_pyramid, pair_bucket_sizes
+        from psreg_jax.inference import register_batch
+        from psreg_jax.io import check_points
+
+        cfg = self.config
+        if cfg.model.needs_prior:
+            raise ValueError("estimate_many runs a model without prior (a first model); this one needs a prior")
+        if not sources:
+            return []
+        ref = build_cloud_pyramid(check_points(target, "target"), cfg.pyramid, name="ref")
+        pairs = [PairPyramid(ref=ref, src=build_cloud_pyramid(check_points(s, "source"), cfg.pyramid, name="src"),
+                             config=cfg.pyramid) for s in sources]
+        sizes = pair_bucket_sizes(pairs, cfg.bucket)
+        out: list[np.ndarray] = []
+        for i in range(0, len(pairs), batch_size):
+            chunk = pairs[i:i + batch_size]
+            full = chunk + [chunk[-1]] * (min(batch_size, len(pairs)) - len(chunk))
+            res = register_batch(self.variables, collate_pairs(full, cfg.bucket, sizes=sizes), cfg.model)
+            out += [np.asarray(t, np.float64) for t in np.asarray(res.transform)[:len(chunk)]]
+        return out
 
     def register_with_setup(self, target: np.ndarray, source: np.ndarray, setup, prior=None,
                             iterations: int | None = None) -> Registration:

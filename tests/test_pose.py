@@ -54,3 +54,22 @@ def test_the_default_register_gives_the_same_result_in_any_pose():
     for t in estimates:
         assert rotation_error_deg(t[:3, :3], gt[:3, :3]) < 5.0
         assert rotation_error_deg(t[:3, :3], estimates[0][:3, :3]) < 3.0
+
+
+def test_estimate_many_gives_what_one_pair_at_a_time_gives():
+    """The pose search's batched first model: the target's pyramid built once, the rotated
+    sources in batches of one compiled shape (the last one filled up), same estimates."""
+    from psreg_jax.api import Registrar
+
+    first = Registrar.load(model="objects_geotransformer")
+    pair = make_pair(asymmetric_object(1500, seed=1), ModelNetProtocol(rotation_deg=30.0), np.random.default_rng(2))
+    ref, src = pair["ref_points"], pair["src_points"]
+    sources = [src @ Rotation.from_euler("z", a, degrees=True).as_matrix().T.astype(np.float32) for a in (0, 20, 40)]
+    batched = first.estimate_many(ref, sources, batch_size=2)
+    assert len(batched) == 3
+    for s, t in zip(sources, batched):
+        one = first.register_arrays(ref, s).transform
+        assert rotation_error_deg(t[:3, :3], one[:3, :3]) < 0.5 and np.abs(t[:3, 3] - one[:3, 3]).max() < 0.01
+    assert first.estimate_many(ref, []) == []
+    with pytest.raises(ValueError, match="needs a prior"):
+        Registrar.load(model="objects").estimate_many(ref, sources)
