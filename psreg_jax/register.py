@@ -223,7 +223,6 @@ sys.modules[__name__].__class__ = _CallableModule
 
 
 if __name__ == "__main__":
-    from psreg_jax.allocator import use_caching_malloc
+    from psreg_jax.cli import run_script
 
-    use_caching_malloc()  # re-executes once with mimalloc preloaded (PSREG_ALLOCATOR=system: off)
-    sys.exit(main())
+    run_script(main)

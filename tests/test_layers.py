@@ -23,3 +23,20 @@ def test_the_moved_commands_keep_their_old_names():
         res = subprocess.run([sys.executable, "-m", module, "--help"], cwd=REPO, capture_output=True, text=True,
                              timeout=120, env={"PSREG_ALLOCATOR": "system", "PATH": "/usr/bin:/bin"})
         assert res.returncode == 0 and "--config" in res.stdout, (module, res.stderr[-1000:])
+
+
+def test_the_console_scripts_are_the_python_m_entry_points():
+    """pyproject's [project.scripts] names every command of psreg_jax.cli.scripts, each a function of
+    the same name, whose module has a main()."""
+    import importlib
+    import tomllib
+
+    from psreg_jax.cli import scripts
+
+    declared = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["scripts"]
+    assert set(declared) == set(scripts.COMMANDS)
+    for name, target in declared.items():
+        module, _, attr = target.partition(":")
+        fn = getattr(importlib.import_module(module), attr)
+        assert callable(fn) and attr.replace("_", "-") == name.removeprefix("psreg-")
+        assert hasattr(importlib.import_module(scripts.COMMANDS[name]), "main"), name

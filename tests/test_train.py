@@ -90,7 +90,7 @@ def test_logging_validation_and_the_best_checkpoint(tmp_path, capsys):
 def test_max_seconds_stops_the_run_and_can_leave_compiles_out(tmp_path, monkeypatch):
     import time
 
-    import psreg_jax.trainer as trainer
+    import psreg_jax.training.loop as loop
     from psreg_jax.compile_cache import CompileTimer
 
     class EverythingCompiles(CompileTimer):  # as if every second so far went to XLA compiles
@@ -113,7 +113,7 @@ def test_max_seconds_stops_the_run_and_can_leave_compiles_out(tmp_path, monkeypa
     assert [r["step"] for r in out["history"]] == [1] and out["stopped_early"] and out["compile_s"] is None
     c.train.max_seconds_excludes_compile = True  # the same step program (a resume loads it)
     with monkeypatch.context() as m:
-        m.setattr(trainer, "CompileTimer", EverythingCompiles)
+        m.setattr(loop, "CompileTimer", EverythingCompiles)
         out = train_and_evaluate(c, tmp_path, progress=False)
     assert [r["step"] for r in out["history"]] == [2, 3] and not out["stopped_early"] and out["compile_s"] > 0
 
@@ -194,7 +194,8 @@ def test_a_resumed_run_loads_its_exported_step_trains_as_the_first_run_did_and_s
     import shutil
     import signal
 
-    import psreg_jax.trainer as trainer
+    import psreg_jax.training.loop as loop
+    import psreg_jax.training.step as step_module
     from psreg_jax.trainer import Checkpoints, MetricLog
 
     c = load_config_file(REPO / "configs" / "test.py")
@@ -207,8 +208,8 @@ def test_a_resumed_run_loads_its_exported_step_trains_as_the_first_run_did_and_s
         shutil.rmtree(tmp_path / "checkpoints" / str(step))
     # the resumed process takes the step from the artifact and the state's structure from the
     # checkpoint: tracing the loss or initialising the model would fail the test
-    monkeypatch.setattr(trainer, "pair_losses", lambda *a, **k: pytest.fail("the resumed run traced the step"))
-    monkeypatch.setattr(trainer, "initial_state", lambda *a: pytest.fail("a resumed run initialised the model"))
+    monkeypatch.setattr(step_module, "pair_losses", lambda *a, **k: pytest.fail("the resumed run traced the step"))
+    monkeypatch.setattr(loop, "initial_state", lambda *a: pytest.fail("a resumed run initialised the model"))
     write = MetricLog.write
 
     def write_then_signal(self, rows, prefix="train"):

@@ -89,3 +89,14 @@ def run_main(prog: str, main: Callable[[], int], debug: bool = False) -> int:
         line = "; ".join(part.strip() for part in msg.splitlines() if part.strip()) or type(e).__name__
         print(f"{prog}: error: {line}", file=sys.stderr)
         return 2
+
+
+def run_script(main: Callable[[], int], caching_malloc: bool = True) -> None:
+    """What every `python -m psreg_jax....` entry point and `psreg-*` command does: re-execute once
+    with mimalloc preloaded (psreg_jax.allocator; PSREG_ALLOCATOR=system: off), then exit with
+    main()'s status."""
+    if caching_malloc:
+        from psreg_jax.allocator import use_caching_malloc
+
+        use_caching_malloc()
+    sys.exit(main())

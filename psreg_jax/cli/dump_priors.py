@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import pathlib
-import sys
 
 import numpy as np
 
@@ -118,7 +117,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from psreg_jax.allocator import use_caching_malloc
+    from psreg_jax.cli import run_script
 
-    use_caching_malloc()  # re-executes once with mimalloc preloaded (PSREG_ALLOCATOR=system: off)
-    sys.exit(main())
+    run_script(main)
