@@ -40,6 +40,23 @@ SCAN_DATASETS = ("3dmatch", "packaged_scans", "rooms")  # the 3DMatch layout
 OBJECT_DATASETS = ("modelnet", "packaged_objects")
 
 
+def train_mix_shares(entries) -> list[tuple[str, float]]:
+    """data.train_mix ("packaged_scans:0.3", ...) -> [("packaged_scans", 0.3), ...]; ValueError naming a bad entry."""
+    out = []
+    for entry in entries:
+        name, sep, share = str(entry).partition(":")
+        try:
+            value = float(share) if sep else float("nan")
+        except ValueError:
+            value = float("nan")
+        if not name or not 0.0 < value < 1.0:
+            raise ValueError(f"entry {entry!r} must be 'dataset:share' with 0 < share < 1, e.g. 'packaged_scans:0.3'")
+        out.append((name, value))
+    if sum(s for _, s in out) >= 1.0:
+        raise ValueError(f"the shares sum to {sum(s for _, s in out):g}; they must leave data.dataset a share (sum < 1)")
+    return out
+
+
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
     dataset: str = "3dmatch"  # 3dmatch | modelnet | packaged_objects | packaged_scans | rooms | synthetic
@@ -66,6 +83,9 @@ class DataConfig:
     # also crop (and point-limit) validation / evaluation pairs (one deterministic draw per pair) for a model whose
     # domain is such crops; gt.info recall stays valid (it scores the transform over the whole overlap)
     crop_eval: bool = False
+    # training split only: extra 3DMatch-format datasets at a share of every epoch, each "dataset:share"
+    # (their training splits, cut and limited as this dataset is; data.mixed.MixedPairs), e.g. ("packaged_scans:0.3",)
+    train_mix: tuple[str, ...] = ()
     synthetic_pairs: int = 64  # dataset = synthetic: number of generated pairs and their size
     synthetic_points: int = 1500
     batch_size: int = 1
@@ -108,6 +128,17 @@ class DataConfig:
             checks.fail(w + "crop_radius", self.crop_radius, "applies to 3DMatch-format datasets (3dmatch, "
                         "packaged_scans, rooms); object datasets crop by their protocol")
         checks.fraction(w + "target_overlap", self.target_overlap)
+        try:
+            mix = train_mix_shares(self.train_mix)
+        except ValueError as e:
+            checks.fail(w + "train_mix", self.train_mix, str(e))
+        for name, _ in mix:
+            if name not in SCAN_DATASETS or self.dataset not in SCAN_DATASETS:
+                checks.fail(w + "train_mix", self.train_mix, "mixes 3DMatch-format datasets (packaged_scans, rooms) "
+                            "into a 3DMatch-format data.dataset")
+            if name in (self.dataset, "3dmatch"):
+                checks.fail(w + "train_mix", self.train_mix, f"cannot mix in {name!r} (it is data.dataset, or "
+                            "needs a data.root of its own)")
 
     @property
     def kind(self) -> str:

@@ -40,7 +40,11 @@ def dump_priors(cfg, registrar, split: str, out, max_pairs: int | None = None, o
         raise ValueError("the prior model must not itself need a prior: give a GeoTransformer-type checkpoint "
                          "(e.g. trained with configs/geotransformer_3dmatch.py)")
     source = make_source(cfg, split, train=False)
-    n = len(source) if max_pairs is None else min(max_pairs, len(source))
+    if hasattr(source, "distinct"):  # a data.train_mix: each pair of each mixed dataset once
+        reads = [(source.sources[k], i) for k, i in source.distinct()]
+    else:
+        reads = [(source, i) for i in range(len(source))]
+    n = len(reads) if max_pairs is None else min(max_pairs, len(reads))
     if n == 0:
         raise ValueError(f"split {split!r} of {cfg.data.dataset} has no pairs")
     out = pathlib.Path(out)
@@ -50,8 +54,8 @@ def dump_priors(cfg, registrar, split: str, out, max_pairs: int | None = None, o
         from tqdm.auto import tqdm
 
         bar = tqdm(total=n, desc=f"dump {split}", unit="pair", dynamic_ncols=True)
-    for i in range(n):
-        sample = source[i]
+    for part, i in reads[:n]:
+        sample = part[i]
         path = prior_path(out, sample["scene"], sample["ref_frame"], sample["src_frame"])
         if path.is_file() and not overwrite:
             with np.load(path) as f:

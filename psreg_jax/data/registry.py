@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 
-from psreg_jax.config import DATASETS, Config
+from psreg_jax.config import DATASETS, Config, train_mix_shares
 
 
 def _packaged_root(c: Config, part: str) -> pathlib.Path:
@@ -38,9 +39,18 @@ def protocol(c: Config, train: bool = False):
 
 
 def make_source(c: Config, split: str | None = None, train: bool = True):
-    """The random-access pair source of `c.data` for `split` (default: c.data.train_split)."""
+    """The random-access pair source of `c.data` for `split` (default: c.data.train_split); the
+    training split with `data.train_mix` mixes the named datasets' training splits in."""
     d = c.data
     split = split or d.train_split
+    if d.train_mix and split == d.train_split:
+        from psreg_jax.data.mixed import MixedPairs
+
+        main = make_source(dataclasses.replace(c, data=dataclasses.replace(d, train_mix=())), split, train)
+        extras = [(make_source(dataclasses.replace(c, data=dataclasses.replace(d, dataset=name, root="",
+                                                                                 train_mix=())), "train", train), share)
+                  for name, share in train_mix_shares(d.train_mix)]
+        return MixedPairs(main, extras)
     if d.dataset == "synthetic":
         seed = c.seed if train else c.seed + 1
         from psreg_jax.data.synthetic import SyntheticPairs
