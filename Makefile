@@ -26,9 +26,9 @@ demo: $(STAMP)
 
 # two xdist workers: a test mostly waits on one XLA compile thread; files stay on one worker
 # (module fixtures are built once), the slow tests are spread one by one
-# the suite runs under mimalloc, as the entry points do (psreg_jax/allocator.py): XLA:CPU's per-step
+# the suite runs under mimalloc, as the entry points do (psreg_jax/runtime/allocator.py): XLA:CPU's per-step
 # buffers are not faulted in again on every step (~1.5x faster training tests here)
-ALLOC := eval "$$($(BIN)/python -m psreg_jax.allocator)";
+ALLOC := eval "$$($(BIN)/python -m psreg_jax.runtime.allocator)";
 test: $(STAMP)
 	$(ALLOC) $(BIN)/python -m pytest -q -m "not slow and not heavy" -n 2 --dist loadfile
 	$(ALLOC) timeout 900 $(BIN)/python -m pytest -q -m "slow and not heavy" -n 2 --dist load

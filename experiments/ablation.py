@@ -69,7 +69,7 @@ class Budget:
         tmp.replace(self.path)
 
     def run(self, fn) -> None:
-        from psreg_jax.compile_cache import CompileTimer
+        from psreg_jax.runtime.compile_cache import CompileTimer
 
         start, base, base_c, done = time.perf_counter(), self.spent, self.compile_s, threading.Event()
         with CompileTimer() as compiles:
@@ -174,7 +174,7 @@ def routing_report(cfg, registrar, split: str, pairs: int) -> dict:
 
 def run_row(base, row, seed, args, prior, out: pathlib.Path) -> dict:
     from psreg_jax.api import Registrar
-    from psreg_jax.eval_runner import run_evaluation
+    from psreg_jax.eval.runner import run_evaluation
 
     workdir = out / f"{row}_s{seed}"
     done = workdir / "row.json"
@@ -326,7 +326,7 @@ def main(argv=None) -> int:
         parser.error("--first-seed must be >= 0")
     from absl import logging
 
-    from psreg_jax.compile_cache import enable_compile_cache
+    from psreg_jax.runtime.compile_cache import enable_compile_cache
     from psreg_jax.config import load_config_file, translate
 
     logging.set_verbosity(logging.WARNING)

@@ -9,7 +9,7 @@ forward, and the peak RSS of a fresh process that ran it. `--superpoint-scan` ad
 transformer's temporary memory against the number of superpoints (it grows linearly: the
 N x N x D geometric embedding is never materialised, rows are processed in blocks).
 `--allocator`: the malloc of each row's process, one row each (default mimalloc, as the entry
-points run; `system`: glibc's, which faults XLA's per-call buffers in again; psreg_jax/allocator.py).
+points run; `system`: glibc's, which faults XLA's per-call buffers in again; psreg_jax/runtime/allocator.py).
 
 Reference: the official code on these very pairs (shared/spec/peer_timings.md; torch 2.13 CPU,
 2 threads, random weights): 5k 0.99 s; 20k 6.26-6.79 s (backbone 2.1-2.3 s, transformer 3.7-4.0 s);
@@ -98,14 +98,14 @@ def main(argv=None):
     parser.add_argument("--json", action="store_true", help="print one JSON list of rows")
     parser.add_argument("--superpoint-scan", action="store_true")
     parser.add_argument("--allocator", nargs="+", default=["mimalloc"], choices=["mimalloc", "system"],
-                        help="malloc of each row's process (mimalloc: as the entry points run; psreg_jax.allocator)")
+                        help="malloc of each row's process (mimalloc: as the entry points run; psreg_jax.runtime.allocator)")
     parser.add_argument("--_one", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
     if args._one:
         print(json.dumps(measure(args._one, args.repeats)))
         return
     rows = []
-    from psreg_jax.allocator import process_environment
+    from psreg_jax.runtime.allocator import process_environment
 
     for n in args.sizes:  # a fresh process per size, so peak RSS belongs to that size alone
         for alloc in args.allocator:

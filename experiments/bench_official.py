@@ -48,7 +48,7 @@ def export_pair(points: int, path: pathlib.Path) -> dict:
     import numpy as np
 
     from psreg_jax.config import load_config_file, translate
-    from psreg_jax.convert import stacked_from_pair
+    from psreg_jax.interop.convert import stacked_from_pair
     from psreg_jax.data.synthetic import fragment_pair
     from psreg_jax.geometry import build_pair_pyramid
 
@@ -150,7 +150,7 @@ def _last_json(proc: subprocess.CompletedProcess, what: str):
 
 
 def psreg_row(mode: str, points: int, repeats: int) -> dict:
-    from psreg_jax.allocator import process_environment
+    from psreg_jax.runtime.allocator import process_environment
 
     env = process_environment("mimalloc")
     if mode == "train":

@@ -10,7 +10,7 @@ the settings alternated: each restart cuts the run back to checkpoint 1 and runs
 `process_s` = from launching the process to its "first step" line (imports included),
 `after_start_s` = what the run prints (from `train_and_evaluate`'s start), `after_batch_s` = from
 its first batch being ready to the finished first step (the restart target: <= 10 s), and whether
-the step's program was loaded ahead (`train.prewarm_step`, psreg_jax/exported_step.py).
+the step's program was loaded ahead (`train.prewarm_step`, psreg_jax/training/exported_step.py).
 The first (compiling) run is reported as row `compile`.
 """
 

@@ -16,7 +16,7 @@ Single given pairs (fragment_pair, --pair) are padded by the bucket multiple, no
 (`pyramid.bucket_shapes`, fitted to a dataset); --epoch-shapes counts with the config's own rule.
 Each row runs in a fresh process, so peak RSS and compile time belong to it alone.
 --allocator mimalloc system: one row per malloc (default mimalloc, as the entry points run: see
-psreg_jax/allocator.py; `system` is glibc's, which re-faults XLA's per-step buffers).
+psreg_jax/runtime/allocator.py; `system` is glibc's, which re-faults XLA's per-step buffers).
 --devices N ...: one row per device count, a global batch of N copies of the pair (one per
 device; on a CPU-only machine N forced host devices share the same cores, so this shows the
 sharding's overhead, not a speed-up) and `pairs_per_s`; --dtype: model.dtype per row;
@@ -102,8 +102,8 @@ def measure(config_path: str, spec: dict, repeats: int, epoch_shapes: bool) -> d
 
     from psreg_jax.config import apply_overrides, load_config_file, translate
     from psreg_jax.data.pipeline import collate, preprocess
-    from psreg_jax import distributed
-    from psreg_jax.allocator import active_allocator
+    from psreg_jax.runtime import distributed
+    from psreg_jax.runtime.allocator import active_allocator
     from psreg_jax.trainer import data_mesh, initial_state, make_optimizer, make_train_step, put_state
 
     devices = spec.get("devices", 1)
@@ -196,10 +196,10 @@ def main(argv=None):
     parser.add_argument("--dtype", nargs="+", default=["float32"], choices=["float32", "bfloat16"])
     parser.add_argument("--expert-parallel", type=int, default=1, help="mesh.expert_parallel of every row")
     parser.add_argument("--allocator", nargs="+", default=["mimalloc"], choices=["mimalloc", "system"],
-                        help="malloc of each row's process (mimalloc: as the entry points run; psreg_jax.allocator)")
+                        help="malloc of each row's process (mimalloc: as the entry points run; psreg_jax.runtime.allocator)")
     parser.add_argument("--_one", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    from psreg_jax.allocator import process_environment
+    from psreg_jax.runtime.allocator import process_environment
 
     if args._one:
         cfg_path, spec = json.loads(args._one)

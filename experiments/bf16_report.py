@@ -35,7 +35,7 @@ def main(argv=None) -> int:
     if not pathlib.Path(args.fixture).is_dir():
         print(f"bf16_report: error: fixture folder not found: {args.fixture}", file=sys.stderr)
         return 2
-    from psreg_jax.parity import run_parity
+    from psreg_jax.interop.parity import run_parity
 
     reports = {dt: run_parity(args.fixture, dtype=dt) for dt in ("float32", "bfloat16")}
     rows = []

@@ -12,7 +12,7 @@ import argparse
 import json
 import sys
 
-from psreg_jax.parity import TOLERANCES, run_parity
+from psreg_jax.interop.parity import TOLERANCES, run_parity
 
 
 def main(argv=None) -> int:

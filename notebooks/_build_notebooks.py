@@ -59,7 +59,7 @@ out = train_and_evaluate(c, workdir, progress=False)
 [(r["step"], round(r["loss"], 3)) for r in out["history"]]""",
     """sorted(p.name for p in workdir.iterdir())   # checkpoints/, metrics.jsonl, tensorboard/, config.json""",
     """from psreg_jax.api import Registrar
-from psreg_jax.eval_runner import run_evaluation, markdown_table
+from psreg_jax.eval.runner import run_evaluation, markdown_table
 from psreg_jax.config import config_with
 reg = Registrar.load(workdir)                   # the latest checkpoint; reg.config is the typed config
 cfg = config_with("prior.eval_source='identity'", "prior.iterations=1", base=reg.config.surface())

@@ -15,14 +15,27 @@ from __future__ import annotations
 import dataclasses
 import pathlib
 import time
+import warnings
 from typing import Any
 
+import jax
 import numpy as np
 
 from psreg_jax.checkpoints import CheckpointError, check_compatible, load_model
-from psreg_jax.config import Config, translate
+from psreg_jax.confidence import AlignmentFitness, fitness_margin, select_by_fitness
+from psreg_jax.config import Config, apply_overrides, translate
+from psreg_jax.data.synthetic import fragment_pair
+from psreg_jax.geometry import build_pair_pyramid, collate_pairs
+from psreg_jax.inference import init_variables, register_batch
+from psreg_jax.input_setup import choose_input_setup, choose_model
+from psreg_jax.io import PointCloudError, check_points, load_points, scale_warning
 from psreg_jax.metrics import inlier_ratio
-from psreg_jax.priors.sources import ModelPrior, make_prior_source
+from psreg_jax.pose_search import estimate_many, pose_search
+from psreg_jax.priors.encode import prior_arrays
+from psreg_jax.priors.sources import ModelPrior, iterative_registration, make_prior_source
+from psreg_jax.routing import plot_experts
+from psreg_jax.shipped import DEFAULT_MODEL, SHIPPED_MODELS, domain_warning, shipped_model, shipped_model_path
+from psreg_jax.transforms import apply_transform_np
 
 # the most points per cloud a registration runs on: the padded pyramid and the model's memory grow
 # with it (a 3DMatch fragment at 2.5 cm holds 15k-60k points)
@@ -32,7 +45,6 @@ MAX_INPUT_POINTS = 500_000
 @dataclasses.dataclass
 class Registration:
     """What a registration returns. transform maps the source onto the target (4x4)."""
-
     transform: np.ndarray
     valid: bool  # enough correspondences for LGR, and fitness >= the config's eval.min_fitness
     inlier_ratio: float  # correspondences within acceptance_radius under `transform`
@@ -60,12 +72,7 @@ class Registration:
 
 def expected_variables(cfg: Config):
     """The variable tree (shapes only, `jax.eval_shape`) of the model a typed config describes."""
-    import jax
 
-    from psreg_jax.data.synthetic import fragment_pair
-    from psreg_jax.geometry import build_pair_pyramid, collate_pairs
-    from psreg_jax.inference import init_variables
-    from psreg_jax.priors.encode import prior_arrays
 
     ref, src, _ = fragment_pair(1200, seed=0)
     scale = cfg.pyramid.init_voxel_size / 0.025  # a room corner at the model's resolution
@@ -79,7 +86,6 @@ class Registrar:
     """A model with its config, ready to register pairs (compiled functions cached per bucket).
 
     config: the surface ConfigDict (as stored with the weights) or a typed `Config`."""
-
     def __init__(self, variables, config, info: dict | None = None):
         self.variables, self.info = variables, info or {}
         self.config = translate(config)
@@ -89,8 +95,6 @@ class Registrar:
     def load(cls, checkpoint: str | pathlib.Path | None = None, model: str | None = None) -> "Registrar":
         """From a workdir or an export file, or a shipped model by name (`psreg_jax.shipped`);
         neither = the default shipped model ('objects')."""
-        from psreg_jax.shipped import DEFAULT_MODEL, shipped_model, shipped_model_path
-
         if checkpoint is not None and model is not None:
             raise ValueError(f"give a checkpoint or a shipped model name, not both (model={model!r}, "
                              f"checkpoint={str(checkpoint)!r})")
@@ -106,7 +110,6 @@ class Registrar:
             info["model"] = model
             inference = shipped_model(model).inference
             if inference:  # how the package runs this model, over the config stored with it
-                from psreg_jax.config import apply_overrides
 
                 config = apply_overrides(translate(config).surface(), inference)
                 info["inference"] = list(inference)
@@ -129,9 +132,6 @@ class Registrar:
         """Warnings for clouds ({what: [N, 3]}) outside the training domain of a shipped model (by
         its measured radius / spacing, naming the model that fits); for other checkpoints, when the
         spacing is far from the model's voxel size."""
-        from psreg_jax.io import scale_warning
-        from psreg_jax.shipped import domain_warning
-
         name = self.info.get("model")
         out = []
         for what, pts in clouds.items():
@@ -160,18 +160,12 @@ class Registrar:
     def register_arrays(self, target: np.ndarray, source: np.ndarray, prior=None, iterations: int | None = None,
                         **prior_info) -> Registration:
         """Register source [M, 3] onto target [N, 3] (both float, metres for 3DMatch-scale models)."""
-        from psreg_jax.confidence import AlignmentFitness, fitness_margin, select_by_fitness
-        from psreg_jax.geometry import build_pair_pyramid, collate_pairs
-        from psreg_jax.inference import register_batch
-        from psreg_jax.io import check_points
-
         cfg = self.config
         timings = {}
         t0 = time.perf_counter()
         target, source = check_points(target, "target"), check_points(source, "source")
         for what, cloud in (("target", target), ("source", source)):
             if len(cloud) > MAX_INPUT_POINTS:
-                from psreg_jax.io import PointCloudError
 
                 raise PointCloudError(f"{what}: {len(cloud):,} points, more than the {MAX_INPUT_POINTS:,} a registration "
                                       f"runs on; thin it first (the CLI's --voxel-size / --max-points, or "
@@ -231,10 +225,6 @@ class Registrar:
         """n prior-guided passes from prior_t: (the last pass's outputs in the input frame, candidates
         [(name, transform)]: the prior, then every valid pass). canonical: the model runs on the
         source moved by the prior, under an identity prior, and the estimates are composed back."""
-        from psreg_jax.geometry import build_pair_pyramid
-        from psreg_jax.priors.sources import iterative_registration
-        from psreg_jax.transforms import apply_transform_np
-
         cfg = self.config
         frame = prior_t if canonical else None
         t1 = time.perf_counter()
@@ -254,56 +244,13 @@ class Registrar:
         return out, candidates
 
     def pose_search(self, target: np.ndarray, source: np.ndarray, fitness=None) -> np.ndarray:
-        """[4, 4]: the best, by fitness, of FPFH + RANSAC with pose-independent normals and the prior
-        model run on the source turned by each rotation of prior.search_group (any input pose lands
-        within ~60 degrees of one of the cube group's 24), each composed back."""
-        from scipy.spatial.transform import Rotation
-
-        from psreg_jax.confidence import AlignmentFitness, select_by_fitness
-        from psreg_jax.priors.sources import FPFHRansacPrior
-
-        cfg = self.config
-        fitness = fitness or AlignmentFitness(target, source)
-        e = cfg.eval
-        fpfh = FPFHRansacPrior(e.fpfh_voxel, e.ransac_iterations, e.ransac_confidence, 0, e.fpfh_normal_factor,
-                               e.fpfh_feature_factor, "centroid")
-        candidates = [("fpfh", np.asarray(fpfh(target, source), np.float64))]
-        first = self.prior_source("model") if cfg.prior.model_checkpoint else None
-        if isinstance(first, ModelPrior):
-            rotations = Rotation.create_group(cfg.prior.search_group).as_matrix()
-            estimates = first.registrar.estimate_many(target, [source @ r.T for r in rotations])
-            for k, (r, t) in enumerate(zip(rotations, estimates)):
-                turn = np.eye(4)
-                turn[:3, :3] = r
-                candidates.append((f"rotation {k}", t @ turn))
-        best, _ = select_by_fitness(candidates, fitness)
-        return candidates[best][1]
+        """[4, 4]: the fittest of FPFH + RANSAC and the prior model over turned sources (`pose_search.pose_search`)."""
+        return pose_search(self, target, source, fitness)
 
     def estimate_many(self, target: np.ndarray, sources: list[np.ndarray], batch_size: int = 8) -> list[np.ndarray]:
-        """[4, 4] estimates (float64) of a model without prior for several sources [M_i, 3] onto one
-        target [N, 3]: the target's pyramid is built once, and the pairs run `batch_size` at a time
-        through one compiled shape (the last batch filled up with repeats)."""
-        from psreg_jax.geometry import PairPyramid, collate_pairs
-        from psreg_jax.geometry.pyramid import build_cloud_pyramid, pair_bucket_sizes
-        from psreg_jax.inference import register_batch
-        from psreg_jax.io import check_points
-
-        cfg = self.config
-        if cfg.model.needs_prior:
-            raise ValueError("estimate_many runs a model without prior (a first model); this one needs a prior")
-        if not sources:
-            return []
-        ref = build_cloud_pyramid(check_points(target, "target"), cfg.pyramid, name="ref")
-        pairs = [PairPyramid(ref=ref, src=build_cloud_pyramid(check_points(s, "source"), cfg.pyramid, name="src"),
-                             config=cfg.pyramid) for s in sources]
-        sizes = pair_bucket_sizes(pairs, cfg.bucket)
-        out: list[np.ndarray] = []
-        for i in range(0, len(pairs), batch_size):
-            chunk = pairs[i:i + batch_size]
-            full = chunk + [chunk[-1]] * (min(batch_size, len(pairs)) - len(chunk))
-            res = register_batch(self.variables, collate_pairs(full, cfg.bucket, sizes=sizes), cfg.model)
-            out += [np.asarray(t, np.float64) for t in np.asarray(res.transform)[:len(chunk)]]
-        return out
+        """[4, 4] estimates of a model without prior for several sources onto one target, batched
+        (`pose_search.estimate_many`)."""
+        return estimate_many(self.variables, self.config, target, sources, batch_size)
 
     def register_with_setup(self, target: np.ndarray, source: np.ndarray, setup, prior=None,
                             iterations: int | None = None) -> Registration:
@@ -327,29 +274,9 @@ class Registrar:
 
     def plot_experts(self, path, target: np.ndarray, source: np.ndarray, prior_transform=None,
                      transform=None, layer: int = 0) -> pathlib.Path:
-        """PNG of the superpoints of both clouds coloured by their expert in PSMoE layer `layer`
-        (source moved by `transform`), from one forward pass under `prior_transform`."""
-        import jax
-
-        from psreg_jax.geometry import build_pair_pyramid, collate_pairs
-        from psreg_jax.inference import forward_pair
-        from psreg_jax.priors.encode import prior_arrays
-        from psreg_jax.routing import moe_layer_metrics, plot_expert_assignment
-
-        cfg = self.config
-        if not cfg.model.moe.enabled:
-            raise ValueError("this model has no PSMoE layers (model.moe = 'none'): no expert picture")
-        pair = build_pair_pyramid(target, source, cfg.pyramid)
-        prior = np.eye(4) if prior_transform is None else np.asarray(prior_transform, np.float64)
-        priors = [prior_arrays(pair, prior, cfg.prior)] if cfg.model.needs_prior else None
-        single = collate_pairs([pair], cfg.bucket, priors=priors).pair(0)
-        out = jax.jit(lambda v, b: forward_pair(v, b, cfg.model)["moe"])(self.variables, single)
-        layers = moe_layer_metrics(out)
-        name = sorted(layers)[layer]
-        plot_expert_assignment(path, pair.ref.points[-1], pair.src.points[-1], layers[name]["expert_index"],
-                               single.pyramid.points[-1].shape[1], transform=transform,
-                               title=f"experts of PSMoE layer {name}")
-        return pathlib.Path(path)
+        """PNG of both clouds' superpoints coloured by their expert in PSMoE layer `layer`
+        (`routing.plot_experts`)."""
+        return plot_experts(self.variables, self.config, path, target, source, prior_transform, transform, layer)
 
 
 _CACHE: dict[str, Registrar] = {}
@@ -358,15 +285,12 @@ _CACHE: dict[str, Registrar] = {}
 def load_prior_model(checkpoint) -> ModelPrior:
     """A prior model (one without a prior of its own) from a workdir, an export file or a shipped
     model's name (e.g. 'objects_geotransformer'), as a prior source."""
-    from psreg_jax.shipped import SHIPPED_MODELS
-
     if str(checkpoint) in SHIPPED_MODELS:
         return ModelPrior(Registrar.load(model=str(checkpoint)))
     return ModelPrior(Registrar.load(checkpoint))
 
 
 def _domain_warnings(reg: Registrar, source: np.ndarray, target: np.ndarray) -> None:
-    import warnings
 
     for w in reg.domain_warnings({"source": source, "target": target}):
         warnings.warn(w, UserWarning, stacklevel=3)
@@ -385,9 +309,7 @@ def with_pose(reg: Registrar, pose: str | None) -> Registrar:
     p = reg.config.prior
     if not reg.config.model.needs_prior or p.fallback == POSES[pose]:
         return reg
-    import dataclasses as dc
-
-    return reg.with_config(dc.replace(reg.config, prior=dc.replace(p, fallback=POSES[pose])))
+    return reg.with_config(dataclasses.replace(reg.config, prior=dataclasses.replace(p, fallback=POSES[pose])))
 
 
 def register(source, target, *, model: str | None = None, checkpoint=None, params=None, config=None,
@@ -416,10 +338,7 @@ def register(source, target, *, model: str | None = None, checkpoint=None, param
     clouds in any pose), 'near' does not (faster; the ModelNet protocol's pairs within 45 degrees).
     The result's fitness / margin / valid say how far to trust it (`psreg_jax.confidence`).
     """
-    import warnings
 
-    from psreg_jax.input_setup import choose_input_setup, choose_model
-    from psreg_jax.io import check_points, load_points
 
     src = load_points(source, "source") if not isinstance(source, np.ndarray) else source
     tgt = load_points(target, "target") if not isinstance(target, np.ndarray) else target
@@ -448,8 +367,6 @@ def register(source, target, *, model: str | None = None, checkpoint=None, param
 def input_voxel(reg: Registrar) -> float | None:
     """The voxel a model's inputs are expected at (its units): the shipped entry's, else the config's
     stage-0 voxel."""
-    from psreg_jax.shipped import SHIPPED_MODELS
-
     name = reg.info.get("model")
     if name in SHIPPED_MODELS:
         return SHIPPED_MODELS[name].input_voxel

@@ -6,10 +6,15 @@ pairs whose two superpoints went to the same expert, and the same for ground-tru
 
 from __future__ import annotations
 
+import pathlib
 from typing import Any
 
+import jax
 import numpy as np
 
+from psreg_jax.geometry import build_pair_pyramid, collate_pairs
+from psreg_jax.inference import forward_pair
+from psreg_jax.priors.encode import prior_arrays
 from psreg_jax.transforms import apply_transform_np
 
 
@@ -66,3 +71,23 @@ def plot_expert_assignment(path, ref_nodes, src_nodes, expert_index, num_nodes: 
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def plot_experts(variables, cfg, path, target: np.ndarray, source: np.ndarray, prior_transform=None,
+                 transform=None, layer: int = 0) -> pathlib.Path:
+    """PNG of the superpoints of both clouds [N, 3], [M, 3] coloured by their expert in PSMoE layer
+    `layer` (source moved by `transform`), from one forward pass of the model (`cfg`: its typed
+    Config) under `prior_transform` [4, 4]."""
+    if not cfg.model.moe.enabled:
+        raise ValueError("this model has no PSMoE layers (model.moe = 'none'): no expert picture")
+    pair = build_pair_pyramid(target, source, cfg.pyramid)
+    prior = np.eye(4) if prior_transform is None else np.asarray(prior_transform, np.float64)
+    priors = [prior_arrays(pair, prior, cfg.prior)] if cfg.model.needs_prior else None
+    single = collate_pairs([pair], cfg.bucket, priors=priors).pair(0)
+    out = jax.jit(lambda v, b: forward_pair(v, b, cfg.model)["moe"])(variables, single)
+    layers = moe_layer_metrics(out)
+    name = sorted(layers)[layer]
+    plot_expert_assignment(path, pair.ref.points[-1], pair.src.points[-1], layers[name]["expert_index"],
+                           single.pyramid.points[-1].shape[1], transform=transform,
+                           title=f"experts of PSMoE layer {name}")
+    return pathlib.Path(path)

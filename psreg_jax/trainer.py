@@ -3,7 +3,7 @@ validation with the best checkpoint kept (the `psreg_jax.training` package, gath
 
 `train_and_evaluate(config, workdir)` is what `python -m psreg_jax.train` calls. The fine stage
 is trained on ground-truth node correspondences (sampled targets), as the reference does.
-Several processes (`psreg_jax.distributed.initialize`) train one model on a global mesh: each
+Several processes (`psreg_jax.runtime.distributed.initialize`) train one model on a global mesh: each
 loads its share of every batch, only process 0 writes metrics, TensorBoard and config files,
 orbax writes the checkpoints together with every process's iterator state.
 Metrics stay on the device between log points: they are fetched every `train.log_every` steps

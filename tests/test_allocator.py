@@ -1,4 +1,4 @@
-"""The caching malloc of the entry points (psreg_jax/allocator.py), in fresh processes."""
+"""The caching malloc of the entry points (psreg_jax/runtime/allocator.py), in fresh processes."""
 
 import json
 import subprocess
@@ -6,14 +6,14 @@ import sys
 
 import pytest
 
-from psreg_jax import allocator
+from psreg_jax.runtime import allocator
 
 pytestmark = pytest.mark.skipif(allocator.library_path() is None, reason="cmeel-mimalloc not installed")
 
 # A jitted program whose ~190 MB temporary buffer XLA:CPU allocates and frees on every call.
 PROBE = """
 import json, os, resource, sys
-from psreg_jax.allocator import use_caching_malloc, active_allocator
+from psreg_jax.runtime.allocator import use_caching_malloc, active_allocator
 use_caching_malloc()
 import jax, jax.numpy as jnp
 f = jax.jit(lambda x: jnp.sum(jnp.sin(x * 2.0 + 1.0)[::-1] * jnp.cos(x)[::-1]))
@@ -68,13 +68,13 @@ def test_environment_helpers():
     assert allocator.preload_environment({"MIMALLOC_PURGE_DELAY": "10"}) == {"LD_PRELOAD": str(allocator.library_path())}
     with pytest.raises(ValueError, match="allocator must be"):
         allocator.process_environment("tcmalloc")
-    out = subprocess.run([sys.executable, "-m", "psreg_jax.allocator"], capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-m", "psreg_jax.runtime.allocator"], capture_output=True, text=True,
                          env=_clean_env(), check=True).stdout
     assert f"export LD_PRELOAD={allocator.library_path()}" in out and "MIMALLOC_PURGE_DELAY=-1" in out
 
 
 def test_a_missing_mimalloc_is_one_line_and_system_silences_it(monkeypatch, capsys):
-    from psreg_jax import allocator
+    from psreg_jax.runtime import allocator
 
     monkeypatch.setattr(allocator, "library_path", lambda: None)
     monkeypatch.delenv(allocator.REEXEC_MARK, raising=False)

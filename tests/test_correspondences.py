@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from psreg_jax.convert import batch_from_stacked
+from psreg_jax.interop.convert import batch_from_stacked
 from psreg_jax.geometry.correspondences import check_rigid_transform, node_correspondences, patch_points
 
 

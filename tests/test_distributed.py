@@ -99,7 +99,7 @@ def test_iterator_states_are_per_process_and_checked():
     (["--config.mesh.expert_parallel=2"], "mesh.expert_parallel = 2 must divide the 1 devices"),
 ])
 def test_bad_multi_device_setups_are_one_line_and_exit_2(tmp_path, capsys, args, message):
-    from psreg_jax.train import main
+    from psreg_jax.cli.train import main
 
     assert jax.device_count() == 1
     assert main(TRAIN[3:] + [f"--workdir={tmp_path}", *args]) == 2
@@ -132,7 +132,7 @@ EXPERT_SCRIPT = """
 import json, sys
 import jax, numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
-from psreg_jax import distributed
+from psreg_jax.runtime import distributed
 from psreg_jax.config import apply_overrides, load_config_file, translate
 from psreg_jax.data.pipeline import make_dataset
 from psreg_jax.data.registry import make_source

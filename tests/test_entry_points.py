@@ -104,7 +104,7 @@ def test_a_psmoe_config_without_a_prior_source_is_refused():
 
 
 def test_compile_cache_setting(monkeypatch, tmp_path):
-    from psreg_jax.compile_cache import resolve_cache_dir
+    from psreg_jax.runtime.compile_cache import resolve_cache_dir
 
     monkeypatch.delenv("PSREG_COMPILE_CACHE", raising=False)
     monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "jax"))
@@ -123,7 +123,7 @@ def test_compile_cache_setting(monkeypatch, tmp_path):
 
 
 def test_entry_points_turn_ynn_fusions_off_unless_told_otherwise(monkeypatch):
-    from psreg_jax.compile_cache import default_xla_flags
+    from psreg_jax.runtime.compile_cache import default_xla_flags
 
     monkeypatch.delenv("PSREG_XLA_FLAGS", raising=False)
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
@@ -137,7 +137,7 @@ def test_entry_points_turn_ynn_fusions_off_unless_told_otherwise(monkeypatch):
     # a real entry point sets it in its own process before JAX starts
     monkeypatch.delenv("PSREG_XLA_FLAGS")
     code = ("import importlib, os\n"
-            "try:\n    importlib.import_module('psreg_jax.train').main(['--help'])\n"
+            "try:\n    importlib.import_module('psreg_jax.cli.train').main(['--help'])\n"
             "except SystemExit:\n    print(os.environ['XLA_FLAGS'])\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.stdout.strip().endswith("--xla_cpu_experimental_ynn_fusion_type="), out.stderr
@@ -146,7 +146,7 @@ def test_entry_points_turn_ynn_fusions_off_unless_told_otherwise(monkeypatch):
 def test_compile_cache_off_switch():
     import jax
 
-    from psreg_jax.compile_cache import enable_compile_cache
+    from psreg_jax.runtime.compile_cache import enable_compile_cache
 
     before = (jax.config.jax_enable_compilation_cache, jax.config.jax_compilation_cache_dir)
     try:

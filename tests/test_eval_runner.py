@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from psreg_jax.config import load_config_file
-from psreg_jax.eval_runner import markdown_table, run_evaluation, summarize
+from psreg_jax.eval.runner import markdown_table, run_evaluation, summarize
 from psreg_jax.metrics import chamfer_predator, inlier_ratio, per_scene_mean, rmse_under
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -169,7 +169,7 @@ def test_threedmatch_rows_become_est_logs_scored_with_gt_info(tmp_path):
     import shutil
 
     from psreg_jax.data.benchmark_files import read_log, write_log
-    from psreg_jax.evaluate import score_scene
+    from psreg_jax.eval.threedmatch_recall import score_scene
     from test_threedmatch import MINI, PAIRS, gt
     from test_evaluate import write_info
 
@@ -212,7 +212,7 @@ def test_threedmatch_rows_become_est_logs_scored_with_gt_info(tmp_path):
 
 
 def test_eval_scalars_go_to_tensorboard_and_jsonl(tmp_path):
-    from psreg_jax.evaluate import log_eval_scalars
+    from psreg_jax.cli.evaluate import log_eval_scalars
 
     results = {"splits": {"test": {"summary": {"demo (LGR)": {"rre_median": 4.4, "success_rate": 0.5, "pairs": 10,
                                                               "rre_mean": float("nan")}}}}}
@@ -224,7 +224,7 @@ def test_eval_scalars_go_to_tensorboard_and_jsonl(tmp_path):
 
 
 def test_an_interrupted_evaluation_resumes_pair_by_pair_to_the_same_rows(modelnet_root, tmp_path, monkeypatch):
-    from psreg_jax import eval_runner
+    from psreg_jax.eval import runner as eval_runner
 
     from psreg_jax import baselines
 

@@ -9,7 +9,7 @@ import pytest
 
 from psreg_jax.data.benchmark_files import write_log
 from psreg_jax.metrics import mat2quat, rotation_error_deg, threedmatch_transform_error
-from psreg_jax.evaluate import score_logs
+from psreg_jax.eval.threedmatch_recall import score_logs
 
 
 def rot_z(deg):

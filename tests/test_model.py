@@ -8,7 +8,7 @@ import jax
 import numpy as np
 import pytest
 
-from psreg_jax.convert import CheckpointMismatchError, convert_state_dict
+from psreg_jax.interop.convert import CheckpointMismatchError, convert_state_dict
 from psreg_jax.data.synthetic import fragment_pair
 from psreg_jax.geometry import BucketRule, PyramidConfig, build_pair_pyramid, collate_pairs
 from psreg_jax.inference import init_variables, register_batch, registration_fn, validate_batch

@@ -52,7 +52,7 @@ def test_bad_files(tmp_path):
 
 
 def test_checkpoint_loader_reads_the_model_entry_without_torch():
-    from psreg_jax.convert import load_torch_checkpoint
+    from psreg_jax.interop.convert import load_torch_checkpoint
 
     state = load_torch_checkpoint(DATA / "state_dict.pth.tar")
     assert list(state) == ["w"] and state["w"].shape == (2, 3)

@@ -228,7 +228,7 @@ def test_bad_config_is_rejected(kwargs, match):
 def test_stacked_layout_round_trips_to_our_padded_batch(parity_inputs):
     """stacked_from_pair (our pyramid -> the reference's stack-mode arrays, as bench_official feeds
     the official model) and batch_from_stacked are inverse: the same padded arrays come back."""
-    from psreg_jax.convert import batch_from_stacked, stacked_from_pair
+    from psreg_jax.interop.convert import batch_from_stacked, stacked_from_pair
 
     d = parity_inputs
     pair = build_pair_pyramid(d["ref_points_raw"], d["src_points_raw"], FIXTURE_CONFIG)

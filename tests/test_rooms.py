@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from psreg_jax.data import rooms
+from psreg_jax.data import room_scenes, rooms
 from psreg_jax.data.benchmark_files import read_info, read_log
 from psreg_jax.data.depth_sensor import DepthSensor, depth_edges
 from psreg_jax.data.packaged import furniture_split
@@ -27,8 +27,8 @@ def make_catalog(raw: pathlib.Path, per_split: int = 6) -> list[dict]:
     rng = np.random.default_rng(0)
     entries, counts, k = [], {}, 0
     categories = ("Living room", "Kitchen", "Bedroom", "Office", "Bathroom", "Lights")
-    while min(counts.get(s, 0) for s in rooms.ROOM_FURNITURE["train"] + rooms.ROOM_FURNITURE["val"]
-              + rooms.ROOM_FURNITURE["test"]) < per_split:
+    while min(counts.get(s, 0) for s in room_scenes.ROOM_FURNITURE["train"] + room_scenes.ROOM_FURNITURE["val"]
+              + room_scenes.ROOM_FURNITURE["test"]) < per_split:
         k += 1
         e = {"library": "Lib", "id": f"Lib#item{k}", "index": k, "category": categories[k % len(categories)],
              "name": f"item {k}", "file": f"Lib/{k:04d}.obj", "model": f"item{k}.obj",
@@ -70,7 +70,7 @@ def test_the_corpus_is_read_by_threedmatch_pairs_and_its_transforms_align(corpus
 
 def test_gt_log_and_gt_info_round_trip_and_score_the_ground_truth_as_registered(corpus, tmp_path):
     from psreg_jax.data.benchmark_files import write_log
-    from psreg_jax.evaluate import score_logs
+    from psreg_jax.eval.threedmatch_recall import score_logs
 
     base, _ = corpus
     record = json.loads((base / "out" / "data" / "test" / "room_test_000" / "room.json").read_text())
@@ -140,7 +140,7 @@ def test_a_room_split_never_mixes_furniture_splits(corpus):
     for folder in sorted((base / "out" / "data").glob("*/room_*")):
         record = json.loads((folder / "room.json").read_text())
         used = {furniture_split(catalog[it["file"]]) for it in record["items"]}
-        assert used and used <= set(rooms.ROOM_FURNITURE[record["split"]]), (record["name"], used)
+        assert used and used <= set(room_scenes.ROOM_FURNITURE[record["split"]]), (record["name"], used)
 
 
 def test_fragments_of_a_pair_share_no_point(corpus):
@@ -253,7 +253,7 @@ def test_a_rendered_wall_lies_where_the_camera_sees_it():
 # ---- the baselines are tuned on the validation split only
 
 def test_the_baseline_sweep_reads_only_the_validation_split(corpus, monkeypatch, capsys):
-    from psreg_jax import tune_baselines
+    from psreg_jax.cli import tune_baselines
     from psreg_jax.cli import load_config
     from psreg_jax.data import registry
 

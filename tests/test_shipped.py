@@ -110,7 +110,7 @@ def test_protocol_crops_of_unit_sphere_shapes_are_inside_the_objects_domain():
 
 def test_api_and_cli_warn_outside_the_domain(tmp_path):
     from psreg_jax.api import _domain_warnings
-    from psreg_jax.register import build_parser, run
+    from psreg_jax.cli.register import build_parser, run
 
     reg = Registrar.load(model="objects")
     room = _sparse_scan()

@@ -162,7 +162,7 @@ def test_cli_usage_errors_are_one_line(args, message):
 
 
 def test_register_submodule_import_keeps_the_function(pair_files, tiny):
-    import psreg_jax.register  # noqa: F401 - shadows the attribute with the (callable) module
+    import psreg_jax.cli.register  # noqa: F401 - shadows the attribute with the (callable) module
     d, ref, src, _ = pair_files
     _, variables, c = tiny
     out = psreg_jax.register(src, ref, params=variables, config=c, iterations=1)
@@ -187,7 +187,7 @@ def test_converted_official_checkpoint_registers_like_the_official_model(parity_
 
 
 def test_cli_normalize_reports_the_transform_in_input_units(tiny, pair_files, tmp_path):
-    from psreg_jax.register import main
+    from psreg_jax.cli.register import main
 
     path = tiny[0]
     d, ref, src, _ = pair_files

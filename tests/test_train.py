@@ -91,7 +91,7 @@ def test_max_seconds_stops_the_run_and_can_leave_compiles_out(tmp_path, monkeypa
     import time
 
     import psreg_jax.training.loop as loop
-    from psreg_jax.compile_cache import CompileTimer
+    from psreg_jax.runtime.compile_cache import CompileTimer
 
     class EverythingCompiles(CompileTimer):  # as if every second so far went to XLA compiles
         def __enter__(self):
@@ -119,7 +119,7 @@ def test_max_seconds_stops_the_run_and_can_leave_compiles_out(tmp_path, monkeypa
 
 
 def test_compile_timer_counts_compiles_while_open():
-    from psreg_jax.compile_cache import CompileTimer
+    from psreg_jax.runtime.compile_cache import CompileTimer
 
     salt = float(np.random.default_rng().uniform())  # a program no cache holds
     with CompileTimer() as timer:
@@ -236,7 +236,7 @@ def test_a_resumed_run_loads_its_exported_step_trains_as_the_first_run_did_and_s
 
 
 def test_the_exported_step_computes_what_the_jitted_step_does(tmp_path):
-    from psreg_jax.exported_step import ExportedStep
+    from psreg_jax.training.exported_step import ExportedStep
 
     def step(state, batch):
         new = {"w": state["w"] - 0.1 * batch["x"].sum(0), "n": state["n"] + 1}
@@ -266,7 +266,7 @@ def test_the_exported_step_computes_what_the_jitted_step_does(tmp_path):
 def test_the_prewarmer_loads_the_steps_of_its_config_ahead_and_they_compute_the_same(tmp_path):
     import json
 
-    from psreg_jax.exported_step import ExportedStep, StepPrewarmer, artifact_prefix
+    from psreg_jax.training.exported_step import ExportedStep, StepPrewarmer, artifact_prefix
 
     def step(state, batch):
         new = {"w": state["w"] * batch["x"].mean(), "n": state["n"] + 1}

@@ -93,10 +93,10 @@ def run_main(prog: str, main: Callable[[], int], debug: bool = False) -> int:
 
 def run_script(main: Callable[[], int], caching_malloc: bool = True) -> None:
     """What every `python -m psreg_jax....` entry point and `psreg-*` command does: re-execute once
-    with mimalloc preloaded (psreg_jax.allocator; PSREG_ALLOCATOR=system: off), then exit with
+    with mimalloc preloaded (psreg_jax.runtime.allocator; PSREG_ALLOCATOR=system: off), then exit with
     main()'s status."""
     if caching_malloc:
-        from psreg_jax.allocator import use_caching_malloc
+        from psreg_jax.runtime.allocator import use_caching_malloc
 
         use_caching_malloc()
     sys.exit(main())

@@ -20,7 +20,7 @@ import numpy as np
 
 from psreg_jax.api import Registrar
 from psreg_jax.cli import ArgumentParser, add_config_flags, load_config, parse_args, run_main
-from psreg_jax.compile_cache import enable_compile_cache
+from psreg_jax.runtime.compile_cache import enable_compile_cache
 from psreg_jax.data.registry import make_source
 from psreg_jax.geometry import build_pair_pyramid
 from psreg_jax.metrics import rotation_error_deg, translation_error

@@ -8,15 +8,15 @@ import importlib
 from psreg_jax.cli import run_script
 
 COMMANDS = {
-    "psreg-register": "psreg_jax.register",
-    "psreg-train": "psreg_jax.train",
-    "psreg-evaluate": "psreg_jax.evaluate",
-    "psreg-export": "psreg_jax.export",
-    "psreg-fetch": "psreg_jax.data.fetch",
-    "psreg-tune-baselines": "psreg_jax.tune_baselines",
+    "psreg-register": "psreg_jax.cli.register",
+    "psreg-train": "psreg_jax.cli.train",
+    "psreg-evaluate": "psreg_jax.cli.evaluate",
+    "psreg-export": "psreg_jax.cli.export",
+    "psreg-fetch": "psreg_jax.cli.fetch",
+    "psreg-tune-baselines": "psreg_jax.cli.tune_baselines",
     "psreg-dump-priors": "psreg_jax.cli.dump_priors",
     "psreg-fit-buckets": "psreg_jax.cli.fit_buckets",
-    "psreg-demo": "psreg_jax.demo",
+    "psreg-demo": "psreg_jax.cli.demo",
 }
 
 

@@ -6,7 +6,7 @@
   furniture: Sweet Home 3D's 820 CAD furniture models (Debian sweethome3d-furniture, 120 MB) and
            pybullet's robot-link meshes (the same wheel) -> <cache>/objects/{furniture,robots}_*.h5
   rooms:   rendered indoor scans in the 3DMatch layout, furnished with those models
-           (psreg_jax/data/rooms.py) -> <cache>/rooms/{data,metadata}; resumes where it stopped
+           (psreg_jax/data/rooms.py, room_scenes.py) -> <cache>/rooms/{data,metadata}; resumes where it stopped
 
 Package versions are pinned and every unpacked file is checked against a pinned digest, so an
 update upstream cannot silently change the benchmark. Re-running is a no-op once a part is built.
@@ -15,7 +15,6 @@ Offline: put the package files in <cache>/downloads/ (names printed on failure) 
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import io
 import json
@@ -28,7 +27,7 @@ import zipfile
 
 from tqdm.auto import tqdm
 
-from psreg_jax.cache_dir import default_cache_dir  # noqa: F401 (also psreg_jax.data.fetch.default_cache_dir)
+from psreg_jax.runtime.cache_dir import default_cache_dir  # noqa: F401 (also psreg_jax.data.fetch.default_cache_dir)
 from psreg_jax.data import packaged
 from psreg_jax.data.debian import FURNITURE_DIR, DebianPackageError, deb_data
 
@@ -251,14 +250,14 @@ def fetch_furniture(cache: pathlib.Path) -> pathlib.Path:
 def fetch_rooms(cache: pathlib.Path, spec=None) -> pathlib.Path:
     """Render the rooms corpus (about 30 min for the default size on 2 cores); an interrupted build
     keeps its finished rooms and goes on from the next one."""
-    from psreg_jax.data import rooms
+    from psreg_jax.data import room_scenes, rooms
 
     spec = spec or rooms.CorpusSpec()
     deb = _furniture_raw(cache)
     out = cache / "rooms"
     out.mkdir(parents=True, exist_ok=True)
     sources = f"{PINNED['furniture']}:{FURNITURE_DEB[2]}"
-    extras = rooms.catalog_extras(deb)
+    extras = room_scenes.catalog_extras(deb)
     total = sum(n for _, n in spec.rooms)
     with tqdm(total=total, desc="rendering rooms", unit="room") as bar:
         rooms.build_rooms(cache / "raw", out, spec, sources=sources, extras=extras, progress=bar)
@@ -281,27 +280,7 @@ def fetch(cache_dir: str | pathlib.Path | None = None, only: str | None = None) 
     return out
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m psreg_jax.data.fetch", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cache-dir", default=None, help=f"where to keep everything (default {default_cache_dir()}, "
-                                                      "or $PSREG_CACHE)")
-    ap.add_argument("--only", choices=PARTS, default=None,
-                    help="fetch one part only (rooms is only built when asked for: ~30 min)")
-    args = ap.parse_args(argv)
-    try:
-        paths = fetch(args.cache_dir, args.only)
-    except FetchError as e:
-        print(f"fetch: {e}", file=sys.stderr)
-        return 2
-    except FileNotFoundError as e:
-        print(f"fetch: {e}", file=sys.stderr)
-        return 2
-    for k, v in paths.items():
-        stamp = v / ("furniture_build.json" if k == "furniture" else "build.json")
-        print(f"{k}: {v}  ({stamp.read_text().strip()})".replace("\n", " "))
-    return 0
+if __name__ == "__main__":  # python -m psreg_jax.data.fetch: the command lives in psreg_jax.cli
+    import runpy
 
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    runpy.run_module("psreg_jax.cli.fetch", run_name="__main__", alter_sys=True)

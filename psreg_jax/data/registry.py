@@ -11,7 +11,7 @@ from psreg_jax.config import DATASETS, Config, train_mix_shares
 def _packaged_root(c: Config, part: str) -> pathlib.Path:
     if c.data.root:
         return pathlib.Path(c.data.root)
-    from psreg_jax.cache_dir import default_cache_dir
+    from psreg_jax.runtime.cache_dir import default_cache_dir
 
     return default_cache_dir() / part
 

@@ -13,7 +13,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from jax.sharding import NamedSharding
 
-from psreg_jax import distributed
+from psreg_jax.runtime import distributed
 from psreg_jax.batch import LoadedBatch
 from psreg_jax.config import Config
 from psreg_jax.inference import init_variables

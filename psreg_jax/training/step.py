@@ -12,10 +12,10 @@ import jax.numpy as jnp
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from psreg_jax import distributed
+from psreg_jax.runtime import distributed
 from psreg_jax.batch import PairBatch
 from psreg_jax.config import Config, translate
-from psreg_jax.distributed import BATCH_AXES
+from psreg_jax.runtime.distributed import BATCH_AXES
 from psreg_jax.inference import forward_pair
 from psreg_jax.losses import registration_losses
 

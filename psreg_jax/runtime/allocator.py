@@ -10,7 +10,7 @@ every page again on the next step: ~200k minor faults and ~0.8-1 s of system tim
 The allocator cannot be swapped inside a running process, so `use_caching_malloc()` re-executes the
 entry point once with `LD_PRELOAD` set (before JAX is imported). Off switch:
 `PSREG_ALLOCATOR=system`. For your own scripts and notebooks, start Python with the environment
-that `python -m psreg_jax.allocator` prints (`eval "$(python -m psreg_jax.allocator)"`).
+that `python -m psreg_jax.runtime.allocator` prints (`eval "$(python -m psreg_jax.runtime.allocator)"`).
 Cost: freed memory is not returned to the OS, so the process keeps its peak resident size.
 """
 

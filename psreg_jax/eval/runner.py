@@ -374,7 +374,7 @@ def run_evaluation(c: Config, registrar, out_dir: str | pathlib.Path, splits=Non
             logs = write_est_logs(res, out_dir / "est_logs" / split)
             bench = benchmark_split_dir(c, split)
             if bench is not None:  # the official gt.info recall of every row (the papers' RR)
-                from psreg_jax.threedmatch_recall import score_logs
+                from psreg_jax.eval.threedmatch_recall import score_logs
 
                 for m, summ in res["summary"].items():
                     summ["rr_official"] = score_logs(logs / _slug(m), bench)["mean_recall"]

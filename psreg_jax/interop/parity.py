@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from psreg_jax.convert import batch_from_stacked, convert_state_dict, model_config_from_reference
+from psreg_jax.interop.convert import batch_from_stacked, convert_state_dict, model_config_from_reference
 from psreg_jax.model.embedding import make_row_embedding, structure_indices
 from psreg_jax.model.geotransformer import GeoTransformer
 from psreg_jax.model.sinkhorn import log_optimal_transport

@@ -111,7 +111,7 @@ def resolve_cache_dir(setting: str | None = "auto") -> pathlib.Path | None:
         return resolve_cache_dir(env)
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return pathlib.Path(os.environ["JAX_COMPILATION_CACHE_DIR"])
-    from psreg_jax.cache_dir import default_cache_dir
+    from psreg_jax.runtime.cache_dir import default_cache_dir
 
     return default_cache_dir() / "xla"
 

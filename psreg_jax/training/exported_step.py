@@ -35,9 +35,9 @@ import jax
 import jaxlib
 
 from psreg_jax import kernels
-from psreg_jax.compile_cache import PREWARM_THREAD
+from psreg_jax.runtime.compile_cache import PREWARM_THREAD
 
-_PACKAGE = pathlib.Path(__file__).resolve().parent
+_PACKAGE = pathlib.Path(__file__).resolve().parents[1]
 
 
 @functools.lru_cache(maxsize=1)
