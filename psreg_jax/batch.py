@@ -16,6 +16,7 @@ import dataclasses
 from typing import Any
 
 import flax.struct
+import jax
 import numpy as np
 
 Array = Any
@@ -74,8 +75,6 @@ class PairBatch:
 
     def pair(self, b: int) -> "PairBatch":
         """Pair `b` of a batch (drops the leading [B] axis)."""
-        import jax
-
         return jax.tree.map(lambda x: np.asarray(x)[b], self)
 
     def validate(self, config) -> "PairBatch":

@@ -42,7 +42,7 @@ def check_compatible(variables, expected, what: str) -> None:
 def export_params(path: str | pathlib.Path, variables, config, description: str = "") -> pathlib.Path:
     """Write params (+ constants), the config (surface ConfigDict or typed Config) and a one-line
     description to one file."""
-    from psreg_jax.config import Config
+    from psreg_jax.config import Config  # the config pulls in the model: `register --help` stays fast without it
 
     path = pathlib.Path(path)
     surface = config.surface() if isinstance(config, Config) else config
@@ -57,7 +57,7 @@ def export_params(path: str | pathlib.Path, variables, config, description: str 
 def _config(text: str, where) -> ml_collections.ConfigDict:
     """The surface config stored with weights, checked to translate (a clear error if it does not)."""
     from psreg_jax.checks import ConfigError
-    from psreg_jax.config import config_from_json, translate
+    from psreg_jax.config import config_from_json, translate  # as in export_params
 
     try:
         c = config_from_json(text)
@@ -87,7 +87,7 @@ def restore_workdir(workdir: str | pathlib.Path, step: int | None = None,
                     best: bool = False) -> tuple[dict, ml_collections.ConfigDict, int]:
     """(variables, config, step) of the latest (or given) checkpoint of a training workdir;
     best=True: the best validation checkpoint (train.eval_every)."""
-    import orbax.checkpoint as ocp
+    import orbax.checkpoint as ocp  # ~1 s to import; only a workdir (not an export) needs it
 
     workdir = pathlib.Path(workdir).absolute()
     if not (workdir / "checkpoints").is_dir():

@@ -11,14 +11,15 @@ a wrong one. `radius` defaults to 1.5x the larger median point spacing of the tw
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
+
+from psreg_jax.io import median_spacing
+from psreg_jax.metrics import rotation_error_deg
 
 
 class AlignmentFitness:
     def __init__(self, target: np.ndarray, source: np.ndarray, radius: float | None = None,
                  max_points: int = 4096, seed: int = 0):
-        from scipy.spatial import cKDTree
-
-        from psreg_jax.io import median_spacing
 
         target, source = np.asarray(target, np.float64), np.asarray(source, np.float64)
         if radius is None:
@@ -41,8 +42,6 @@ def select_by_fitness(candidates: list[tuple[str, np.ndarray]], fitness: Alignme
     every candidate's fitness. tie > 0: of the candidates within `tie` of the best fitness, the one
     that turns the source least (a symmetric shape fits several poses equally; the smallest motion
     is the likelier one for clouds that were roughly aligned to begin with)."""
-    from psreg_jax.metrics import rotation_error_deg
-
     scores = [fitness(t) for _, t in candidates]
     best = max(range(len(candidates)), key=lambda i: (scores[i], i))
     if tie > 0:
@@ -59,8 +58,6 @@ def fitness_margin(candidates: list[tuple[str, np.ndarray]], scores: list[float]
     """How much better the chosen candidate fits than the best one that is a different pose (its
     rotation more than distinct_deg away): near 0 for a symmetric or ambiguous shape, where another
     pose fits as well; the chosen fitness itself when no candidate disagrees."""
-    from psreg_jax.metrics import rotation_error_deg
-
     r_best = candidates[best][1][:3, :3]
     far = [s for (_, t), s in zip(candidates, scores) if rotation_error_deg(t[:3, :3], r_best) > distinct_deg]
     return float(scores[best] - max(far, default=0.0))

@@ -16,7 +16,14 @@ from typing import Sequence
 
 import numpy as np
 
+from psreg_jax import inference
+from psreg_jax.api import Registrar
 from psreg_jax.config import Config, translate
+from psreg_jax.geometry import build_pair_pyramid, collate_pairs
+from psreg_jax.io import check_points
+from psreg_jax.model.config import ModelConfig
+from psreg_jax.priors.encode import prior_arrays
+from psreg_jax.shipped import SHIPPED_MODELS
 
 
 def load_model(name_or_checkpoint: str | pathlib.Path = "objects") -> tuple[Config, dict]:
@@ -26,9 +33,6 @@ def load_model(name_or_checkpoint: str | pathlib.Path = "objects") -> tuple[Conf
     overrides). `config.model` is the architecture, `config.pyramid` the preprocessing,
     `config.bucket` the padding rule and `config.prior` how prior correspondences are encoded.
     """
-    from psreg_jax.api import Registrar
-    from psreg_jax.shipped import SHIPPED_MODELS
-
     name = str(name_or_checkpoint)
     if name in SHIPPED_MODELS and not pathlib.Path(name).exists():
         reg = Registrar.load(model=name)
@@ -44,10 +48,6 @@ def prepare_batch(config: Config, pairs: Sequence[tuple[np.ndarray, np.ndarray]]
     prior_transforms: B [4, 4] prior transforms (src onto ref), needed by prior-guided models
     (`config.model.needs_prior`); the identity is a valid prior for a pair already roughly aligned.
     """
-    from psreg_jax.geometry import build_pair_pyramid, collate_pairs
-    from psreg_jax.io import check_points
-    from psreg_jax.priors.encode import prior_arrays
-
     config = translate(config)
     if not pairs:
         raise ValueError("prepare_batch needs at least one (ref, src) pair")
@@ -67,8 +67,5 @@ def prepare_batch(config: Config, pairs: Sequence[tuple[np.ndarray, np.ndarray]]
 def registration_fn(config):
     """Jitted (variables, PairBatch [B, 2, ...]) -> RegistrationOutputs [B, ...] for a typed Config
     (from `load_model`) or a `ModelConfig`."""
-    from psreg_jax import inference
-    from psreg_jax.model.config import ModelConfig
-
     model = config if isinstance(config, ModelConfig) else translate(config).model
     return inference.registration_fn(model)

@@ -25,6 +25,11 @@ import math
 
 import numpy as np
 
+from psreg_jax.geometry.grid import grid_subsample
+from psreg_jax.io import PointCloudError
+from psreg_jax.shipped import cloud_statistics
+from psreg_jax.transforms import normalized_frame_transform, to_normalized_frame
+
 OBJECT_MODEL = "objects"
 SCAN_MODEL = "scans"
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
@@ -48,8 +53,6 @@ class CloudStats:
 
     @classmethod
     def of(cls, points: np.ndarray) -> "CloudStats":
-        from psreg_jax.shipped import cloud_statistics
-
         r, s = cloud_statistics(points)
         return cls(r, s, len(points))
 
@@ -71,8 +74,6 @@ class InputSetup:
 
     def to_model(self, points: np.ndarray) -> np.ndarray:
         """[N, 3] input -> [M, 3] model coordinates (voxelised when the setup says so)."""
-        from psreg_jax.geometry.grid import grid_subsample
-
         pts = (np.asarray(points, np.float64) - np.asarray(self.centre)) * self.scale
         if self.voxel_size:
             pts = np.asarray(grid_subsample(pts.astype(np.float32), self.voxel_size), np.float64)
@@ -83,13 +84,9 @@ class InputSetup:
 
     def transform_to_input(self, transform: np.ndarray) -> np.ndarray:
         """A transform between model coordinates -> the same motion in input units."""
-        from psreg_jax.transforms import normalized_frame_transform
-
         return normalized_frame_transform(transform, np.asarray(self.centre), self.scale)
 
     def transform_to_model(self, transform: np.ndarray) -> np.ndarray:
-        from psreg_jax.transforms import to_normalized_frame
-
         return to_normalized_frame(transform, np.asarray(self.centre), self.scale)
 
     def summary(self) -> str:
@@ -140,8 +137,6 @@ def _pair_centre_scale(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarr
 def _fit_voxel(clouds, voxel: float, max_points: int | None) -> tuple[float, tuple[int, ...]]:
     """The smallest voxel >= `voxel` (steps of 1.25x) at which every cloud has <= max_points
     (None: `voxel` itself)."""
-    from psreg_jax.geometry.grid import grid_subsample
-
     while True:
         counts = tuple(len(grid_subsample(c.astype(np.float32), voxel)) for c in clouds)
         if max_points is None or max(counts) <= max_points:
@@ -175,8 +170,6 @@ def choose_input_setup(source: np.ndarray, target: np.ndarray, *, model: str, mo
     unit / voxel_size (model units) / normalize: the caller's choices, each overriding the rule.
     infer: infer a scan's unit and voxel (False for a checkpoint of unknown units: only what is given).
     """
-    from psreg_jax.io import PointCloudError
-
     if unit is not None and unit not in UNITS:
         raise ValueError(f"unit {unit!r}: give one of {', '.join(UNITS)}")
     if normalize and unit is not None:

@@ -3,8 +3,14 @@
 from __future__ import annotations
 
 import pathlib
+import struct
 
 import numpy as np
+from numpy.lib import format as npy
+from scipy.spatial import cKDTree
+
+from psreg_jax.data.ply import read_ply_xyz
+from psreg_jax.data.pth import read_pth_points
 
 SUFFIXES = (".ply", ".pcd", ".xyz", ".xyzn", ".txt", ".npy", ".pth")
 
@@ -27,19 +33,15 @@ def load_points(path: str | pathlib.Path, what: str = "cloud") -> np.ndarray:
         if suffix == ".npy":
             points = _read_npy(path, what)
         elif suffix == ".pth":
-            from psreg_jax.data.pth import read_pth_points
-
             points = read_pth_points(path)
         elif suffix == ".pcd":
-            from psreg_jax.data.pcd import read_pcd
+            from psreg_jax.data.pcd import read_pcd  # numba (binary_compressed .pcd) loads only for a .pcd
 
             points = read_pcd(path).xyz
             points = points[np.isfinite(points).all(1)]  # organized clouds mark holes with NaN
         elif suffix in (".xyz", ".xyzn", ".txt"):
             points = np.loadtxt(path, ndmin=2, comments="#", delimiter=None)[:, :3]
         else:
-            from psreg_jax.data.ply import read_ply_xyz
-
             points = read_ply_xyz(path)
     except PointCloudError:
         raise
@@ -54,9 +56,6 @@ def load_points(path: str | pathlib.Path, what: str = "cloud") -> np.ndarray:
 def _read_npy(path: pathlib.Path, what: str) -> np.ndarray:
     """np.load, after checking that the file holds the data its header announces (a damaged header
     must not make NumPy reserve terabytes)."""
-    from numpy.lib import format as npy
-
-    import struct
 
     size = path.stat().st_size
     with open(path, "rb") as f:
@@ -101,8 +100,6 @@ def check_points(points, what: str = "cloud", min_points: int = 16) -> np.ndarra
 
 def median_spacing(points: np.ndarray, sample: int = 2000, seed: int = 0) -> float:
     """Median nearest-neighbour distance (on a random subset for large clouds)."""
-    from scipy.spatial import cKDTree
-
     rng = np.random.default_rng(seed)
     q = points if len(points) <= sample else points[rng.choice(len(points), sample, replace=False)]
     d = cKDTree(points).query(q, k=2)[0][:, 1]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from psreg_jax.transforms import apply_transform_np
 
@@ -42,8 +43,6 @@ def threedmatch_transform_error(t_gt: np.ndarray, t_est: np.ndarray, info: np.nd
 def chamfer_predator(t_est, t_gt, src, ref, raw) -> float:
     """Predator/RPM-Net modified Chamfer distance (squared NN distances) against the clean shape
     `raw` (reference frame): src under T_est to raw, and ref to raw moved by T_est T_gt^-1."""
-    from scipy.spatial import cKDTree
-
     src_t = apply_transform_np(src, t_est)
     src_clean = apply_transform_np(raw, np.asarray(t_est) @ np.linalg.inv(t_gt))
     return float(np.mean(cKDTree(raw).query(src_t)[0] ** 2) + np.mean(cKDTree(src_clean).query(ref)[0] ** 2))

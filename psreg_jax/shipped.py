@@ -22,6 +22,7 @@ import pathlib
 import numpy as np
 
 from psreg_jax.checkpoints import CheckpointError
+from psreg_jax.io import median_spacing
 
 DATA_DIR = pathlib.Path(__file__).parent / "model" / "data"
 DEFAULT_MODEL = "objects"
@@ -125,8 +126,6 @@ def shipped_model_path(name: str) -> pathlib.Path:
 
 def cloud_statistics(points: np.ndarray) -> tuple[float, float]:
     """(radius, median spacing) of a cloud [N, 3], the two numbers a `Domain` is about."""
-    from psreg_jax.io import median_spacing
-
     pts = np.asarray(points, np.float64)
     radius = float(np.linalg.norm(pts - pts.mean(0), axis=1).max())
     return radius, median_spacing(pts)

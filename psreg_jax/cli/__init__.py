@@ -5,6 +5,9 @@ as one line on stderr with exit code 2 (`--debug` shows the traceback instead).
     add_config_flags(parser)
     args, overrides = parse_args(parser, argv)      # overrides: ["model.num_experts=16", ...]
     cfg = load_config(args.config, overrides)        # typed, validated psreg_jax.config.Config
+
+The commands import the library inside their functions, after the arguments are parsed: `--help`
+and a bad flag answer without starting JAX, and `default_xla_flags()` runs before JAX starts.
 """
 
 from __future__ import annotations

@@ -9,6 +9,7 @@ Interrupt it at any time; re-running resumes training from the last checkpoint.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 import time
@@ -32,8 +33,6 @@ def _picture(workdir: pathlib.Path, cfg, results) -> pathlib.Path:
 
 
 def demo(args, overrides) -> int:
-    import dataclasses
-
     from absl import logging as absl_logging
 
     absl_logging.set_verbosity(absl_logging.WARNING)

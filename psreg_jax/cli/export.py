@@ -9,8 +9,12 @@ the `configs/geotransformer_3dmatch.py` model; every tensor is checked by name a
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import pathlib
 import sys
+
+import numpy as np
 
 
 def export_workdir(workdir, out, description: str = "", best: bool = False) -> pathlib.Path:
@@ -22,8 +26,6 @@ def export_workdir(workdir, out, description: str = "", best: bool = False) -> p
 
 def config_from_reference(reference: dict):
     """Our surface config for an official GeoTransformer config (the parity fixtures' config.json)."""
-    import dataclasses
-
     from psreg_jax.config import base_config
     from psreg_jax.interop.convert import model_config_from_reference, pyramid_from_reference
 
@@ -41,7 +43,6 @@ def config_from_reference(reference: dict):
 def export_geotransformer(pth, out, config=None) -> pathlib.Path:
     """Convert an official state_dict (.pth/.pth.tar, or .npz of name -> array) into an export."""
     import jax
-    import numpy as np
 
     from psreg_jax.api import expected_variables
     from psreg_jax.checkpoints import export_params
@@ -76,8 +77,6 @@ def main(argv=None) -> int:
         if args.workdir:
             path = export_workdir(args.workdir, args.out, args.description, best=args.best)
         else:
-            import json
-
             ref = pathlib.Path(args.reference_config) if args.reference_config else None
             if ref is not None and not ref.is_file():
                 raise FileNotFoundError(f"--reference-config: {ref} not found")

@@ -24,6 +24,8 @@ import sys
 import tempfile
 import types
 
+import numpy as np
+
 
 def build_parser():
     from psreg_jax.cli import ArgumentParser
@@ -72,7 +74,6 @@ def build_parser():
 def _prior(arg):
     if arg is None or arg in ("model", "fpfh", "identity", "none"):
         return arg
-    import numpy as np
 
     path = pathlib.Path(arg)
     if not path.is_file():
@@ -115,8 +116,6 @@ def _check_args(args) -> None:
 
 def _thinned(args, source, target):
     """--max-points: a random subset of each cloud for the model."""
-    import numpy as np
-
     if not args.max_points:
         return source, target
     rng = np.random.default_rng(0)
@@ -157,8 +156,6 @@ def _write_outputs(args, reg, result, source, target, model_view) -> None:
 
 
 def run(args) -> int:
-    import numpy as np
-
     from psreg_jax.input_setup import choose_input_setup, choose_model
     from psreg_jax.io import check_points, load_points
 

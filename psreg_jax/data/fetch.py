@@ -27,9 +27,9 @@ import zipfile
 
 from tqdm.auto import tqdm
 
-from psreg_jax.runtime.cache_dir import default_cache_dir  # noqa: F401 (also psreg_jax.data.fetch.default_cache_dir)
-from psreg_jax.data import packaged
-from psreg_jax.data.debian import FURNITURE_DIR, DebianPackageError, deb_data
+from psreg_jax.data import packaged, room_scenes, rooms
+from psreg_jax.data.debian import DebianPackageError, FURNITURE_DIR, deb_data
+from psreg_jax.runtime.cache_dir import default_cache_dir
 
 DEBIAN = "http://deb.debian.org/debian/pool/main"
 CGAL_DEB = ("libcgal-demo_5.5.1-2_all.deb", f"{DEBIAN}/c/cgal/libcgal-demo_5.5.1-2_all.deb",
@@ -250,8 +250,6 @@ def fetch_furniture(cache: pathlib.Path) -> pathlib.Path:
 def fetch_rooms(cache: pathlib.Path, spec=None) -> pathlib.Path:
     """Render the rooms corpus (about 30 min for the default size on 2 cores); an interrupted build
     keeps its finished rooms and goes on from the next one."""
-    from psreg_jax.data import room_scenes, rooms
-
     spec = spec or rooms.CorpusSpec()
     deb = _furniture_raw(cache)
     out = cache / "rooms"

@@ -16,6 +16,7 @@ import dataclasses
 import pathlib
 from typing import Any, Sequence
 
+import h5py
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -74,8 +75,6 @@ class ModelNetProtocol:
 
 def read_modelnet_h5(files: Sequence[str | pathlib.Path]) -> dict[str, np.ndarray]:
     """Concatenate `data` [M, 2048, 3], `normal` and `label` [M] of ModelNet HDF5 files."""
-    import h5py
-
     out: dict[str, list] = {"points": [], "normals": [], "labels": []}
     for f in files:
         f = pathlib.Path(f)

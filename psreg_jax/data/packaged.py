@@ -33,12 +33,19 @@ views (real sensors, kept as the real-sensor test). Metadata is GeoTransformer's
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import pathlib
 import pickle
+import re
+import shutil
 import warnings
+import zipfile
 
+import h5py
 import numpy as np
+import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -90,8 +97,6 @@ OVERLAP_RADIUS = 1.5 * SCAN_VOXEL
 
 def sample_mesh(path: str | pathlib.Path, num_points: int = 2048, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Area-weighted surface samples [n, 3] and their face normals, in the unit sphere."""
-    import trimesh
-
     logging.getLogger("trimesh").setLevel(logging.ERROR)
     try:
         mesh = trimesh.load(str(path), force="mesh", process=False)
@@ -113,8 +118,6 @@ def sample_mesh(path: str | pathlib.Path, num_points: int = 2048, seed: int = 0)
 
 def write_shapes_h5(path: pathlib.Path, points: np.ndarray, normals: np.ndarray, labels: np.ndarray,
                     names: list[str]) -> None:
-    import h5py
-
     with h5py.File(path, "w") as h:
         h["data"], h["normal"] = points, normals
         h["label"] = labels.reshape(-1, 1).astype(np.uint8)
@@ -150,8 +153,6 @@ def packaged_objects(root: str | pathlib.Path, split: str, protocol: ModelNetPro
                      deterministic: bool | None = None) -> ShapePairs:
     """Registration pairs over the packaged objects (`python -m psreg_jax.data.fetch --only objects`;
     the furniture_* and robots_* splits: `--only furniture`); "a+b" joins splits."""
-    import h5py
-
     parts = split.split("+")
     for part in parts:
         if part not in OBJECT_SPLITS:
@@ -178,8 +179,6 @@ def read_catalog(text: str) -> list[dict]:
     """A Sweet Home 3D PluginFurnitureCatalog.properties (Java properties, latin-1 with \\uXXXX
     escapes) -> one dict per item: index, id, name, category, model (path in the .sh3f zip) and the
     real width / depth / height in cm."""
-    import re
-
     props: dict[str, str] = {}
     lines = text.splitlines()
     i = 0
@@ -209,8 +208,6 @@ def read_catalog(text: str) -> list[dict]:
 def extract_furniture(sh3f, library: str, out: pathlib.Path) -> list[dict]:
     """The OBJ of every catalog item of one .sh3f zip (path or file object) -> out/<library>/<index>.obj;
     returns the catalog entries (plus library and file)."""
-    import zipfile
-
     with zipfile.ZipFile(sh3f) as z:
         items = read_catalog(z.read("PluginFurnitureCatalog.properties").decode("latin-1"))
         folder = out / library
@@ -228,8 +225,6 @@ def extract_furniture(sh3f, library: str, out: pathlib.Path) -> list[dict]:
 def furniture_split(entry: dict) -> str:
     """Held-out categories -> furniture_test_category; else 85 / 5 / 10 % train / val / test by a
     hash of library and id (stable whatever else the catalog holds)."""
-    import hashlib
-
     if entry["category"] in FURNITURE_HELDOUT:
         return "furniture_test_category"
     u = int(hashlib.sha256(f"{entry['library']}/{entry['id']}".encode()).hexdigest()[:8], 16) / 2 ** 32
@@ -256,8 +251,6 @@ def robot_meshes(names) -> dict[str, str]:
 def build_furniture(raw: pathlib.Path, out: pathlib.Path, progress=None) -> dict[str, int]:
     """Sample raw/furniture (catalog.json + OBJs) and raw/robots (robots.json + meshes) into
     out/<split>.h5 for FURNITURE_SPLITS and the robot splits; returns shapes per split."""
-    import json
-
     out.mkdir(parents=True, exist_ok=True)
     catalog = json.loads((raw / "furniture" / "catalog.json").read_text())
     categories = sorted({e["category"] for e in catalog})
@@ -323,8 +316,6 @@ def cut_fragment(raw: np.ndarray, pose: np.ndarray, rng: np.random.Generator) ->
 
 def build_scans(pcl_root: pathlib.Path, out: pathlib.Path, progress=None) -> dict[str, int]:
     """Cut the PCL scans into fragments and write data/<scene>/cloud_bin_k.npy + metadata/*.pkl."""
-    import shutil
-
     shutil.rmtree(out / "data", ignore_errors=True)  # an earlier version's fragments
     meta: dict[str, list] = {"train": [], "3DMatch": [], "3DLoMatch": []}
     for si, (scene, (rel, split, centre_mode)) in enumerate(SCAN_SCENES.items()):

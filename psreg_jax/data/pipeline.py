@@ -24,6 +24,7 @@ from psreg_jax.geometry import BucketRule, build_pair_pyramid, collate_pairs
 from psreg_jax.geometry.correspondences import node_correspondences, patch_points, sample_node_targets
 from psreg_jax.geometry.pyramid import stack_trees
 from psreg_jax.priors.encode import prior_arrays, training_prior
+from psreg_jax.priors.sources import NpzPriorFile
 
 
 def load_sample(source, index: int, rng: np.random.Generator | None) -> dict:
@@ -79,8 +80,6 @@ class FilePriors:
     `<prior.file_root>/<scene>/<ref_frame>_<src_frame>.npz` (written by `python -m psreg_jax.priors.dump`)."""
 
     def __init__(self, root: str):
-        from psreg_jax.priors.sources import NpzPriorFile
-
         if not root:
             raise ValueError("prior.train_source = 'file' needs prior.file_root: dump the first model's priors with "
                              "`python -m psreg_jax.priors.dump --config CFG --checkpoint PRIOR_MODEL --split SPLIT "

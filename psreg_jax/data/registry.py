@@ -5,13 +5,18 @@ from __future__ import annotations
 import dataclasses
 import pathlib
 
-from psreg_jax.config import DATASETS, Config, train_mix_shares
+from psreg_jax.config import Config, DATASETS, train_mix_shares
+from psreg_jax.data.mixed import MixedPairs
+from psreg_jax.data.modelnet import ModelNetProtocol, modelnet_pairs
+from psreg_jax.data.packaged import packaged_objects
+from psreg_jax.data.synthetic import SyntheticPairs
+from psreg_jax.data.threedmatch import ThreeDMatchPairs
+from psreg_jax.runtime.cache_dir import default_cache_dir
 
 
 def _packaged_root(c: Config, part: str) -> pathlib.Path:
     if c.data.root:
         return pathlib.Path(c.data.root)
-    from psreg_jax.runtime.cache_dir import default_cache_dir
 
     return default_cache_dir() / part
 
@@ -31,8 +36,6 @@ def scan_root(c: Config) -> pathlib.Path:
 
 def protocol(c: Config, train: bool = False):
     """The ModelNet protocol of c.data (train: with the training split's keep-ratio mix)."""
-    from psreg_jax.data.modelnet import ModelNetProtocol
-
     choices = tuple(c.data.train_p_keep_choices) if train else ()
     return ModelNetProtocol(name=c.data.protocol, p_keep=tuple(c.data.p_keep), p_keep_choices=choices,
                             num_points=c.data.num_points, rotation_deg=c.data.rotation_deg, pose=c.data.pose)
@@ -44,8 +47,6 @@ def make_source(c: Config, split: str | None = None, train: bool = True):
     d = c.data
     split = split or d.train_split
     if d.train_mix and split == d.train_split:
-        from psreg_jax.data.mixed import MixedPairs
-
         main = make_source(dataclasses.replace(c, data=dataclasses.replace(d, train_mix=())), split, train)
         extras = [(make_source(dataclasses.replace(c, data=dataclasses.replace(d, dataset=name, root="",
                                                                                  train_mix=())), "train", train), share)
@@ -53,12 +54,9 @@ def make_source(c: Config, split: str | None = None, train: bool = True):
         return MixedPairs(main, extras)
     if d.dataset == "synthetic":
         seed = c.seed if train else c.seed + 1
-        from psreg_jax.data.synthetic import SyntheticPairs
 
         return SyntheticPairs(d.synthetic_pairs, d.synthetic_points, seed=seed)
     if d.dataset in ("3dmatch", "packaged_scans", "rooms"):
-        from psreg_jax.data.threedmatch import ThreeDMatchPairs
-
         root = scan_root(c)
         ds = ThreeDMatchPairs(root, split, point_limit=d.point_limit, train=train, skip_corrupt=d.skip_corrupt,
                               crop_radius=d.crop_radius, overlap_radius=d.matching_radius, crop_eval=d.crop_eval)
@@ -68,11 +66,7 @@ def make_source(c: Config, split: str | None = None, train: bool = True):
                                     f"missing, e.g. {missing[:3]}")
         return ds
     if d.dataset == "modelnet":
-        from psreg_jax.data.modelnet import modelnet_pairs
-
         return modelnet_pairs(d.root, split, protocol(c, train), deterministic=not train)
     if d.dataset == "packaged_objects":
-        from psreg_jax.data.packaged import packaged_objects
-
         return packaged_objects(_packaged_root(c, "objects"), split, protocol(c, train), deterministic=not train)
     raise ValueError(f"data.dataset must be one of {DATASETS}, got {d.dataset!r}")

@@ -4,10 +4,18 @@ meshes for the depth renderer. `make_room(rng, pool, meshes)` -> (Room, layout).
 
 from __future__ import annotations
 
+import io
 import json
+import logging
 import pathlib
+import re
+import zipfile
 
 import numpy as np
+import trimesh
+
+from psreg_jax.data.debian import FURNITURE_DIR, deb_data
+from psreg_jax.data.packaged import furniture_split
 
 
 ROOM_FURNITURE = {"train": ("furniture_train",), "val": ("furniture_val",),
@@ -20,8 +28,6 @@ SURFACE_CATEGORIES = ("Kitchen", "Living room", "Office", "Bedroom", "Miscellane
 
 def furniture_pool(raw: pathlib.Path, split: str, extras: dict[str, dict] | None = None) -> list[dict]:
     """Catalogue entries usable in a room of `split` (sizes in metres, `rotation` 3x3, `elevation`)."""
-    from psreg_jax.data.packaged import furniture_split
-
     catalog_file = raw / "furniture" / "catalog.json"
     if not catalog_file.is_file():
         raise FileNotFoundError(f"{catalog_file} not found: the rooms are furnished with the Sweet Home 3D "
@@ -44,11 +50,6 @@ def furniture_pool(raw: pathlib.Path, split: str, extras: dict[str, dict] | None
 def catalog_extras(deb: pathlib.Path) -> dict[str, dict]:
     """modelRotation (row-major 3x3) and elevation (cm) of catalogue items, by "library#index", read
     from the sweethome3d-furniture package (catalog.json does not keep them)."""
-    import io
-    import re
-    import zipfile
-
-    from psreg_jax.data.debian import FURNITURE_DIR, deb_data
 
     out: dict[str, dict] = {}
     with deb_data(deb) as tar:
@@ -88,10 +89,6 @@ class MeshCache:
         return self._cache[key]
 
     def _load(self, item: dict) -> tuple[np.ndarray, np.ndarray]:
-        import logging
-
-        import trimesh
-
         logging.getLogger("trimesh").setLevel(logging.ERROR)
         path = self.raw / "furniture" / item["file"]
         try:

@@ -32,6 +32,7 @@ import json
 import pathlib
 import pickle
 import shutil
+import time
 import zlib
 from typing import Any, Iterable
 
@@ -277,8 +278,6 @@ def build_rooms(raw: pathlib.Path, out: pathlib.Path, spec: CorpusSpec = CorpusS
                 extras: dict[str, dict] | None = None, progress=None) -> dict[str, Any]:
     """Build (or finish building) the corpus under `out`; rooms already built under the same
     digest are kept. Returns the counts written to out/build.json."""
-    import time
-
     digest = spec.digest(sources)
     pools = {s: furniture_pool(raw, s, extras) for s, _ in spec.rooms}
     meshes = MeshCache(raw)

@@ -11,15 +11,21 @@ Baselines in the same loop: Open3D FPFH + RANSAC (50k, 0.999) and point-to-plane
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import pathlib
 import time
 from typing import Any
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from psreg_jax import baselines
 from psreg_jax.config import Config, translate
+from psreg_jax.data.benchmark_files import write_log
+from psreg_jax.data.registry import make_source, scan_root
+from psreg_jax.data.subsets import pair_subset
+from psreg_jax.eval.threedmatch_recall import score_logs
 from psreg_jax.metrics import (chamfer_predator, inlier_ratio, per_scene_mean, rmse_under, rotation_error_deg,
                                translation_error)
 
@@ -170,8 +176,6 @@ def _jsonable(x):
 
 
 def evaluation_digest(cfg: Config, registrar, methods) -> str:
-    import hashlib
-
     info = getattr(registrar, "info", None) if registrar is not None else None
     text = json.dumps([cfg.surface().to_json_best_effort(), sorted(methods), info], default=str, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
@@ -182,17 +186,12 @@ def evaluate_split(cfg: Config, registrar, split: str, methods, progress: bool =
     """Every method on `split`, or on max_pairs of its pairs drawn per scene (`data.subsets.pair_subset`,
     seeded, so they span its scenes). With partial_dir, finished pairs are kept there and a rerun skips them (resume after
     an interruption)."""
-    from psreg_jax.data.registry import make_source
-    from psreg_jax.data.subsets import pair_subset
-
     source = make_source(cfg, split, train=False)
     indices = pair_subset(source, max_pairs)
     log = PairLog(partial_dir, split, evaluation_digest(cfg, registrar, methods))
     rows: list[dict] = []
     bar = None
     if progress:
-        from tqdm.auto import tqdm
-
         bar = tqdm(total=len(indices), desc=f"eval {split}", unit="pair", dynamic_ncols=True, initial=len(log.done))
     for i in (int(k) for k in indices):
         if i in log.done:
@@ -322,8 +321,6 @@ def _slug(method: str) -> str:
 def write_est_logs(res: dict[str, Any], out_dir: pathlib.Path, num_fragments: dict[str, int] | None = None) -> pathlib.Path:
     """est.log files (gt.log format, one block per pair: ref frame i, src frame j, T_est maps j into i)
     per method and scene: out_dir/<method>/<scene>/est.log, ready for `--score-logs`."""
-    from psreg_jax.data.benchmark_files import write_log
-
     for m in res["summary"]:
         for scene in sorted({r["scene"] for r in res["pairs"]}):
             rows = [r for r in res["pairs"] if r["method"] == m and r["scene"] == scene]
@@ -345,8 +342,6 @@ def benchmark_split_dir(c: Config, split: str) -> pathlib.Path | None:
                                     f"gt.info under {c.eval.benchmark_dir})")
         return bench
     if c.data.dataset in ("3dmatch", "rooms") and (c.data.root or c.data.dataset == "rooms"):
-        from psreg_jax.data.registry import scan_root
-
         bench = scan_root(c) / "metadata" / "benchmarks" / split
         return bench if bench.is_dir() else None
     return None
@@ -374,7 +369,6 @@ def run_evaluation(c: Config, registrar, out_dir: str | pathlib.Path, splits=Non
             logs = write_est_logs(res, out_dir / "est_logs" / split)
             bench = benchmark_split_dir(c, split)
             if bench is not None:  # the official gt.info recall of every row (the papers' RR)
-                from psreg_jax.eval.threedmatch_recall import score_logs
 
                 for m, summ in res["summary"].items():
                     summ["rr_official"] = score_logs(logs / _slug(m), bench)["mean_recall"]

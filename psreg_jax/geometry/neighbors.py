@@ -6,6 +6,7 @@ import math
 from typing import Iterable, Sequence
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from psreg_jax.geometry._grid_search import RadiusGrid
 from psreg_jax.geometry.grid import grid_subsample
@@ -79,8 +80,6 @@ def calibrate_neighbor_limits(
     hists = np.zeros((num_stages, hist_n + 1), dtype=np.int64)
     iterator = samples
     if progress:
-        from tqdm.auto import tqdm
-
         iterator = tqdm(samples, desc="calibrating neighbour limits", unit="sample", leave=False)
     for sample in iterator:
         clouds = [sample] if isinstance(sample, np.ndarray) else list(sample)

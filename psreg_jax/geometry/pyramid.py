@@ -26,14 +26,15 @@ import dataclasses
 import math
 from typing import Any, Sequence
 
+import jax
 import numpy as np
 
-from psreg_jax.geometry.grid import grid_subsample
-from psreg_jax.geometry._grid_search import RadiusGrid
-from psreg_jax.geometry.neighbors import radius_neighbors
-from psreg_jax.geometry.partition import Partition, point_to_node_partition
 from psreg_jax import checks
 from psreg_jax.batch import PairBatch, PriorArrays, PyramidArrays
+from psreg_jax.geometry._grid_search import RadiusGrid
+from psreg_jax.geometry.grid import grid_subsample
+from psreg_jax.geometry.neighbors import radius_neighbors
+from psreg_jax.geometry.partition import Partition, point_to_node_partition
 from psreg_jax.geometry.validation import check_cloud
 
 
@@ -268,8 +269,6 @@ def _pad_cloud(cloud: CloudPyramid, sizes: Sequence[int], config: PyramidConfig)
 
 def stack_trees(trees: Sequence[Any]) -> Any:
     """Stack equal-structured pytrees of arrays along a new leading axis."""
-    import jax
-
     return jax.tree.map(lambda *xs: np.stack(xs, axis=0), *trees)
 
 

@@ -18,7 +18,10 @@ from typing import Any, Mapping
 import numpy as np
 
 from psreg_jax.batch import PyramidArrays
+from psreg_jax.data.pth import PthError, read_pth
 from psreg_jax.geometry.partition import point_to_node_partition
+from psreg_jax.geometry.pyramid import PyramidConfig
+from psreg_jax.model.config import ModelConfig
 
 _PARAM_BUFFERS = {"div_term"}  # torch buffers we recompute (checked, not stored)
 
@@ -132,8 +135,6 @@ def pyramid_from_reference(config: Mapping[str, Any]):
     `fine_stage` is not part of the reference config (it is fixed per experiment: 3DMatch uses
     stage 1, ModelNet stage 0); pass it in `config["fine_stage"]` or it defaults to 1.
     """
-    from psreg_jax.geometry.pyramid import PyramidConfig
-
     _, bb, _, _, _, mm = _reference_sections(config)
     pre = config.get("preprocessing", {})
     kw = {"num_stages": bb["num_stages"], "fine_stage": int(config.get("fine_stage", 1)),
@@ -150,8 +151,6 @@ def pyramid_from_reference(config: Mapping[str, Any]):
 
 def model_config_from_reference(config: Mapping[str, Any], geometry=None):
     """A `ModelConfig` from a reference config (geometry: its `pyramid_from_reference` by default)."""
-    from psreg_jax.model.config import ModelConfig
-
     _, bb, gt, cm, fm, mm = _reference_sections(config)
     if fm.get("use_dustbin") or fm.get("use_global_score"):
         raise ValueError("fine_matching.use_dustbin / use_global_score = true are not supported")
@@ -182,8 +181,6 @@ def load_torch_checkpoint(path: str | pathlib.Path) -> dict[str, np.ndarray]:
     Uses psreg-jax's torch-free reader; only if that refuses the file and torch is installed
     does it fall back to `torch.load`.
     """
-    from psreg_jax.data.pth import PthError, read_pth
-
     path = pathlib.Path(path)
     try:
         obj = read_pth(path)

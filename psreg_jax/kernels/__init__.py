@@ -21,6 +21,7 @@ import functools
 import hashlib
 import os
 import pathlib
+import platform
 import shutil
 import subprocess
 import tempfile
@@ -30,6 +31,8 @@ import warnings
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from psreg_jax.kernels.reference import SHADOW_COORDINATE, linear_influence, pad_shadow
 
 SOURCE = pathlib.Path(__file__).with_name("kpconv_cpu.cc")
 FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
@@ -57,7 +60,6 @@ def _cpu_signature() -> str:
                     return line
     except OSError:
         pass
-    import platform
 
     return platform.processor() + platform.machine()
 
@@ -174,8 +176,6 @@ def _point_weighting_fwd(q_points, s_points, neighbors, kernel_points, feats, si
 
 
 def _point_weighting_bwd(sigma, residuals, g):
-    from psreg_jax.kernels.reference import SHADOW_COORDINATE, linear_influence, pad_shadow
-
     q_points, s_points, neighbors, kernel_points, feats = residuals
     g = g.astype(jnp.float32)
     g_feats = _point_call("backward", feats.shape, q_points, s_points, neighbors, kernel_points, g, sigma)

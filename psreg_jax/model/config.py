@@ -14,6 +14,7 @@ import enum
 
 from psreg_jax import checks
 from psreg_jax.geometry.pyramid import PyramidConfig
+from psreg_jax.model.kpconv import resolve_impl
 
 
 class Dispatcher(enum.Enum):
@@ -156,8 +157,6 @@ class ModelConfig:
 
     def kernel_impl(self, dtype=None) -> str:
         """"kernel" or "xla": what cpu_kernels resolves to here for activations of `dtype`."""
-        from psreg_jax.model.kpconv import resolve_impl
-
         return resolve_impl({"on": "kernel", "off": "xla"}.get(self.cpu_kernels, "auto"), dtype or self.dtype)
 
     # geometry shared with the pyramid, derived as the reference derives it

@@ -23,6 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from psreg_jax import kernels
+
 BIG = 1e9
 
 
@@ -133,8 +135,6 @@ def make_row_embedding(
         a_fn = lambda a: interpolate(table_a, step_a, a)
 
     if use_kernel and mode == "table" and reduction_a == "max":
-        from psreg_jax import kernels
-
         def rows_fn(rows):
             d, a = index_rows(points, knn_vec, rows, sigma_d, sigma_a)
             pos_d = jnp.clip(d / step_d, 0.0, table_size - 1.0)

@@ -12,6 +12,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from psreg_jax import kernels
+
 LEAKY_SLOPE = 0.1
 NORM_EPS = 1e-5
 
@@ -86,8 +88,6 @@ class GroupNorm(nn.Module):
         scale = self.param("scale", nn.initializers.ones, (c,))
         bias = self.param("bias", nn.initializers.zeros, (c,))
         if self.impl == "kernel" and x.dtype == jnp.float32:
-            from psreg_jax import kernels
-
             return kernels.group_norm(x, mask, self.num_groups, scale, bias, NORM_EPS)
         return group_norm(x, mask, self.num_groups, scale, bias)
 

@@ -17,7 +17,12 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
+from psreg_jax.baselines import fpfh_ransac
+from psreg_jax.geometry import collate_pairs
 from psreg_jax.geometry.correspondences import check_rigid_transform
+from psreg_jax.geometry.pyramid import pad_prior, stack_trees
+from psreg_jax.inference import registration_fn
+from psreg_jax.priors.encode import prior_arrays
 
 
 class GroundTruthPrior:
@@ -75,8 +80,6 @@ class FPFHRansacPrior:
         self.normal_factor, self.feature_factor, self.orient = normal_factor, feature_factor, orient
 
     def __call__(self, ref, src, **_):
-        from psreg_jax.baselines import fpfh_ransac
-
         return fpfh_ransac(ref, src, self.voxel_size, self.max_iterations, self.confidence, self.seed,
                            self.normal_factor, self.feature_factor, self.orient)
 
@@ -140,11 +143,6 @@ def iterative_registration(variables, config, pair, prior_transform, prior_confi
     prior arrays (NumPy) and swaps them into the batch. Every pass reports its transform, valid,
     prior_transform and prior_count; the last pass also carries all `RegistrationOutputs` fields.
     """
-    from psreg_jax.geometry import collate_pairs
-    from psreg_jax.geometry.pyramid import pad_prior, stack_trees
-    from psreg_jax.inference import registration_fn
-    from psreg_jax.priors.encode import prior_arrays
-
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
     prior = check_rigid_transform(prior_transform, "prior transform")

@@ -19,6 +19,7 @@ from __future__ import annotations
 import os
 import pathlib
 import sys
+from importlib import metadata
 
 OFF_VALUES = ("system", "off", "0", "false", "none", "glibc")
 REEXEC_MARK = "PSREG_ALLOCATOR_REEXEC"
@@ -29,8 +30,6 @@ def library_path() -> pathlib.Path | None:
     if not sys.platform.startswith("linux"):
         return None
     try:
-        from importlib import metadata
-
         files = metadata.files("cmeel-mimalloc") or []
     except Exception:  # not installed
         return None

@@ -20,12 +20,18 @@ niced training beside it: +4-5 s per fresh compile and, on the GeoTransformer 5k
 cent (2095-2142 ms with, 2147-2380 without; demo step 705 / 670 ms); inference at 5k points was
 ~10 % slower without, so evaluate / register keep XLA's default. PSREG_XLA_FLAGS=off leaves
 $XLA_FLAGS alone; a flag already in $XLA_FLAGS wins.
+
+JAX is imported inside the functions: the entry points call `default_xla_flags()` before JAX
+starts its backend.
 """
 
 from __future__ import annotations
 
 import os
 import pathlib
+import threading
+
+from psreg_jax.runtime.cache_dir import default_cache_dir
 
 # XLA:CPU flags of our entry points (flag name, value)
 ENTRY_POINT_XLA_FLAGS = (("--xla_cpu_experimental_ynn_fusion_type", ""),)
@@ -67,8 +73,6 @@ class CompileTimer:
         self.seconds = 0.0
 
     def _listen(self, event: str, duration: float, **_) -> None:
-        import threading
-
         from jax._src.dispatch import BACKEND_COMPILE_EVENT
 
         # the step prewarmer loads programs while steps run: only the time a step waits for it
@@ -111,7 +115,6 @@ def resolve_cache_dir(setting: str | None = "auto") -> pathlib.Path | None:
         return resolve_cache_dir(env)
     if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         return pathlib.Path(os.environ["JAX_COMPILATION_CACHE_DIR"])
-    from psreg_jax.runtime.cache_dir import default_cache_dir
 
     return default_cache_dir() / "xla"
 

@@ -13,16 +13,21 @@ with a message that names the problem (one line at the command line).
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
+import socket
 import sys
 import threading
+import time
 from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from orbax.checkpoint import multihost
 
 EXPERT_LEAVES = ("w1", "b1", "w2", "b2")  # SwitchMoE's stacked expert weights, leading [E] axis
 BATCH_AXES = ("data", "expert")  # pairs are split over every device, as vmoe splits token groups
@@ -100,9 +105,6 @@ def _give_up(message: str, on_timeout) -> None:
 
 
 def _wait_for_coordinator(host: str, port: int, timeout_s: float, process_id: int, num_processes: int) -> None:
-    import socket
-    import time
-
     deadline = time.monotonic() + timeout_s
     while True:
         try:
@@ -118,8 +120,6 @@ def _wait_for_coordinator(host: str, port: int, timeout_s: float, process_id: in
 
 
 def _has_accelerator() -> bool:
-    import importlib.util
-
     return any(importlib.util.find_spec(m) is not None for m in ("jax_cuda12_plugin", "jax_cuda13_plugin", "libtpu"))
 
 
@@ -169,8 +169,6 @@ def synchronize(name: str, mesh: Mesh | None = None, timeout_s: int = 1800) -> N
     collective itself, however long one of them compiles. No-op on one process."""
     if jax.process_count() == 1:
         return
-    from jax.experimental import multihost_utils
-    from orbax.checkpoint import multihost
 
     multihost.sync_global_processes(f"psreg:{name}", timeout=timeout_s, processes=set(range(jax.process_count())))
     multihost_utils.sync_global_devices(f"psreg:{name}:hosts")
@@ -186,7 +184,6 @@ def host_allgather(values: np.ndarray) -> np.ndarray:
     values = np.asarray(values)
     if jax.process_count() == 1:
         return values[None]
-    from jax.experimental import multihost_utils
 
     return np.asarray(multihost_utils.process_allgather(values, tiled=False))
 

@@ -13,15 +13,17 @@ import time
 import jax
 import numpy as np
 from jax.sharding import Mesh
+from tqdm.auto import tqdm
 
-from psreg_jax.runtime import distributed
 from psreg_jax.api import load_prior_model
 from psreg_jax.batch import LoadedBatch, PairBatch
-from psreg_jax.runtime.compile_cache import CompileTimer
 from psreg_jax.config import Config, translate
 from psreg_jax.data.pipeline import make_dataset
 from psreg_jax.data.registry import make_source
 from psreg_jax.geometry.pyramid import repad_batch
+from psreg_jax.runtime import distributed
+from psreg_jax.runtime.compile_cache import CacheStats, CompileTimer
+from psreg_jax.training.exported_step import ExportedStep, StepPrewarmer, resolved_computation, stale_reason
 from psreg_jax.training.metric_log import MetricLog
 from psreg_jax.training.state import Checkpoints, initial_state, put_state
 from psreg_jax.training.step import TrainState, data_mesh, lr_schedule, make_optimizer, make_train_step
@@ -79,7 +81,6 @@ def _step_salt(cfg: Config, with_computation: bool = True) -> str:
     surface = cfg.surface()
     salt = {k: v for k, v in json.loads(surface.to_json_best_effort()).items() if k not in ("train", "compile_cache")}
     salt["train.num_steps"] = cfg.train.num_steps  # the schedule's length is part of the program
-    from psreg_jax.training.exported_step import resolved_computation
 
     if with_computation:
         salt["computation"] = resolved_computation(cfg.model)  # "auto" is not a program: what it became is
@@ -94,7 +95,6 @@ def _train_step(cfg: Config, tx, mesh: Mesh, state: TrainState, workdir: pathlib
     step = make_train_step(cfg, tx, mesh, state)
     if not _exports_step(cfg):
         return step
-    from psreg_jax.training.exported_step import ExportedStep, resolved_computation, stale_reason
 
     salt, base, computation = _step_salt(cfg), _step_salt(cfg, False), resolved_computation(cfg.model)
     if is_writer():
@@ -126,7 +126,6 @@ def _locked_train(cfg: Config, workdir: pathlib.Path, progress: bool, t_start: f
     prewarmer = None
     if _exports_step(cfg) and cfg.train.prewarm_step and (workdir / "compiled").is_dir():
         # a resumed run: XLA loads its compiled steps while the state is restored and data read
-        from psreg_jax.training.exported_step import StepPrewarmer
 
         prewarmer = StepPrewarmer(workdir / "compiled", _step_salt(cfg))
     try:
@@ -220,8 +219,6 @@ class _Loop:
     def _first_step_done(self, metrics, t_data: float) -> None:
         """Say how long the run took to its first step (from the start and from its first batch being
         ready), and whether it compiled or loaded."""
-        from psreg_jax.runtime.compile_cache import CacheStats
-
         jax.block_until_ready(metrics)
         if not is_writer():
             return
@@ -246,8 +243,6 @@ class _Loop:
         start, num_steps = int(state.step), tc.num_steps
         bar = None
         if progress:
-            from tqdm.auto import tqdm
-
             bar = tqdm(total=num_steps, initial=start, desc="train", unit="step", dynamic_ncols=True)
         pending, indices, t0, stopped_early = [], {}, time.perf_counter(), False
         compiles = CompileTimer().__enter__() if tc.max_seconds_excludes_compile else None

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import pathlib
 
+from tensorboardX import SummaryWriter
+
 from psreg_jax.training.workdir import is_writer
 
 
@@ -16,8 +18,6 @@ class MetricLog:
         self.writer = None
         self.enabled = is_writer()
         if tensorboard and self.enabled:
-            from tensorboardX import SummaryWriter
-
             self.writer = SummaryWriter(str(workdir / "tensorboard"))
 
     def write(self, rows: list[dict], prefix: str = "train") -> None:

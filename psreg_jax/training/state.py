@@ -6,17 +6,21 @@ from __future__ import annotations
 import json
 import math
 import pathlib
+import shutil
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
+from etils import epath
 from jax.sharding import NamedSharding
 
-from psreg_jax.runtime import distributed
 from psreg_jax.batch import LoadedBatch
+from psreg_jax.checkpoints import CheckpointError, check_compatible, load_model
 from psreg_jax.config import Config
 from psreg_jax.inference import init_variables
+from psreg_jax.runtime import distributed
+from psreg_jax.shipped import SHIPPED_MODELS, shipped_model_path
 from psreg_jax.training.step import TrainState
 from psreg_jax.training.workdir import IncompatibleCheckpointError, is_writer
 
@@ -50,8 +54,6 @@ class Checkpoints:
             damaged.mkdir(exist_ok=True)
             target = damaged / str(step)
             if target.exists():
-                import shutil
-
                 shutil.rmtree(target)
             (self.workdir / "checkpoints" / str(step)).rename(target)
             detail = " ".join(str(err).split())[:160]
@@ -73,8 +75,6 @@ class Checkpoints:
         return None
 
     def _abstract_state(self, tx, latest: int) -> TrainState:
-        from etils import epath
-
         tree = ocp.StandardCheckpointHandler().metadata(epath.Path(self.manager.directory) / str(latest) / "state")
         tree = getattr(tree, "tree", tree)
         sds = lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype)  # noqa: E731
@@ -157,9 +157,6 @@ def pretrained_variables(source: str, expected: dict, partial: bool = False) -> 
     `expected` (same tree and shapes: CheckpointError otherwise), as float32 host arrays; with
     `partial`, only the parameters whose path and shape both share, the rest as in `expected`.
     Returns (variables, report {copied, fresh, ignored: [paths], copied_fraction})."""
-    from psreg_jax.checkpoints import CheckpointError, check_compatible, load_model
-    from psreg_jax.shipped import SHIPPED_MODELS, shipped_model_path
-
     path = shipped_model_path(source) if source in SHIPPED_MODELS else pathlib.Path(source)
     if not path.exists():
         raise CheckpointError(f"train.init_from: {path} not found (a shipped model name: "

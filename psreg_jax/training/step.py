@@ -12,12 +12,13 @@ import jax.numpy as jnp
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from psreg_jax.runtime import distributed
 from psreg_jax.batch import PairBatch
 from psreg_jax.config import Config, translate
-from psreg_jax.runtime.distributed import BATCH_AXES
 from psreg_jax.inference import forward_pair
 from psreg_jax.losses import registration_losses
+from psreg_jax.model.geotransformer import GeoTransformer
+from psreg_jax.runtime import distributed
+from psreg_jax.runtime.distributed import BATCH_AXES
 
 
 @flax.struct.dataclass
@@ -60,7 +61,6 @@ def pair_losses(params, constants, pair: PairBatch, cfg: Config, train: bool = T
     """Total loss and its terms for one padded pair (cloud axis [2]), trained on its targets."""
     t = pair.targets
     node_corr = (t.target_ref_idx, t.target_src_idx, t.target_mask)
-    from psreg_jax.model.geotransformer import GeoTransformer
 
     out = GeoTransformer(cfg.model).apply({"params": params, "constants": constants}, pair.pyramid, pair.prior,
                                           node_corr, train=train)

@@ -3,12 +3,15 @@ run out, the files written on start."""
 
 from __future__ import annotations
 
+import fcntl
 import json
+import os
 import pathlib
+import socket
 
 import jax
 
-from psreg_jax.config import Config, translate
+from psreg_jax.config import Config, config_from_json, translate
 
 
 class IncompatibleCheckpointError(ValueError):
@@ -30,7 +33,6 @@ def _same_model(signature: str, cfg: Config) -> bool:
     an earlier version with the old duplicate geometry names still matches)."""
     if signature == _model_signature(cfg):
         return True
-    from psreg_jax.config import config_from_json
 
     try:
         old = translate(config_from_json(signature, base=cfg.surface()))
@@ -52,10 +54,6 @@ class WorkdirLock:
         self.path, self._file = workdir / "train.lock", None
 
     def acquire(self) -> "WorkdirLock":
-        import fcntl
-        import os
-        import socket
-
         f = open(self.path, "a+")
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
