@@ -19,16 +19,10 @@ CPU, so experiments/bench_official.py times both sides in one run on the machine
 
 from __future__ import annotations
 
-import argparse
-import json
-import resource
-import statistics
-import subprocess
-import sys
-import time
+from harness import bench_parser, emit, in_process, peak_rss_mb, time_calls, timed
 
-# official GeoTransformer forward on these very pairs, torch CPU 2 threads (shared/spec/peer_timings.md,
-# median; 20k: the mean of its two rounds)
+# official GeoTransformer forward on these very pairs, torch CPU 2 threads (experiments/bench_official.py
+# --modes forward; median; 20k: the mean of its two rounds)
 REFERENCE_S = {5000: 0.986, 20000: 6.525, 40000: 21.488}
 
 
@@ -46,24 +40,18 @@ def measure(points: int, repeats: int) -> dict:
     config = ModelConfig()
     variables = init_variables(config, batch)
     fn = registration_fn(config)
-    t0 = time.perf_counter()
-    compiled = fn.lower(variables, batch).compile()
-    compile_s = time.perf_counter() - t0
+    compiled, compile_s = timed(lambda: fn.lower(variables, batch).compile())
     temp = compiled.memory_analysis().temp_size_in_bytes
-    times = []
-    for _ in range(repeats + 1):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(compiled(variables, batch))
-        times.append(time.perf_counter() - t0)
+    timing = time_calls(lambda: compiled(variables, batch), repeats, warmup=1)
+    out = jax.block_until_ready(compiled(variables, batch))
     return {
         "points": points,
         "ref_points": int(ref.shape[0]), "src_points": int(src.shape[0]),
         "superpoints": [int(x) for x in np.asarray(batch.pyramid.lengths)[0, :, -1]],
-        "median_ms": round(statistics.median(times[1:]) * 1e3, 1),
-        "min_ms": round(min(times[1:]) * 1e3, 1),  # on a noisy machine the least disturbed run
+        **timing.row(),  # min_ms: on a noisy machine the least disturbed run
         "compile_s": round(compile_s, 2),
         "xla_temp_mb": round(temp / 2**20, 1),
-        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "peak_rss_mb": peak_rss_mb(),
         "num_correspondences": int(np.asarray(out.num_correspondences)[0]),
         "reference_ms": REFERENCE_S[points] * 1e3 if points in REFERENCE_S else None,
     }
@@ -92,44 +80,26 @@ def superpoint_scan(sizes=(256, 512, 1024, 2048)) -> list[dict]:
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = bench_parser(__doc__, repeats=5, allocator=True)
     parser.add_argument("--sizes", type=int, nargs="+", default=[5000, 20000, 40000])
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--json", action="store_true", help="print one JSON list of rows")
     parser.add_argument("--superpoint-scan", action="store_true")
-    parser.add_argument("--allocator", nargs="+", default=["mimalloc"], choices=["mimalloc", "system"],
-                        help="malloc of each row's process (mimalloc: as the entry points run; psreg_jax.runtime.allocator)")
-    parser.add_argument("--_one", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if args._one:
-        print(json.dumps(measure(args._one, args.repeats)))
-        return
     rows = []
-    from psreg_jax.runtime.allocator import process_environment
-
     for n in args.sizes:  # a fresh process per size, so peak RSS belongs to that size alone
         for alloc in args.allocator:
-            proc = subprocess.run([sys.executable, __file__, "--_one", str(n), "--repeats", str(args.repeats)],
-                                  capture_output=True, text=True, check=True, env=process_environment(alloc))
-            rows.append({**json.loads(proc.stdout.strip().splitlines()[-1]), "allocator": alloc})
+            rows.append({**in_process("bench_inference:measure", n, args.repeats, allocator=alloc), "allocator": alloc})
+    for r in rows:
+        r["speedup"] = round(r["reference_ms"] / r["median_ms"], 1) if r["reference_ms"] else None
     scan = superpoint_scan() if args.superpoint_scan else None
     if args.json:
-        print(json.dumps(rows if scan is None else rows + [{"superpoint_scan": scan}]))
+        emit(rows if scan is None else rows + [{"superpoint_scan": scan}], True)
         return
-    print(f"{'points/cloud':>12} {'malloc':>8} {'superpts':>10} {'median ms':>10} {'compile s':>10} {'XLA temp MB':>12} "
-          f"{'peak RSS MB':>12} {'reference ms':>13} {'speed-up':>9}")
-    for r in rows:
-        ref = r["reference_ms"]
-        speed = f"{ref / r['median_ms']:.1f}x" if ref else "-"
-        print(f"{r['points']:>12} {r['allocator']:>8} {r['superpoints'][0]:>4}+{r['superpoints'][1]:<5} {r['median_ms']:>10.0f} "
-              f"{r['compile_s']:>10.1f} {r['xla_temp_mb']:>12.0f} {r['peak_rss_mb']:>12.0f} "
-              f"{ref or '-':>13} {speed:>9}")
+    emit(rows, False, [("points", ""), ("allocator", ""), ("superpoints", ""), ("median_ms", ".0f"),
+                       ("compile_s", ".1f"), ("xla_temp_mb", ".0f"), ("peak_rss_mb", ".0f"), ("reference_ms", ""),
+                       ("speedup", "")])
     if scan:
         print("\ntransformer temporary memory vs superpoints (per cloud pair):")
-        for r in scan:
-            print(f"  N={r['superpoints']:>5}: {r['transformer_temp_mb']:>8.1f} MB "
-                  f"(one dense N x N x 256 embedding per cloud: {r['dense_embedding_mb']:.0f} MB)")
-
+        emit(scan, False, [("superpoints", ""), ("transformer_temp_mb", ".1f"), ("dense_embedding_mb", ".0f")])
 
 if __name__ == "__main__":
     main()

@@ -8,32 +8,18 @@ factor 1.25 (training). Rows: `points` = tokens, `median_ms` = forward of the in
 
 from __future__ import annotations
 
-import argparse
-import json
-import statistics
-import time
-
 import jax
 import jax.numpy as jnp
 
 from psreg_jax.model.config import Dispatcher, MoEConfig
 from psreg_jax.model.moe import SwitchMoE
 
-
-def timed(fn, *args, repeats=20):
-    jax.block_until_ready(fn(*args))
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts) * 1e3
+from harness import bench_parser, emit, time_calls
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = bench_parser(__doc__, repeats=20)
     parser.add_argument("--tokens", type=int, nargs="+", default=[256, 768, 1536])
-    parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     rows = []
     for s in args.tokens:
@@ -45,18 +31,12 @@ def main(argv=None):
             params = moe.init(jax.random.key(1), x, mask, None, True)
             fwd = jax.jit(lambda p, x: moe.apply(p, x, mask, None, True)[0])
             grad = jax.jit(jax.grad(lambda p, x: jnp.sum(moe.apply(p, x, mask, None, True)[0] ** 2)))
-            row[f"{name}_forward_ms"] = round(timed(fwd, params, x), 3)
-            row[f"{name}_grad_ms"] = round(timed(grad, params, x), 3)
+            row[f"{name}_forward_ms"] = round(time_calls(lambda: fwd(params, x), args.repeats).median_ms, 3)
+            row[f"{name}_grad_ms"] = round(time_calls(lambda: grad(params, x), args.repeats).median_ms, 3)
         row["median_ms"] = row["index_forward_ms"]
         rows.append(row)
-    if args.json:
-        print(json.dumps(rows))
-        return
-    print(f"{'tokens':>7} {'index fwd':>10} {'einsum fwd':>11} {'index grad':>11} {'einsum grad':>12}  (ms)")
-    for r in rows:
-        print(f"{r['points']:>7} {r['index_forward_ms']:>10.2f} {r['einsum_forward_ms']:>11.2f} "
-              f"{r['index_grad_ms']:>11.2f} {r['einsum_grad_ms']:>12.2f}")
-
+    emit(rows, args.json, [("points", ""), ("index_forward_ms", ".2f"), ("einsum_forward_ms", ".2f"),
+                           ("index_grad_ms", ".2f"), ("einsum_grad_ms", ".2f")])
 
 if __name__ == "__main__":
     main()

@@ -6,7 +6,7 @@
 Needs a checkout of the official code (github qinzheng93/GeoTransformer: its `geotransformer`
 package importable by --torch-python, with torch, numpy, einops, easydict and what its modules
 import) — psreg-jax itself installs none of that. Per size, the benchmark pair
-`fragment_pair(n, seed=n)` (the pairs of shared/spec/peer_timings.md) goes through psreg-jax's
+`fragment_pair(n, seed=n)` goes through psreg-jax's
 pyramid (parity-tested against the official collate: the same points per stage and the same
 neighbour sets, tests/test_pyramid.py) and is laid out as the official stack-mode batch
 (`convert.stacked_from_pair`), so both sides see the same superpoints and neighbour tables.
@@ -20,9 +20,9 @@ Official side, in its own process: the 3DMatch experiment (--experiment), random
            `geotransformer.ext`; the row is skipped with a message when that does not import),
            with our pyramid's voxel size, radius and neighbour limits; the superpoints it finds
            are reported beside ours.
-2 warm-ups, then the median of --repeats. psreg-jax side: experiments/bench_train.py
-(configs/geotransformer_3dmatch.py), experiments/bench_inference.py and
-experiments/bench_preprocess.py on the same pair, each in a fresh process, right after.
+2 warm-ups, then the median of --repeats (experiments/harness.py). psreg-jax side: the `measure`
+functions of experiments/bench_train.py (configs/geotransformer_3dmatch.py), bench_inference.py
+and bench_preprocess.py on the same pair, each in a fresh process, right after.
 Rows: mode, points, official_ms, psreg_ms, ratio (official / psreg); the table adds end to end
 (collate + forward) when both rows ran.
 """
@@ -33,13 +33,11 @@ import argparse
 import json
 import os
 import pathlib
-import statistics
 import subprocess
 import sys
 import tempfile
-import time
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
+from harness import REPO, emit, in_process, peak_rss_mb, time_calls
 EXPERIMENT = "geotransformer.3dmatch.stage4.gse.k3.max.oacl.stage2.sinkhorn"
 
 
@@ -94,7 +92,6 @@ def torch_worker(npz: str, root: str, experiment: str, mode: str, repeats: int, 
             "neighbors": tensors("neighbors", stages), "subsampling": tensors("subsampling", stages - 1),
             "upsampling": tensors("upsampling", stages - 1), "features": torch.from_numpy(arrays["features"]),
             "transform": torch.from_numpy(arrays["transform"]), "batch_size": 1}
-    times = []
     if mode == "collate":
         try:
             from geotransformer.utils.data import registration_collate_fn_stack_mode
@@ -104,69 +101,54 @@ def torch_worker(npz: str, root: str, experiment: str, mode: str, repeats: int, 
                "ref_feats": np.ones((len(arrays["ref_points_raw"]), 1), np.float32),
                "src_feats": np.ones((len(arrays["src_points_raw"]), 1), np.float32),
                "transform": arrays["transform"]}
-        for k in range(repeats + 2):
-            t0 = time.perf_counter()
-            out = registration_collate_fn_stack_mode([raw], pyramid["num_stages"], pyramid["voxel_size"],
-                                                     pyramid["radius"], pyramid["neighbor_limits"])
-            if k >= 2:
-                times.append(time.perf_counter() - t0)
-        extra = {"official_superpoints": [int(x) for x in out["lengths"][-1]]}
+        def collate():
+            return registration_collate_fn_stack_mode([raw], pyramid["num_stages"], pyramid["voxel_size"],
+                                                      pyramid["radius"], pyramid["neighbor_limits"])
+
+        timing = time_calls(collate, repeats, warmup=2)
+        extra = {"official_superpoints": [int(x) for x in collate()["lengths"][-1]]}
     elif mode == "train":
         model.train()
         loss_fn = OverallLoss(cfg)
         optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
-        for k in range(repeats + 2):
-            t0 = time.perf_counter()
-            out = model(data)
-            loss = loss_fn(out, data)["loss"]
+        def step():
+            loss = loss_fn(model(data), data)["loss"]
             loss.backward()
             optimizer.step()
             optimizer.zero_grad()
-            if k >= 2:
-                times.append(time.perf_counter() - t0)
-        extra = {"loss": float(loss)}
+            return loss
+
+        timing = time_calls(step, repeats, warmup=2)
+        extra = {"loss": float(step())}
     elif mode == "forward":
         model.eval()
         with torch.no_grad():
-            for k in range(repeats + 2):
-                t0 = time.perf_counter()
-                out = model(data)
-                if k >= 2:
-                    times.append(time.perf_counter() - t0)
-        extra = {"correspondences": int(out["ref_corr_points"].shape[0])}
+            timing = time_calls(lambda: model(data), repeats, warmup=2)
+            extra = {"correspondences": int(model(data)["ref_corr_points"].shape[0])}
     else:
         raise ValueError(f"mode must be 'train', 'forward' or 'collate', got {mode!r}")
-    import resource
-
-    return {"official_ms": round(statistics.median(times) * 1e3, 1), "official_min_ms": round(min(times) * 1e3, 1),
-            "official_peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+    return {"official_ms": round(timing.median_ms, 1), "official_min_ms": round(timing.min_ms, 1),
+            "official_peak_rss_mb": peak_rss_mb(),
             "torch": torch.__version__, "threads": threads, **extra}
 
 
-def _last_json(proc: subprocess.CompletedProcess, what: str):
+def _official_row(proc: subprocess.CompletedProcess, what: str) -> dict:
+    """The official side runs under another Python (torch): its row is the last line it prints."""
     if proc.returncode != 0:
         raise SystemExit(f"bench_official: {what} failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def psreg_row(mode: str, points: int, repeats: int) -> dict:
-    from psreg_jax.runtime.allocator import process_environment
-
-    env = process_environment("mimalloc")
+    """psreg-jax's side of a row, measured by the benchmark of that stage in a fresh process (mimalloc)."""
     if mode == "train":
-        cmd = [sys.executable, str(REPO / "experiments" / "bench_train.py"), "--config",
-               str(REPO / "configs" / "geotransformer_3dmatch.py"), "--sizes", str(points),
-               "--repeats", str(repeats), "--json"]
-        row = _last_json(subprocess.run(cmd, capture_output=True, text=True, env=env), "bench_train")[0]
+        row = in_process("bench_train:measure", str(REPO / "configs" / "geotransformer_3dmatch.py"),
+                         {"kind": "fragment", "points": points, "label": f"fragment_pair({points})"}, repeats, False)
         return {"psreg_ms": row["step_ms"], "psreg_min_ms": row["step_min_ms"], "psreg_peak_rss_mb": row["peak_rss_mb"]}
     if mode == "collate":
-        cmd = [sys.executable, str(REPO / "experiments" / "bench_preprocess.py"), "--sizes", str(points),
-               "--repeats", str(repeats), "--json"]
-        row = _last_json(subprocess.run(cmd, capture_output=True, text=True, env=env), "bench_preprocess")[0]
+        row = in_process("bench_preprocess:measure", points, repeats)
         return {"psreg_ms": row["median_ms"], "psreg_min_ms": row["min_ms"]}
-    cmd = [sys.executable, str(REPO / "experiments" / "bench_inference.py"), "--sizes", str(points),
-           "--repeats", str(repeats), "--json"]
-    row = _last_json(subprocess.run(cmd, capture_output=True, text=True, env=env), "bench_inference")[0]
+    row = in_process("bench_inference:measure", points, repeats)
     return {"psreg_ms": row["median_ms"], "psreg_min_ms": row["min_ms"], "psreg_peak_rss_mb": row["peak_rss_mb"]}
 
 
@@ -204,7 +186,7 @@ def main(argv=None):
                        "--threads", str(args.threads), "--_worker", str(npz), mode, args.experiment,
                        json.dumps(info["pyramid"])]
                 row = {"mode": mode, "points": n, "pair": f"fragment_pair({n})", **info,
-                       **_last_json(subprocess.run(cmd, capture_output=True, text=True), f"official {mode} at {n}")}
+                       **_official_row(subprocess.run(cmd, capture_output=True, text=True), f"official {mode} at {n}")}
                 if "skipped" in row:
                     print(f"bench_official: {mode} at {n} skipped: {row['skipped']}", file=sys.stderr)
                     continue
@@ -220,15 +202,8 @@ def main(argv=None):
             rows_e2e = {"mode": "end to end", "points": n, "superpoints": f["superpoints"], "official_ms": round(off, 1),
                         "psreg_ms": round(ours, 1), "ratio": round(off / ours, 2)}
             rows.append(rows_e2e)
-    if args.json:
-        print(json.dumps(rows))
-        return
-    print(f"{'mode':>10} {'points':>7} {'superpts':>9} {'official ms':>12} {'psreg ms':>9} {'ratio':>6}")
-    for r in rows:
-        sp = f"{r['superpoints'][0]}+{r['superpoints'][1]}"
-        print(f"{r['mode']:>10} {r['points']:>7} {sp:>9} {r['official_ms']:>12.0f} {r.get('psreg_ms', float('nan')):>9.0f} "
-              f"{str(r.get('ratio', '-')) + 'x':>6}")
-
+    emit(rows, args.json, [("mode", ""), ("points", ""), ("superpoints", ""), ("official_ms", ".0f"),
+                           ("psreg_ms", ".0f"), ("ratio", "")])
 
 if __name__ == "__main__":
     main()

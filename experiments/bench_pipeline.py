@@ -25,17 +25,15 @@ would be, relative to the same workload before the pipeline started) and `rss_mb
 
 from __future__ import annotations
 
-import argparse
 import itertools
-import json
 import pathlib
-import subprocess
-import sys
 import time
 
 from psreg_jax.config import config_with
 from psreg_jax.data.pipeline import make_dataset
 from psreg_jax.data.synthetic import SyntheticPairs
+
+from harness import bench_parser, emit, in_process, timed
 
 SETTINGS = {  # points per cloud and the config overrides of each setting
     "3dmatch": (20000, ("pyramid.bucket_multiple=128",)),
@@ -83,11 +81,13 @@ def random_prior_model(cfg, source, out) -> str:
 
 def _python_workload() -> float:
     """Seconds of a fixed pure-Python loop (holds the GIL, as tracing does)."""
-    t0 = time.perf_counter()
-    x = 0
-    for i in range(2_000_000):
-        x += i % 7
-    return time.perf_counter() - t0
+    def loop():
+        x = 0
+        for i in range(2_000_000):
+            x += i % 7
+        return x
+
+    return timed(loop)[1]
 
 
 def _rss_mb() -> int:
@@ -118,10 +118,8 @@ def measure(setting: str, workers: int, batches: int, prior_model: str | None = 
            "prior": "gt" if prior_model is None else "model"}
     if mode == "contention":  # what reading ahead costs the main thread and memory
         alone = _python_workload()
-        t0 = time.perf_counter()
-        it = iter(make_dataset(source, cfg))
-        next(it)
-        row["first_batch_s"] = round(time.perf_counter() - t0, 2)
+        _, first_s = timed(lambda: next(iter(make_dataset(source, cfg))))
+        row["first_batch_s"] = round(first_s, 2)
         row["contention"] = round(_python_workload() / alone, 2)
         time.sleep(2.0)
         row["rss_mb"] = _rss_mb()
@@ -130,55 +128,42 @@ def measure(setting: str, workers: int, batches: int, prior_model: str | None = 
     # the iterator's start: parallel readers prepare later pairs while the first one is prepared,
     # so timing from the first batch would flatter them
     list(itertools.islice(iter(make_dataset(source, config_with("data.read_threads=0", base=cfg.surface()))), 1))
-    t0 = time.perf_counter()
-    it = iter(make_dataset(source, cfg))
-    for _ in range(batches):
-        next(it)
-    dt = time.perf_counter() - t0
+    def read():
+        it = iter(make_dataset(source, cfg))
+        for _ in range(batches):
+            next(it)
+
+    _, dt = timed(read)
     return {**row, "pairs_per_s": round(batches / dt, 2), "median_ms": round(dt / batches * 1e3, 1)}
 
 
-def _measure_in_subprocess(*args) -> dict:
+def measure_row(*args) -> dict:
     """One row: throughput and contention, each in a fresh process (threads, buffers and resident
     size of its own; a buffer filled during the contention probe would inflate the throughput)."""
     row = {}
     for mode in ("throughput", "contention"):
-        out = subprocess.run([sys.executable, __file__, "--_row", json.dumps([*args, mode])], check=True,
-                             capture_output=True, text=True).stdout
-        row.update(json.loads(out.strip().splitlines()[-1]))
+        row.update(in_process("bench_pipeline:measure", *args, mode))
     return row
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = bench_parser(__doc__, repeats=None)
     parser.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--batches", type=int, default=12)
     parser.add_argument("--settings", nargs="+", default=[*SETTINGS, "objects", "scans"])
     parser.add_argument("--prior-model", help="also time prior.train_source=model: an export, or 'random'")
     parser.add_argument("--read-options", nargs="+", default=["1:2"], metavar="THREADS:PREFETCH",
                         help="grain reader threads and prefetched batches per row (grain's default: 16:500)")
-    parser.add_argument("--json", action="store_true")
-    parser.add_argument("--_row", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if args._row:
-        print(json.dumps(measure(*json.loads(args._row))))
-        return
     for r in args.read_options:
         if len(r.split(":")) != 2 or not all(v.isdigit() for v in r.split(":")):
             parser.error(f"--read-options {r!r}: expected THREADS:PREFETCH, e.g. 1:2")
     priors = [None] + ([args.prior_model] if args.prior_model else [])
-    rows = [_measure_in_subprocess(s, w, args.batches, p, r) for s in args.settings for w in args.workers
+    rows = [measure_row(s, w, args.batches, p, r) for s in args.settings for w in args.workers
             for p in priors for r in args.read_options]
-    if args.json:
-        print(json.dumps(rows))
-        return
-    print(f"{'setting':>9} {'workers':>8} {'read':>7} {'points':>7} {'prior':>6} {'pairs/s':>8} {'ms/pair':>8} "
-          f"{'first s':>8} {'contention':>10} {'RSS MB':>7}")
-    for r in rows:
-        print(f"{r['setting']:>9} {r['workers']:>8} {r['read_options']:>7} {r['points']:>7} {r['prior']:>6} "
-              f"{r['pairs_per_s']:>8.2f} {r['median_ms']:>8.1f} {r['first_batch_s']:>8.2f} {r['contention']:>10.2f} "
-              f"{r['rss_mb']:>7}")
-
+    emit(rows, args.json, [("setting", ""), ("workers", ""), ("read_options", ""), ("points", ""), ("prior", ""),
+                           ("pairs_per_s", ".2f"), ("median_ms", ".1f"), ("first_batch_s", ".2f"),
+                           ("contention", ".2f"), ("rss_mb", "")])
 
 if __name__ == "__main__":
     main()

@@ -12,12 +12,8 @@ alternately for `--rounds` rounds, so a noisy machine slows all of them alike. "
 
 from __future__ import annotations
 
-import argparse
-import json
 import pathlib
-import statistics
 import sys
-import time
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -28,12 +24,13 @@ from psreg_jax.api import Registrar  # noqa: E402
 from psreg_jax.data.modelnet import ModelNetProtocol, make_pair  # noqa: E402
 from test_pose import asymmetric_object  # noqa: E402
 
+from harness import bench_parser, emit, time_alternating, timed  # noqa: E402
+
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = bench_parser(__doc__, repeats=None)
     ap.add_argument("--batch-sizes", type=int, nargs="+", default=[8, 24])
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
     first = Registrar.load(model="objects_geotransformer")
     pair = make_pair(asymmetric_object(2048, seed=1), ModelNetProtocol(), np.random.default_rng(2))
@@ -42,27 +39,14 @@ def main(argv=None) -> int:
     variants = {"one at a time": lambda: [first.register_arrays(ref, s).transform for s in sources]}
     for b in args.batch_sizes:
         variants[f"batch {b}"] = lambda b=b: first.estimate_many(ref, sources, batch_size=b)
-    first_s = {}
-    for name, fn in variants.items():
-        t = time.perf_counter()
-        fn()
-        first_s[name] = time.perf_counter() - t
-    times: dict[str, list[float]] = {name: [] for name in variants}
-    for _ in range(args.rounds):
-        for name, fn in variants.items():
-            t = time.perf_counter()
-            fn()
-            times[name].append(time.perf_counter() - t)
-    base = statistics.median(times["one at a time"])
+    first_s = {name: timed(fn)[1] for name, fn in variants.items()}  # each compiles here
+    times = time_alternating(variants, args.rounds, repeats=1, warmup=0)
+    base = times["one at a time"].median_ms
     rows = [{"variant": name, "rotations": len(sources), "first_call_s": round(first_s[name], 3),
-             "median_s": round(statistics.median(v), 3), "min_s": round(min(v), 3),
-             "speedup": round(base / statistics.median(v), 2)} for name, v in times.items()]
-    if args.json:
-        print(json.dumps(rows))
-    else:
-        for r in rows:
-            print(f"{r['variant']:>14}: first call {r['first_call_s']:.2f} s, then median {r['median_s']:.2f} s "
-                  f"(min {r['min_s']:.2f}) for {r['rotations']} rotations, {r['speedup']:.2f}x")
+             "median_s": round(t.median_ms / 1e3, 3), "min_s": round(t.min_ms / 1e3, 3),
+             "speedup": round(base / t.median_ms, 2)} for name, t in times.items()]
+    emit(rows, args.json, [("variant", ""), ("rotations", ""), ("first_call_s", ".2f"), ("median_s", ".2f"),
+                           ("min_s", ".2f"), ("speedup", ".2f")])
     return 0
 
 

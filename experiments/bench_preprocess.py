@@ -4,20 +4,18 @@
 
 Synthetic 3DMatch-like fragment pairs (2.5 cm voxels) with ~N points per cloud; 3DMatch pyramid
 config (4 stages, 0.025 m, radius 2.5 voxels, limits [38, 36, 36, 38], patches of 64).
-Reference: the official GeoTransformer collate on these very pairs (shared/spec/peer_timings.md):
-70.8 ms at 5k, 248-261 ms at 20k, 788 ms at 40k (the 2026-12-14 machine).
+Reference: the official GeoTransformer collate on these very pairs (experiments/bench_official.py
+--modes collate, 2 CPU cores): 70.8 ms at 5k, 248-261 ms at 20k, 788 ms at 40k.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import statistics
 import time
-
 
 from psreg_jax.data.synthetic import fragment_pair
 from psreg_jax.geometry import BucketRule, PyramidConfig, build_pair_pyramid, pad_pair
+
+from harness import Timing, bench_parser, emit
 
 REFERENCE_MS = {5000: 70.8, 20000: 254.5, 40000: 788.0}
 
@@ -25,48 +23,42 @@ REFERENCE_MS = {5000: 70.8, 20000: 254.5, 40000: 788.0}
 def bench(points: int, repeats: int, config: PyramidConfig, rule: BucketRule) -> dict:
     ref, src, _ = fragment_pair(points, seed=points)
     pad_pair(build_pair_pyramid(ref, src, config), rule)  # warm-up (numba kernels, caches)
-    build_ms, total_ms = [], []
-    for _ in range(repeats):
+    build, total = Timing([]), Timing([])
+    for _ in range(repeats):  # the build and the padding timed apart
         t0 = time.perf_counter()
         pair = build_pair_pyramid(ref, src, config)
         t1 = time.perf_counter()
         pad_pair(pair, rule)
-        t2 = time.perf_counter()
-        build_ms.append((t1 - t0) * 1e3)
-        total_ms.append((t2 - t0) * 1e3)
+        build.times_s.append(t1 - t0)
+        total.times_s.append(time.perf_counter() - t0)
     return {
         "points": points,
         "ref_points": int(ref.shape[0]),
         "src_points": int(src.shape[0]),
         "superpoints": [pair.ref.lengths[-1], pair.src.lengths[-1]],
-        "median_ms": round(statistics.median(total_ms), 2),
-        "build_median_ms": round(statistics.median(build_ms), 2),
-        "min_ms": round(min(total_ms), 2),
+        **total.row(digits=2),
+        "build_median_ms": round(build.median_ms, 2),
         "reference_ms": REFERENCE_MS.get(points),
     }
 
 
+def measure(points: int, repeats: int, upsampling_width: int = 1) -> dict:
+    """One row at the 3DMatch pyramid (what experiments/bench_official.py compares with the collate)."""
+    return bench(points, repeats, PyramidConfig(upsampling_width=upsampling_width or None), BucketRule(128))
+
+
 def main(argv=None) -> list[dict]:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = bench_parser(__doc__, repeats=7)
     parser.add_argument("--sizes", type=int, nargs="+", default=[5000, 20000, 40000])
-    parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--upsampling-width", type=int, default=1,
                         help="columns of the upsampling tables (0 = the reference's full limit)")
-    parser.add_argument("--json", action="store_true", help="print one JSON list of rows")
     args = parser.parse_args(argv)
     config = PyramidConfig(upsampling_width=args.upsampling_width or None)
     rows = [bench(n, args.repeats, config, BucketRule(128)) for n in args.sizes]
-    if args.json:
-        print(json.dumps(rows))
-    else:
-        print(f"{'points/cloud':>12} {'ref+src':>13} {'superpts':>10} {'median ms':>10} "
-              f"{'build ms':>9} {'reference ms':>13} {'speed-up':>9}")
-        for r in rows:
-            ref_ms = r["reference_ms"]
-            speed = f"{ref_ms / r['median_ms']:.1f}x" if ref_ms else "-"
-            print(f"{r['points']:>12} {r['ref_points']:>6}+{r['src_points']:<6} "
-                  f"{r['superpoints'][0]:>4}+{r['superpoints'][1]:<5} {r['median_ms']:>10.1f} "
-                  f"{r['build_median_ms']:>9.1f} {ref_ms or '-':>13} {speed:>9}")
+    for r in rows:
+        r["speedup"] = round(r["reference_ms"] / r["median_ms"], 1) if r["reference_ms"] else None
+    emit(rows, args.json, [("points", ""), ("ref_points", ""), ("src_points", ""), ("superpoints", ""),
+                           ("median_ms", ".1f"), ("build_median_ms", ".1f"), ("reference_ms", ""), ("speedup", "")])
     return rows
 
 

@@ -16,8 +16,6 @@ The first (compiling) run is reported as row `compile`.
 
 from __future__ import annotations
 
-import argparse
-import json
 import pathlib
 import re
 import shutil
@@ -27,7 +25,8 @@ import sys
 import tempfile
 import time
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+from harness import REPO as ROOT, bench_parser, emit
+
 LINE = re.compile(r"first step ([\d.]+) s after start, ([\d.]+) s after its batch was ready \(compile cache: "
                   r"(\d+) hits, (\d+) misses(; step program loaded ahead)?\)")
 
@@ -59,14 +58,13 @@ def cut_back_to_step_one(workdir: pathlib.Path) -> None:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = bench_parser(__doc__, repeats=None)
     parser.add_argument("--config", default="configs/demo.py")
     parser.add_argument("--restarts", type=int, default=3, help="restarts per --prewarm setting")
     parser.add_argument("--prewarm", nargs="+", default=["on", "off"], choices=["on", "off"])
     parser.add_argument("--workdir", help="keep the run here (default: a temporary folder, removed)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="more config overrides, e.g. data.read_threads=2")
-    parser.add_argument("--json", action="store_true", help="print one JSON list of rows")
     args = parser.parse_args(argv)
 
     workdir = pathlib.Path(args.workdir) if args.workdir else pathlib.Path(tempfile.mkdtemp(prefix="bench_restart_"))
@@ -90,7 +88,7 @@ def main(argv=None) -> int:
     for row in rows:
         row["config"] = args.config
     if args.json:
-        print(json.dumps(rows))
+        emit(rows, True)
         return 0
     print(f"\n{args.config}: compiling run, first step {rows[0]['after_start_s']} s after start "
           f"({rows[0]['cache_misses']} cache misses)")

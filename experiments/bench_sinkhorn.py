@@ -10,16 +10,13 @@ scores N(0, 3^2). Every variant is compiled first, then the variants are timed a
 
 from __future__ import annotations
 
-import argparse
-import json
-import statistics
-import time
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from psreg_jax.model.sinkhorn import DOMAINS, log_optimal_transport
+
+from harness import bench_parser, emit, time_alternating
 
 
 def _variants(patches: int, iterations: int, seed: int = 0):
@@ -42,31 +39,16 @@ def _variants(patches: int, iterations: int, seed: int = 0):
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = bench_parser(__doc__, repeats=9)
     parser.add_argument("--patches", type=int, nargs="+", default=[256, 128])
     parser.add_argument("--iterations", type=int, default=100)
-    parser.add_argument("--repeats", type=int, default=9)
     parser.add_argument("--rounds", type=int, default=2)
-    parser.add_argument("--json", action="store_true", help="print one JSON list of rows")
     args = parser.parse_args(argv)
     variants = [v for p in args.patches for v in _variants(p, args.iterations)]
-    times = [[] for _ in variants]
-    for _ in range(args.rounds):
-        for (_, compiled, inputs), ts in zip(variants, times):
-            jax.block_until_ready(compiled(*inputs))  # warm
-            for _ in range(args.repeats):
-                t0 = time.perf_counter()
-                jax.block_until_ready(compiled(*inputs))
-                ts.append(time.perf_counter() - t0)
-    rows = [{**row, "median_ms": round(statistics.median(ts) * 1e3, 1), "min_ms": round(min(ts) * 1e3, 1)}
-            for (row, _, _), ts in zip(variants, times)]
-    if args.json:
-        print(json.dumps(rows))
-        return
-    print(f"{'patches':>8} {'mode':>17} {'domain':>8} {'median ms':>10} {'min ms':>8}")
-    for r in rows:
-        print(f"{r['patches']:>8} {r['mode']:>17} {r['domain']:>8} {r['median_ms']:>10.1f} {r['min_ms']:>8.1f}")
-
+    calls = {str(k): (lambda c=compiled, x=inputs: c(*x)) for k, (_, compiled, inputs) in enumerate(variants)}
+    times = time_alternating(calls, args.rounds, args.repeats)
+    rows = [{**row, **times[str(k)].row()} for k, (row, _, _) in enumerate(variants)]
+    emit(rows, args.json, [("patches", ""), ("mode", ""), ("domain", ""), ("median_ms", ".1f"), ("min_ms", ".1f")])
 
 if __name__ == "__main__":
     main()

@@ -21,24 +21,19 @@ psreg_jax/runtime/allocator.py; `system` is glibc's, which re-faults XLA's per-s
 device; on a CPU-only machine N forced host devices share the same cores, so this shows the
 sharding's overhead, not a speed-up) and `pairs_per_s`; --dtype: model.dtype per row;
 --expert-parallel K: experts sharded over K of the devices (MoE configs).
-The official figures quoted beside ours (`official_step_ms`) are peer_timings.md's: the same pairs,
-measured on the 2026-12-14 machine. The ratio depends on the CPU; experiments/bench_official.py times
+The official figures quoted beside ours (`official_step_ms`) are the official code's on the same
+pairs, measured with experiments/bench_official.py on a 2-core machine. The ratio depends on the CPU; experiments/bench_official.py times
 the official code and ours side by side in one run on the machine at hand.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
+import os
 import pathlib
-import resource
-import statistics
-import subprocess
-import sys
-import time
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
-# shared/spec/peer_timings.md: official GeoTransformer training step (median of its 2-3 runs), ms
+from harness import REPO, bench_parser, emit, in_process, peak_rss_mb, time_calls, timed
+
+# the official GeoTransformer training step on these pairs (median of its 2-3 runs, 2 cores), ms
 OFFICIAL_STEP_MS = {("geotransformer_3dmatch", 5000): 1318, ("geotransformer_3dmatch", 20000): 12245}
 
 
@@ -133,32 +128,27 @@ def measure(config_path: str, spec: dict, repeats: int, epoch_shapes: bool) -> d
     mesh = data_mesh(devices, cfg.mesh.expert_parallel, cfg.model.moe.num_experts)
     state = put_state(state, distributed.state_shardings(state, mesh))
     step = make_train_step(cfg, tx, mesh, state)
-    t0 = time.perf_counter()
-    compiled = step.lower(state, loaded.batch).compile()
-    compile_s = time.perf_counter() - t0
-    times, with_pipeline = [], []
-    for k in range(repeats + 2):  # two warm-up steps, as the official timing
-        t0 = time.perf_counter()
-        state, metrics = compiled(state, loaded.batch)
-        jax.block_until_ready(metrics)
-        if k >= 2:
-            times.append(time.perf_counter() - t0)
-    for _ in range(max(repeats // 2, 1)):
-        t0 = time.perf_counter()
-        batch = collate([preprocess(sample, rng, cfg)] * devices, cfg.bucket)
-        state, metrics = compiled(state, batch.batch)
-        jax.block_until_ready(metrics)
-        with_pipeline.append(time.perf_counter() - t0)
-    median = statistics.median(times)
+    compiled, compile_s = timed(lambda: step.lower(state, loaded.batch).compile())
+    holder = {"state": state}
+
+    def one_step(batch):
+        holder["state"], holder["metrics"] = compiled(holder["state"], batch)
+        return holder["metrics"]
+
+    steps = time_calls(lambda: one_step(loaded.batch), repeats, warmup=2)  # two warm-ups, as the official timing
+    with_pipeline = time_calls(lambda: one_step(collate([preprocess(sample, rng, cfg)] * devices, cfg.bucket).batch),
+                               max(repeats // 2, 1), warmup=0)
+    metrics = holder["metrics"]
+    median = steps.median_ms / 1e3
     points = int(max(len(sample["ref_points"]), len(sample["src_points"])))
     row = {"config": cfg.name, "points": points, "pair": spec.get("label", spec["kind"]),
-           "step_ms": round(median * 1e3, 1), "step_min_ms": round(min(times) * 1e3, 1),
-           "step_with_pipeline_ms": round(statistics.median(with_pipeline) * 1e3, 1),
+           "step_ms": round(steps.median_ms, 1), "step_min_ms": round(steps.min_ms, 1),
+           "step_with_pipeline_ms": round(with_pipeline.median_ms, 1),
            "steps_per_s": round(1.0 / median, 3), "compile_s": round(compile_s, 1),
            "devices": devices, "device_kind": jax.devices()[0].device_kind, "dtype": cfg.model.dtype,
            "expert_parallel": cfg.mesh.expert_parallel, "allocator": active_allocator(),
            "pairs_per_s": round(devices / median, 3),
-           "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+           "peak_rss_mb": peak_rss_mb(),
            "loss": float(metrics["loss"]),
            "official_step_ms": OFFICIAL_STEP_MS.get((cfg.name, spec.get("points"))) if devices == 1 else None}
     if epoch_shapes:
@@ -171,7 +161,7 @@ def default_rows(sizes) -> list[tuple[str, dict]]:
     for name in ("geotransformer_3dmatch", "3dmatch"):
         rows += [(str(REPO / "configs" / f"{name}.py"), {"kind": "fragment", "points": n, "label": f"fragment_pair({n})"})
                  for n in sizes]
-    from psreg_jax.data.fetch import default_cache_dir
+    from psreg_jax.runtime.cache_dir import default_cache_dir
 
     cache = default_cache_dir()
     if (cache / "objects").is_dir():
@@ -182,72 +172,51 @@ def default_rows(sizes) -> list[tuple[str, dict]]:
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = bench_parser(__doc__, repeats=5, allocator=True)
     parser.add_argument("--config", nargs="+", help="config files (default: see the module docstring)")
     parser.add_argument("--sizes", type=int, nargs="+", default=[5000], help="fragment_pair sizes")
     parser.add_argument("--pair", help="an .npz pair (ref, src, transform) instead of the benchmark pairs")
     parser.add_argument("--dataset-pair", action="store_true",
                         help="time pair 0 of each config's own training dataset instead of the benchmark pairs")
-    parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--epoch-shapes", action="store_true", help="also count compiled shapes over an epoch")
-    parser.add_argument("--json", action="store_true", help="print one JSON list of rows")
     parser.add_argument("--devices", type=int, nargs="+", default=[1],
                         help="device counts (forced host devices on CPU); global batch = one pair per device")
     parser.add_argument("--dtype", nargs="+", default=["float32"], choices=["float32", "bfloat16"])
     parser.add_argument("--expert-parallel", type=int, default=1, help="mesh.expert_parallel of every row")
-    parser.add_argument("--allocator", nargs="+", default=["mimalloc"], choices=["mimalloc", "system"],
-                        help="malloc of each row's process (mimalloc: as the entry points run; psreg_jax.runtime.allocator)")
-    parser.add_argument("--_one", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    from psreg_jax.runtime.allocator import process_environment
-
-    if args._one:
-        cfg_path, spec = json.loads(args._one)
-        print(json.dumps(measure(cfg_path, spec, args.repeats, args.epoch_shapes)))
-        return
     if args.pair:
         specs = [{"kind": "npz", "path": args.pair, "label": pathlib.Path(args.pair).name}]
     elif args.dataset_pair:
         specs = [{"kind": "dataset", "label": "dataset pair 0"}]
     else:
         specs = [{"kind": "fragment", "points": n, "label": f"fragment_pair({n})"} for n in args.sizes]
-    jobs = [(c, s) for c in args.config for s in specs] if args.config else default_rows(args.sizes)
+    configs = [str(pathlib.Path(c).resolve()) for c in args.config or []]  # the rows run in the repository root
+    jobs = [(c, s) for c in configs for s in specs] if configs else default_rows(args.sizes)
     if args.pair and not args.config:
         jobs = [(str(REPO / "configs" / "geotransformer_3dmatch.py"), specs[0])]
     jobs = [(c, {**s, "devices": n, "dtype": dt, "expert_parallel": args.expert_parallel, "allocator": a})
             for c, s in jobs for n in args.devices for dt in args.dtype for a in args.allocator]
     rows = []
     for cfg_path, spec in jobs:  # a fresh process per row
-        cmd = [sys.executable, __file__, "--_one", json.dumps([cfg_path, spec]), "--repeats", str(args.repeats)]
-        env = process_environment(spec["allocator"])
+        env = {}
         if spec["devices"] > 1 and not _has_gpu():
-            env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={spec['devices']}"
-        proc = subprocess.run(cmd + (["--epoch-shapes"] if args.epoch_shapes else []), capture_output=True, text=True,
-                              env=env)
-        if proc.returncode:  # a row that cannot run here (e.g. out of memory) says why and the rest go on
-            last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
-            rows.append({"config": pathlib.Path(cfg_path).stem, "pair": spec["label"], "points": spec.get("points"),
-                         "step_ms": None, "error": last[:300]})
-            continue
-        rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
-    if args.json:
-        print(json.dumps(rows))
-        return
-    print(f"{'config':>24} {'pair':>22} {'points':>7} {'dev':>3} {'dtype':>8} {'malloc':>8} {'step ms':>8} {'pairs/s':>7} "
-          f"{'+pipeline':>10} {'compile s':>9} {'RSS MB':>7} {'official ms':>11} {'ratio':>6}"
-          + ("  shapes/epoch  padding" if args.epoch_shapes else ""))
+            env["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={spec['devices']}"
+        row = in_process("bench_train:measure", cfg_path, spec, args.repeats, args.epoch_shapes,
+                         allocator=spec["allocator"], env=env, errors="row")
+        if "error" in row:
+            row = {"config": pathlib.Path(cfg_path).stem, "pair": spec["label"], "points": spec.get("points"),
+                   "step_ms": None, **row}
+        rows.append(row)
     for r in rows:
-        if r.get("error"):
-            print(f"{r['config']:>24} {r['pair']:>22}  failed: {r['error']}")
-            continue
-        off = r["official_step_ms"]
-        ratio = f"{off / r['step_ms']:.2f}x" if off else "-"
-        extra = f"  {r['epoch_shapes']:>5} of {r['epoch_pairs']:<4} {100 * r['padding_overhead']:>6.1f} %" \
-            if args.epoch_shapes else ""
-        print(f"{r['config']:>24} {r['pair']:>22} {r['points']:>7} {r['devices']:>3} {r['dtype']:>8} {r['allocator']:>8} {r['step_ms']:>8.0f} "
-              f"{r['pairs_per_s']:>7.2f} {r['step_with_pipeline_ms']:>10.0f} "
-              f"{r['compile_s']:>9.1f} {r['peak_rss_mb']:>7.0f} {off or '-':>11} {ratio:>6}{extra}")
-
+        r["ratio"] = round(r["official_step_ms"] / r["step_ms"], 2) if r.get("official_step_ms") and r["step_ms"] else None
+    columns = [("config", ""), ("pair", ""), ("points", ""), ("devices", ""), ("dtype", ""), ("allocator", ""),
+               ("step_ms", ".0f"), ("pairs_per_s", ".2f"), ("step_with_pipeline_ms", ".0f"), ("compile_s", ".1f"),
+               ("peak_rss_mb", ".0f"), ("official_step_ms", ""), ("ratio", "")]
+    if any("error" in r for r in rows):
+        columns.append(("error", ""))
+    if args.epoch_shapes:
+        columns += [("epoch_shapes", ""), ("epoch_pairs", ""), ("padding_overhead", ".3f")]
+    emit(rows, args.json, columns)
 
 if __name__ == "__main__":
     main()

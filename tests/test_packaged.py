@@ -6,6 +6,7 @@ import pathlib
 import numpy as np
 import pytest
 
+from psreg_jax.cli.fetch import main as fetch_main
 from psreg_jax.data import fetch as fetch_mod
 from psreg_jax.data.packaged import OVERLAP_RADIUS, SCAN_VOXEL, packaged_objects
 from psreg_jax.data.threedmatch import ThreeDMatchPairs
@@ -25,8 +26,8 @@ def cache(tmp_path_factory):
 
 def test_fetch_is_idempotent_and_pinned(cache, capsys):
     stamp = (cache / "objects" / "build.json").stat().st_mtime_ns
-    assert fetch_mod.main(["--cache-dir", str(cache), "--only", "objects"]) == 0
-    assert fetch_mod.main(["--cache-dir", str(cache), "--only", "scans"]) == 0
+    assert fetch_main(["--cache-dir", str(cache), "--only", "objects"]) == 0
+    assert fetch_main(["--cache-dir", str(cache), "--only", "scans"]) == 0
     assert (cache / "objects" / "build.json").stat().st_mtime_ns == stamp  # nothing rebuilt
     assert '"train": 799' in capsys.readouterr().out  # one pybullet mesh has NaN vertices
     for name, folder in (("cgal", "raw/cgal"), ("cgal_points", "raw/cgal_points"), ("pybullet", "raw/pybullet"),

@@ -166,6 +166,7 @@ def test_missing_furniture_names_the_fetch_command(tmp_path):
 
 
 def test_fetch_cli_reports_missing_furniture_in_one_line(tmp_path, capsys):
+    from psreg_jax.cli.fetch import main as fetch_main
     from psreg_jax.data import fetch
 
     def no_package(*a, **k):
@@ -174,7 +175,7 @@ def test_fetch_cli_reports_missing_furniture_in_one_line(tmp_path, capsys):
     mp = pytest.MonkeyPatch()
     mp.setattr(fetch, "_download", no_package)
     try:
-        assert fetch.main(["--cache-dir", str(tmp_path), "--only", "rooms"]) == 2
+        assert fetch_main(["--cache-dir", str(tmp_path), "--only", "rooms"]) == 2
     finally:
         mp.undo()
     err = capsys.readouterr().err.strip()

@@ -12,6 +12,8 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
+from psreg_jax.data.file_bytes import read_file_bytes
+
 _TYPES = {("F", 4): np.float32, ("F", 8): np.float64, ("U", 1): np.uint8, ("U", 2): np.uint16,
           ("U", 4): np.uint32, ("U", 8): np.uint64, ("I", 1): np.int8, ("I", 2): np.int16,
           ("I", 4): np.int32, ("I", 8): np.int64}
@@ -122,10 +124,7 @@ def _decode_body(body: bytes, mode: str, names, dtypes, counts, points: int, pat
 
 def read_pcd(path: str | pathlib.Path) -> PCDCloud:
     """Read a .pcd file into named field arrays."""
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"PCD file not found: {path}")
-    raw = path.read_bytes()
+    path, raw = read_file_bytes(path, "PCD")
     header, pos = _read_header(raw, path)
     try:
         names = header["FIELDS"]

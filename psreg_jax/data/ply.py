@@ -11,6 +11,8 @@ import pathlib
 
 import numpy as np
 
+from psreg_jax.data.file_bytes import read_file_bytes
+
 _TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
           "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
           "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
@@ -60,8 +62,7 @@ def _header(raw: bytes, path) -> tuple[str, list, int]:
 
 def read_ply_xyz(path: str | pathlib.Path) -> np.ndarray:
     """[N, 3] float64 x, y, z of the 'vertex' element (faces and other elements after it ignored)."""
-    path = pathlib.Path(path)
-    raw = path.read_bytes()
+    path, raw = read_file_bytes(path, "PLY")
     fmt, elements, offset = _header(raw, path)
     names = [e[0] for e in elements]
     if "vertex" not in names:

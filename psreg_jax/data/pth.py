@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from psreg_jax.data.file_bytes import read_file_bytes
+
 _STORAGE_DTYPES = {
     "DoubleStorage": np.float64, "FloatStorage": np.float32, "HalfStorage": np.float16,
     "LongStorage": np.int64, "IntStorage": np.int32, "ShortStorage": np.int16, "CharStorage": np.int8,
@@ -92,10 +94,7 @@ def _materialise(obj):
 
 def read_pth(path: str | pathlib.Path) -> Any:
     """Load a torch.save file; tensors come back as NumPy arrays."""
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"file not found: {path}")
-    raw = path.read_bytes()
+    path, raw = read_file_bytes(path, ".pth")
     if not raw:
         raise PthError(f"{path}: the file is empty")
     storages: dict = {}
