@@ -150,8 +150,8 @@ def routing_report(cfg, registrar, split: str, pairs: int) -> dict:
         s = source[i]
         pair = build_pair_pyramid(s["ref_points"], s["src_points"], cfg.pyramid)
         info = {k: s.get(k) for k in ("scene", "ref_frame", "src_frame", "transform")}
-        prior_t = np.asarray(registrar.prior_source(None)(s["ref_points"], s["src_points"], **info), np.float64)
-        prior = prior_arrays(pair, prior_t, cfg.prior)
+        prior_transform = np.asarray(registrar.prior_source(None)(s["ref_points"], s["src_points"], **info), np.float64)
+        prior = prior_arrays(pair, prior_transform, cfg.prior)
         batch = collate_pairs([pair], cfg.bucket, priors=[prior])
         single = batch.pair(0)
         moe = fn(registrar.variables, single)

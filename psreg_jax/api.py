@@ -171,15 +171,15 @@ class Registrar:
                                       f"runs on; thin it first (the CLI's --voxel-size / --max-points, or "
                                       f"psreg_jax.geometry.grid.grid_subsample)")
         timings["preprocess"] = 0.0
-        prior_t, n, chosen, margin = None, 1, "model", float("nan")
+        prior_transform, n, chosen, margin = None, 1, "model", float("nan")
         fitness = AlignmentFitness(target, source)
         if cfg.model.needs_prior:
             t1 = time.perf_counter()
-            prior_t = np.asarray(self.prior_source(prior)(target, source, **prior_info), np.float64)
+            prior_transform = np.asarray(self.prior_source(prior)(target, source, **prior_info), np.float64)
             timings["prior"] = time.perf_counter() - t1
             n = iterations or cfg.prior.iterations
             t1 = time.perf_counter()
-            out, candidates = self._prior_guided(target, source, prior_t, n, cfg.prior.canonical, timings)
+            out, candidates = self._prior_guided(target, source, prior_transform, n, cfg.prior.canonical, timings)
             p = cfg.prior
             first_choice = out["transform"] if p.select == "last" else candidates[
                 select_by_fitness(candidates, fitness)[0]][1]
@@ -218,19 +218,19 @@ class Registrar:
         ir = inlier_ratio(ref_c, src_c, t, cfg.model.acceptance_radius)
         fit = fitness(t)
         valid = bool(out["valid"]) and fit >= cfg.eval.min_fitness and not margin < cfg.eval.min_margin
-        return Registration(t, valid, ir, ref_c, src_c, np.asarray(out["corr_scores"])[m], prior_t, n, timings,
-                            fitness=fit, chosen=chosen, margin=margin)
+        return Registration(t, valid, ir, ref_c, src_c, np.asarray(out["corr_scores"])[m], prior_transform, n,
+                            timings, fitness=fit, chosen=chosen, margin=margin)
 
-    def _prior_guided(self, target, source, prior_t, n, canonical, timings):
-        """n prior-guided passes from prior_t: (the last pass's outputs in the input frame, candidates
-        [(name, transform)]: the prior, then every valid pass). canonical: the model runs on the
-        source moved by the prior, under an identity prior, and the estimates are composed back."""
+    def _prior_guided(self, target, source, prior_transform, n, canonical, timings):
+        """n prior-guided passes from prior_transform: (the last pass's outputs in the input frame,
+        candidates [(name, transform)]: the prior, then every valid pass). canonical: the model runs
+        on the source moved by the prior, under an identity prior, and the estimates are composed back."""
         cfg = self.config
-        frame = prior_t if canonical else None
+        frame = prior_transform if canonical else None
         t1 = time.perf_counter()
         pair = build_pair_pyramid(target, source if frame is None else apply_transform_np(source, frame), cfg.pyramid)
         timings["preprocess"] = timings.get("preprocess", 0.0) + time.perf_counter() - t1
-        net_prior = prior_t if frame is None else np.eye(4)
+        net_prior = prior_transform if frame is None else np.eye(4)
         passes = iterative_registration(self.variables, cfg.model, pair, net_prior, cfg.prior, cfg.bucket, n)
         out = dict(passes[-1])
         if frame is None:
@@ -239,8 +239,9 @@ class Registrar:
             out["transform"] = np.asarray(out["transform"], np.float64) @ frame
             out["src_corr_points"] = apply_transform_np(np.asarray(out["src_corr_points"], np.float64),
                                                         np.linalg.inv(frame))
-        candidates = [("prior", prior_t)] + [(f"pass {i + 1}", np.asarray(p["transform"], np.float64) @ frame)
-                                             for i, p in enumerate(passes) if p["valid"]]
+        candidates = [("prior", prior_transform)]
+        candidates += [(f"pass {i + 1}", np.asarray(p["transform"], np.float64) @ frame)
+                       for i, p in enumerate(passes) if p["valid"]]
         return out, candidates
 
     def pose_search(self, target: np.ndarray, source: np.ndarray, fitness=None) -> np.ndarray:

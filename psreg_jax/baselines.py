@@ -3,7 +3,8 @@
 * fpfh_ransac: FPFH features + RANSAC feature matching (the papers' "RANSAC-50k" setting).
 * ransac_on_correspondences: RANSAC over given correspondences (the model's, top-N).
 * icp_point_to_plane: point-to-plane ICP from the identity.
-Every function maps src onto ref and returns a [4, 4] float64 transform.
+Every function maps src onto ref and returns a [4, 4] float64 transform. Open3D is imported on
+first use (`_open3d`): it takes about a second to import.
 """
 
 from __future__ import annotations
@@ -11,14 +12,19 @@ from __future__ import annotations
 import numpy as np
 
 
-def _cloud(points):
-    import open3d as o3d
+def _open3d():
+    import open3d  # on first use: see the module docstring
 
+    return open3d
+
+
+def _cloud(points):
+    o3d = _open3d()
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
 
 
 def _ransac_options(distance: float, iterations: int, confidence: float):
-    from open3d.pipelines import registration as reg
+    reg = _open3d().pipelines.registration
 
     checkers = [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(distance)]
     return reg.TransformationEstimationPointToPoint(False), 3, checkers, \
@@ -34,8 +40,7 @@ def fpfh_features(points, voxel_size: float, normal_factor: float = 2.0, feature
     within feature_factor voxels). orient: "none" keeps Open3D's normal signs, which depend on the
     cloud's pose; "centroid" turns every normal towards the cloud's centroid, so the features do not
     depend on the pose (what clouds in any pose need)."""
-    import open3d as o3d
-
+    o3d = _open3d()
     if orient not in NORMAL_ORIENTATIONS:
         raise ValueError(f"orient must be one of {NORMAL_ORIENTATIONS}, got {orient!r}")
     pcd = _cloud(points).voxel_down_sample(voxel_size)
@@ -51,8 +56,7 @@ def fpfh_ransac(ref, src, voxel_size: float = 0.05, iterations: int = 50000, con
                 seed: int = 0, normal_factor: float = 2.0, feature_factor: float = 5.0,
                 orient: str = "none") -> np.ndarray:
     """Open3D FPFH + RANSAC feature matching, distance 1.5 voxels."""
-    import open3d as o3d
-
+    o3d = _open3d()
     o3d.utility.random.seed(seed)
     ref_pcd, ref_f = fpfh_features(ref, voxel_size, normal_factor, feature_factor, orient)
     src_pcd, src_f = fpfh_features(src, voxel_size, normal_factor, feature_factor, orient)
@@ -65,8 +69,7 @@ def fpfh_ransac(ref, src, voxel_size: float = 0.05, iterations: int = 50000, con
 def ransac_on_correspondences(ref_c, src_c, distance: float, iterations: int = 50000, confidence: float = 0.999,
                               seed: int = 0) -> np.ndarray:
     """Open3D RANSAC over given correspondences ref_c[i] <-> src_c[i]; identity with fewer than 3."""
-    import open3d as o3d
-
+    o3d = _open3d()
     if len(ref_c) < 3:
         return np.eye(4)
     o3d.utility.random.seed(seed)
@@ -79,8 +82,7 @@ def ransac_on_correspondences(ref_c, src_c, distance: float, iterations: int = 5
 
 def icp_point_to_plane(ref, src, distance: float, voxel: float, max_iterations: int = 100) -> np.ndarray:
     """Point-to-plane ICP from the identity (ref normals within 2 voxels)."""
-    import open3d as o3d
-
+    o3d = _open3d()
     reg = o3d.pipelines.registration
     ref_pc = _cloud(ref)
     ref_pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))

@@ -127,7 +127,7 @@ def save_points(path: str | pathlib.Path, points: np.ndarray, colors: np.ndarray
     elif suffix in (".xyz", ".txt"):
         np.savetxt(path, points, fmt="%.6f")
     elif suffix in (".ply", ".pcd"):
-        import open3d as o3d
+        import open3d as o3d  # Open3D (~1 s to import) only where it runs
 
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
         if colors is not None:

@@ -51,7 +51,7 @@ def plot_expert_assignment(path, ref_nodes, src_nodes, expert_index, num_nodes: 
                            title: str = "expert assignment of superpoints") -> None:
     """PNG: superpoints of both clouds (src moved by `transform`, e.g. the ground truth) coloured
     by their expert in one PSMoE layer; ref as dots, src as crosses, viewed from above."""
-    import matplotlib
+    import matplotlib  # matplotlib (~0.5 s, a backend) only where a picture is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

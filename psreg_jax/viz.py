@@ -26,7 +26,7 @@ def plot_registration(path: str | pathlib.Path, target: np.ndarray, source: np.n
                       max_points: int = 4000, max_lines: int = 60) -> pathlib.Path:
     """Two 3D panels: the input pair and the source moved by `transform`; optional correspondence
     lines (target, source points) drawn in the 'after' panel, green within 2.5 % of the extent."""
-    import matplotlib
+    import matplotlib  # matplotlib (~0.5 s, a backend) only where a picture is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -65,7 +65,7 @@ def plot_registration(path: str | pathlib.Path, target: np.ndarray, source: np.n
 
 def plot_gallery(path: str | pathlib.Path, items: list[dict], cols: int = 3, max_points: int = 1500) -> pathlib.Path:
     """A grid of 'after' panels; items: dicts with target, source, transform, title."""
-    import matplotlib
+    import matplotlib  # matplotlib (~0.5 s, a backend) only where a picture is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

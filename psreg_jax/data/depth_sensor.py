@@ -126,7 +126,7 @@ class Renderer:
 
     def __init__(self, vertices: np.ndarray, triangles: np.ndarray, albedo: np.ndarray,
                  sensor: DepthSensor = DepthSensor()):
-        import open3d as o3d
+        import open3d as o3d  # Open3D (~1 s to import) only where it runs
 
         self.sensor, self.albedo = sensor, np.asarray(albedo, np.float64)
         mesh = o3d.t.geometry.TriangleMesh()

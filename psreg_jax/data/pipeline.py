@@ -136,13 +136,14 @@ def sample_prior(pair, sample: dict, t: np.ndarray, rng: np.random.Generator, cf
     if source == "none":
         return None, False
     if source == "gt":
-        prior_t, replaced = training_prior(pair, t, t, cfg.prior)
+        prior_transform, replaced = training_prior(pair, t, t, cfg.prior)
     elif source == "noisy_gt":  # imperfect or wrong on purpose, so no safeguard
-        prior_t, replaced = noisy_prior(t, rng, cfg.prior.noise_deg, cfg.prior.noise_trans,
-                                        cfg.prior.noise_outlier), False
+        prior_transform, replaced = noisy_prior(t, rng, cfg.prior.noise_deg, cfg.prior.noise_trans,
+                                                cfg.prior.noise_outlier), False
     else:  # file / model: the first model's estimate, in this (augmented) sample's frame
-        prior_t, replaced = training_prior(pair, np.asarray(sample["prior_transform"], np.float64), t, cfg.prior)
-    return prior_arrays(pair, prior_t, cfg.prior), replaced
+        given = np.asarray(sample["prior_transform"], np.float64)
+        prior_transform, replaced = training_prior(pair, given, t, cfg.prior)
+    return prior_arrays(pair, prior_transform, cfg.prior), replaced
 
 
 def preprocess(sample: dict, rng: np.random.Generator, cfg: Config) -> dict:

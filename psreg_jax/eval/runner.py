@@ -255,7 +255,7 @@ def markdown_table(results: dict[str, Any]) -> str:
 
 
 def _save(fig, path: pathlib.Path) -> pathlib.Path:
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # matplotlib (~0.5 s, a backend) only where a picture is drawn
 
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -264,7 +264,7 @@ def _save(fig, path: pathlib.Path) -> pathlib.Path:
 
 
 def _rre_histogram(res: dict, title: str, path: pathlib.Path) -> pathlib.Path:
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # matplotlib (~0.5 s, a backend) only where a picture is drawn
 
     fig, ax = plt.subplots(figsize=(6, 4))
     bins = np.logspace(-2, np.log10(180), 40)
@@ -281,7 +281,7 @@ def _rre_histogram(res: dict, title: str, path: pathlib.Path) -> pathlib.Path:
 
 def _rr_vs_samples(res: dict, path: pathlib.Path) -> pathlib.Path | None:
     """RR of RANSAC on the top-N correspondences against N, LGR as a line (scans only)."""
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # matplotlib (~0.5 s, a backend) only where a picture is drawn
 
     first = {r["method"]: r for r in res["pairs"]}
     ransac = {first[m]["samples"]: s for m, s in res["summary"].items()
@@ -302,7 +302,7 @@ def _rr_vs_samples(res: dict, path: pathlib.Path) -> pathlib.Path | None:
 
 
 def plot_results(results: dict[str, Any], out_dir: pathlib.Path) -> list[pathlib.Path]:
-    import matplotlib
+    import matplotlib  # matplotlib (~0.5 s, a backend) only where a picture is drawn
 
     matplotlib.use("Agg")
     written = []

@@ -186,7 +186,7 @@ def load_torch_checkpoint(path: str | pathlib.Path) -> dict[str, np.ndarray]:
         obj = read_pth(path)
     except PthError as exc:
         try:
-            import torch
+            import torch  # torch is optional: only for a checkpoint that holds torch objects
         except ImportError:
             raise exc from None
         obj = torch.load(path, map_location="cpu", weights_only=False)

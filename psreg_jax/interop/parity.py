@@ -51,6 +51,12 @@ def _entry(value: float, tol: float, key: str, extra: dict | None = None, below:
     return {key: value, "tolerance": tol, "ok": ok, **(extra or {})}
 
 
+def _compare(stages: dict, key: str, ours, theirs, tol: float, metric: str = "max_rel") -> None:
+    """stages[key]: our array against the reference's, by `metric` (max_rel or max_abs) within `tol`."""
+    e = _rel(ours, theirs)
+    stages[key] = _entry(e[metric], tol, metric, e)
+
+
 def _set_fraction(ours: set, theirs: set) -> float:
     if not ours and not theirs:
         return 1.0
@@ -155,13 +161,12 @@ def _backbone_stages(run: "_ParityRun") -> dict[str, dict]:
         stacked = np.concatenate([ours_full[0, :n_ref], ours_full[1, : lengths[stage][1]]])
         if "@rows" in key:
             stacked = stacked[outputs[f"backbone/rows_{stage}"]]
-        e = _rel(stacked, outputs[key])
-        stages[key] = _entry(e["max_rel"], tol["feature_rel"], "max_rel", e)
+        _compare(stages, key, stacked, outputs[key], tol["feature_rel"])
     for c, name in enumerate(("ref", "src")):
-        e = _rel(out["backbone_feats_c"][c, : n_c[c]], outputs[f"backbone/{name}_feats_c"])
-        stages[f"backbone/{name}_feats_c"] = _entry(e["max_rel"], tol["feature_rel"], "max_rel", e)
-        e = _rel(out["feats_f"][c, : n_fine[c]], outputs[f"{name}_feats_f"])
-        stages[f"{name}_feats_f"] = _entry(e["max_rel"], tol["feature_rel"], "max_rel", e)
+        _compare(stages, f"backbone/{name}_feats_c", out["backbone_feats_c"][c, : n_c[c]],
+                 outputs[f"backbone/{name}_feats_c"], tol["feature_rel"])
+        _compare(stages, f"{name}_feats_f", out["feats_f"][c, : n_fine[c]],
+                 outputs[f"{name}_feats_f"], tol["feature_rel"])
     return stages
 
 
@@ -194,15 +199,13 @@ def _embedding_stages(run: "_ParityRun") -> dict[str, dict]:
             }
         ref_a = outputs.get(f"transformer/{name}_a_indices")
         if ref_a is not None:
-            e = _rel(a_idx[c, :n, :n], ref_a)
-            stages[f"transformer/{name}_a_indices"] = _entry(e["max_abs"], tol["index_abs"], "max_abs", e)
+            _compare(stages, f"transformer/{name}_a_indices", a_idx[c, :n, :n], ref_a, tol["index_abs"], "max_abs")
     emb_key = next((k for k in ("transformer/ref_embeddings", "transformer/ref_embeddings_first_rows")
                     if k in outputs), None)
     if emb_key is not None:
         ref_emb = outputs[emb_key]
         r = np.asarray(rows_fn(jnp.arange(ref_emb.shape[0])))[0, :, : n_c[0]]
-        e = _rel(r, ref_emb)
-        stages[emb_key] = _entry(e["max_abs"], tol["embedding_abs"], "max_abs", e)
+        _compare(stages, emb_key, r, ref_emb, tol["embedding_abs"], "max_abs")
     return stages
 
 
@@ -216,13 +219,12 @@ def _transformer_stages(run: "_ParityRun") -> dict[str, dict]:
         for c, name in enumerate(("ref", "src")):
             key = f"transformer/layer{i}_{name}"
             if key in outputs:
-                e = _rel(ours[c, : n_c[c]], outputs[key])
-                stages[key] = _entry(e["max_rel"], tol["feature_rel"], "max_rel", e)
+                _compare(stages, key, ours[c, : n_c[c]], outputs[key], tol["feature_rel"])
     for c, name in enumerate(("ref", "src")):
-        e = _rel(out["feats_c_raw"][c, : n_c[c]], outputs[f"transformer/{name}_feats_out"])
-        stages[f"transformer/{name}_feats_out"] = _entry(e["max_rel"], tol["feature_rel"], "max_rel", e)
-        e = _rel(out["feats_c"][c, : n_c[c]], outputs[f"{name}_feats_c"])
-        stages[f"{name}_feats_c"] = _entry(e["max_abs"], tol["normalised_abs"], "max_abs", e)
+        _compare(stages, f"transformer/{name}_feats_out", out["feats_c_raw"][c, : n_c[c]],
+                 outputs[f"transformer/{name}_feats_out"], tol["feature_rel"])
+        _compare(stages, f"{name}_feats_c", out["feats_c"][c, : n_c[c]],
+                 outputs[f"{name}_feats_c"], tol["normalised_abs"], "max_abs")
     return stages
 
 
@@ -263,8 +265,8 @@ def _matching_stages(run: "_ParityRun") -> dict[str, dict]:
     frac = _set_fraction(set(ours_pairs), set(fix_pairs))
     stages["node_correspondences"] = _entry(frac, tol["set_fraction"], "fraction_identical",
                                             {"ours": len(ours_pairs), "reference": len(fix_pairs)}, below=False)
-    e = _rel(np.sort(out["node_corr_scores"][valid])[::-1], outputs["node_corr_scores"])
-    stages["node_corr_scores"] = _entry(e["max_rel"], tol["score_rel"], "max_rel", e)
+    _compare(stages, "node_corr_scores", np.sort(out["node_corr_scores"][valid])[::-1],
+             outputs["node_corr_scores"], tol["score_rel"])
     return stages
 
 
