@@ -8,7 +8,7 @@ package importable by --torch-python, with torch, numpy, einops, easydict and wh
 import) — psreg-jax itself installs none of that. Per size, the benchmark pair
 `fragment_pair(n, seed=n)` goes through psreg-jax's
 pyramid (parity-tested against the official collate: the same points per stage and the same
-neighbour sets, tests/test_pyramid.py) and is laid out as the official stack-mode batch
+neighbour sets, tests/geometry/test_pyramid.py) and is laid out as the official stack-mode batch
 (`convert.stacked_from_pair`), so both sides see the same superpoints and neighbour tables.
 
 Official side, in its own process: the 3DMatch experiment (--experiment), random init

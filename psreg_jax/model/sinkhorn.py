@@ -12,7 +12,7 @@ stabilised scaling, Schmitzer 2016): two batched mat-vecs per iteration instead 
 log-sum-exps over every element. K starts row-stabilised and is the transport plan itself after
 the first absorption (entries <= 1); every valid row and column meets the dustbin's constant
 entry, so no sum underflows. Against a float64 log-domain run it is as accurate as the float32
-log domain, or more (tests/test_maths.py). Its hand-written VJP walks each block back with
+log domain, or more (tests/model/test_maths.py). Its hand-written VJP walks each block back with
 mat-vecs and adds the block's rank-2S outer products to the score gradient in one contraction.
 "log" computes each iteration with log-sum-exps; `backward` then picks how reverse mode goes
 through them: "custom" a hand-written VJP that keeps only the per-iteration log-normalisers

@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 from psreg_jax.data.benchmark_files import read_info, read_log, read_overlap, write_log
 from psreg_jax.data.threedmatch import ThreeDMatchPairs, load_metadata
 
-MINI = pathlib.Path(__file__).parent / "data" / "threedmatch_mini"
+MINI = pathlib.Path(__file__).resolve().parents[1] / "fixtures" / "threedmatch_mini"
 POSES = {k: np.array(v) for k, v in json.loads((MINI / "poses.json").read_text()).items()}
 PAIRS = [("7-scenes-mini", 0, 1), ("7-scenes-mini", 0, 2), ("sun3d-mini", 1, 2)]
 

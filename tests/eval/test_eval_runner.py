@@ -12,7 +12,7 @@ from psreg_jax.config import load_config_file
 from psreg_jax.eval.runner import markdown_table, run_evaluation, summarize
 from psreg_jax.metrics import chamfer_predator, inlier_ratio, per_scene_mean, rmse_under
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
+REPO = pathlib.Path(__file__).resolve().parents[2]
 
 
 def test_chamfer_is_zero_for_the_true_transform_and_matches_a_hand_computation():
@@ -98,7 +98,7 @@ def test_object_evaluation_of_the_baselines(modelnet_root, tmp_path):
 def test_scan_evaluation_with_a_model_and_ransac_rows(tmp_path):
     import jax
 
-    from tests.test_surface import _real_init
+    from tests.api.test_surface import _real_init
     from psreg_jax.api import Registrar
 
     c = load_config_file(REPO / "configs" / "test.py")
@@ -122,7 +122,7 @@ def test_the_model_runs_under_the_evaluation_config_not_the_one_stored_with_it(t
 
     import jax
 
-    from tests.test_surface import _real_init
+    from tests.api.test_surface import _real_init
     from psreg_jax.api import Registrar
     from psreg_jax.checkpoints import CheckpointError, export_params
     from psreg_jax.config import translate
@@ -170,8 +170,8 @@ def test_threedmatch_rows_become_est_logs_scored_with_gt_info(tmp_path):
 
     from psreg_jax.data.benchmark_files import read_log, write_log
     from psreg_jax.eval.threedmatch_recall import score_scene
-    from test_threedmatch import MINI, PAIRS, gt
-    from test_evaluate import write_info
+    from tests.data.test_threedmatch import MINI, PAIRS, gt
+    from tests.eval.test_evaluate import write_info
 
     root = tmp_path / "3dm"
     shutil.copytree(MINI / "data", root / "data")
@@ -294,7 +294,7 @@ def test_fpfh_with_normals_towards_the_centroid_does_not_depend_on_the_pose():
 
 
 def test_confidence_calibration_chooses_on_validation_rows_only(tmp_path, capsys):
-    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2] / "experiments"))
     import calibrate_confidence
 
     rng = np.random.default_rng(0)

@@ -16,7 +16,7 @@ from psreg_jax.config import load_config_file, translate
 from psreg_jax.data.synthetic import fragment_pair
 from psreg_jax.inference import registration_fn
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
+REPO = pathlib.Path(__file__).resolve().parents[2]
 
 
 

@@ -1,4 +1,4 @@
-"""The torch-free .pth reader, on files written once by torch 2.13 (tests/data, see make_pth.md)."""
+"""The torch-free .pth reader, on files written once by torch 2.13 (tests/fixtures, see make_pth.md)."""
 
 import pathlib
 
@@ -7,7 +7,7 @@ import pytest
 
 from psreg_jax.data.pth import PthError, read_pth, read_pth_points
 
-DATA = pathlib.Path(__file__).parent / "data"
+DATA = pathlib.Path(__file__).resolve().parents[1] / "fixtures"
 
 
 @pytest.mark.parametrize("name", ["cloud_legacy.pth", "cloud_zip.pth"])

@@ -18,7 +18,7 @@ from psreg_jax.priors.files import prior_path, write_prior
 from psreg_jax.priors.encode import prior_arrays
 from psreg_jax.priors.sources import NpzPriorFile
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
+REPO = pathlib.Path(__file__).resolve().parents[2]
 PAIRS = [("scene-a", 0, 1), ("scene-a", 2, 3), ("scene-b", 0, 1), ("scene-b", 2, 3)]
 
 
@@ -54,7 +54,7 @@ def prior_model(tmp_path_factory):
     """A GeoTransformer-type model (no prior input) of the test widths, exported to a file."""
     import jax
 
-    from tests.test_surface import _real_init
+    from tests.api.test_surface import _real_init
     from psreg_jax.api import Registrar
     from psreg_jax.checkpoints import export_params
 

@@ -1,5 +1,5 @@
 """Training entry point: config errors, incompatible workdirs, divergence, logging and validation,
-schedules, old workdirs. SIGKILL-and-resume and the compile cache: tests/test_distributed.py."""
+schedules, old workdirs. SIGKILL-and-resume and the compile cache: tests/training/test_distributed.py."""
 
 import json
 import subprocess
@@ -177,7 +177,7 @@ def test_a_workdir_written_before_the_typed_configs_still_resumes(tmp_path):
     from psreg_jax.config import translate
     from psreg_jax.trainer import prepare_workdir
 
-    old = (REPO / "tests" / "data" / "model_signature_before_typed_configs_demo.json").read_text()
+    old = (REPO / "tests" / "fixtures" / "model_signature_before_typed_configs_demo.json").read_text()
     (tmp_path / "model_signature.json").write_text(old)
     prepare_workdir(translate(load_config_file(REPO / "configs" / "demo.py")), tmp_path)
     (tmp_path / "model_signature.json").write_text(old)

@@ -2,7 +2,7 @@
 result or a one-line error, never another exception, a hang or an unbounded allocation.
 
 CI runs a bounded number of examples (FUZZ_EXAMPLES, default 60 per format); a longer run:
-    FUZZ_EXAMPLES=5000 HYPOTHESIS_PROFILE=explore python -m pytest tests/test_fuzz.py
+    FUZZ_EXAMPLES=5000 HYPOTHESIS_PROFILE=explore python -m pytest tests/fixtures/test_fuzz.py
 """
 
 import os

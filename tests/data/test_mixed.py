@@ -15,7 +15,7 @@ from psreg_jax.data.registry import make_source
 from psreg_jax.data.synthetic import SyntheticPairs
 from psreg_jax.priors.sources import NpzPriorFile
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
+REPO = pathlib.Path(__file__).resolve().parents[2]
 
 
 def _write_root(root: pathlib.Path, scenes: list[str], pairs_per_scene: int, seed: int, splits=("train", "val")):
@@ -119,7 +119,7 @@ def test_a_dump_registers_each_pair_of_each_dataset_once_and_training_reads_them
     import jax
 
     from psreg_jax.api import Registrar
-    from tests.test_surface import _real_init
+    from tests.api.test_surface import _real_init
 
     c = apply_overrides(load_config_file(REPO / "configs" / "test.py"),
                         ["model.moe='none'", "model.one_way_attention=False", "prior.eval_source='none'",
