@@ -16,13 +16,11 @@ rerun the same command on the same workdir and it continues (`train.max_seconds`
     python -m psreg_jax.train --config=configs/objects.py --workdir=runs/objects
 """
 
-import pathlib
-
-from psreg_jax.config import load_config_file
+from psreg_jax.config import object_config
 
 
 def get_config():
-    c = load_config_file(pathlib.Path(__file__).with_name("demo.py"))
+    c = object_config()
     c.name = "objects"
     c.data.train_split = "furniture_train+robots_train"
     c.data.val_split = "furniture_val"
