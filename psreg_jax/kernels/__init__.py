@@ -1,7 +1,7 @@
 """CPU kernels as XLA FFI custom calls, compiled with the system C++ compiler on first use.
 
 `kpconv_point_weighting(q_points, s_points, neighbors, kernel_points, feats, sigma) -> [2, M, K, C]`
-is KPConv's linear influence and neighbour weighting in one pass (psreg_jax/kernels/kpconv_cpu.cc),
+is KPConv's linear influence and neighbour weighting in one pass (psreg_jax/kernels/kpconv.cc),
 with its own VJP.
 `max_pool(padded [.., N, C], neighbors [.., M, H])` is the strided blocks' max pool and
 `embedding_lookup(table_d, table_a, pos_d, pos_a)` the structure embedding's interpolated table
@@ -34,7 +34,10 @@ import numpy as np
 
 from psreg_jax.kernels.reference import SHADOW_COORDINATE, linear_influence, pad_shadow
 
-SOURCE = pathlib.Path(__file__).with_name("kpconv_cpu.cc")
+# one source per kernel and what they share, built into one library
+SOURCES = tuple(pathlib.Path(__file__).with_name(n) for n in ("kpconv.cc", "max_pool.cc", "embedding_lookup.cc",
+                                                               "group_norm.cc"))
+HEADERS = (pathlib.Path(__file__).with_name("common.h"),)
 FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
 TARGETS = {"psreg_kpconv_point_weighting_forward": "PsregKpconvPointWeightingForward",
            "psreg_kpconv_point_weighting_backward": "PsregKpconvPointWeightingBackward",
@@ -66,9 +69,10 @@ def _cpu_signature() -> str:
 
 def library_path() -> pathlib.Path:
     key = hashlib.sha256()
-    for part in (SOURCE.read_bytes(), jax.lib.__version__.encode(), " ".join(FLAGS).encode(), _cpu_signature().encode()):
+    for part in (*(f.read_bytes() for f in (*SOURCES, *HEADERS)), jax.lib.__version__.encode(), " ".join(FLAGS).encode(),
+                 _cpu_signature().encode()):
         key.update(part)
-    return cache_dir() / f"kpconv_cpu-{key.hexdigest()[:16]}.so"
+    return cache_dir() / f"psreg_kernels-{key.hexdigest()[:16]}.so"
 
 
 def _build(path: pathlib.Path) -> None:
@@ -79,7 +83,7 @@ def _build(path: pathlib.Path) -> None:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
     os.close(fd)
     try:
-        cmd = [compiler, *FLAGS, f"-I{jax.ffi.include_dir()}", str(SOURCE), "-o", tmp]
+        cmd = [compiler, *FLAGS, f"-I{jax.ffi.include_dir()}", *map(str, SOURCES), "-o", tmp]
         done = subprocess.run(cmd, capture_output=True, text=True)
         if done.returncode:
             raise RuntimeError(f"{compiler} failed (exit {done.returncode}): {done.stderr.strip()[-400:]}")

@@ -44,7 +44,7 @@ _PACKAGE = pathlib.Path(__file__).resolve().parents[1]
 def code_fingerprint() -> str:
     """sha256 over every psreg_jax source file and the jax / jaxlib versions."""
     h = hashlib.sha256(f"{jax.__version__}|{jaxlib.__version__}".encode())
-    for path in sorted([*_PACKAGE.rglob("*.py"), *_PACKAGE.rglob("*.cc")]):
+    for path in sorted([*_PACKAGE.rglob("*.py"), *_PACKAGE.rglob("*.cc"), *_PACKAGE.rglob("*.h")]):
         h.update(str(path.relative_to(_PACKAGE)).encode())
         h.update(path.read_bytes())
     return h.hexdigest()
