@@ -1,4 +1,5 @@
-"""The scan model: the object model's narrow architecture fine-tuned on the packaged real scans.
+"""The scan architecture (the base of configs/rooms.py), and the previous scan model: the object
+model's narrow architecture fine-tuned on the packaged real scans.
 
 The packaged test fragments (Kinect and stereo tabletop views, 2.5 cm voxels) are 0.5-1.4 m across
 their centroid and hold 0.5k-2.5k points, the scale and spacing the shipped object model already
@@ -13,10 +14,11 @@ python -m psreg_jax.data.fetch --only scans --only furniture (the object model s
 
     python -m psreg_jax.train --config=configs/scans.py --workdir=runs/scans
 
-Measured here: ~1.4 steps/s on 2 cores (6 compiled shapes); the shipped `scans.psreg` is step
-6460 (85 min, `--config.train.max_seconds=5100`, on the version-2 cut): on the version-3 test
-pairs RR 60.5 % (3DMatch-like) and 37.2 % (3DLoMatch-like), against 32.4 % / 0 % for the tuned
-FPFH + RANSAC (experiments/results/scans_vs_fpfh.md). `configs/scans_wide.py` is the five-stage alternative on
+Measured here: ~1.4 steps/s on 2 cores (6 compiled shapes); step 6460 (85 min,
+`--config.train.max_seconds=5100`, on the version-2 cut) shipped as `scans` until the two-stage
+model of configs/rooms.py replaced it: on the version-3 test pairs RR 60.5 % (3DMatch-like) and
+37.2 % (3DLoMatch-like), against 32.4 % / 0 % for the tuned FPFH + RANSAC
+(experiments/results/scans_vs_fpfh.md). `configs/scans_wide.py` is the five-stage alternative on
 whole fragments (12.6 s per step here).
 """
 

@@ -3,8 +3,9 @@
     python experiments/model_domains.py [--cache-dir DIR] [--json]
 
 objects: 717-point ModelNet-protocol crops (p_keep 0.5 and 0.7) of every 5th shape of
-furniture_train + robots_train; scans: 4 training draws of every packaged training pair through
-configs/scans.py (1 m crops around an overlap point), beside every whole test fragment. Prints, per model, the 1st /
+furniture_train + robots_train; scans: 768 training draws of the `scans` model's training config
+(configs/rooms.py:mix: 1.25 m crops of the rendered rooms and, 30 % of them, of the packaged real
+scans), beside every whole packaged test fragment. Prints, per model, the 1st /
 50th / 99th percentiles of the radius (farthest point from the centroid) and of the median
 nearest-neighbour spacing, beside the ranges `psreg_jax.shipped` uses.
 """
@@ -34,20 +35,20 @@ def object_clouds(root: pathlib.Path, seed: int = 0):
                 yield pair["ref_points"]
 
 
-def scan_clouds(root: pathlib.Path, draws: int = 4, seed: int = 0):
-    """What the scans model trains on: configs/scans.py's training draws (crops, point limit)."""
+SCANS_CONFIG = pathlib.Path(__file__).parents[1] / "configs" / "rooms.py:mix"
+
+
+def scan_clouds(draws: int = 384, seed: int = 0):
+    """What the scans model trains on: draws of its training config (crops, point limit), both clouds."""
     from psreg_jax.config import load_config_file, translate
     from psreg_jax.data.registry import make_source
 
-    c = load_config_file(pathlib.Path(__file__).parents[1] / "configs" / "scans.py")
-    c.data.root = str(root)
-    source = make_source(translate(c), "train", train=True)
+    source = make_source(translate(load_config_file(SCANS_CONFIG)), train=True)
     rng = np.random.default_rng(seed)
-    for _ in range(draws):
-        for i in range(len(source)):
-            s = source.sample(i, rng)
-            yield s["ref_points"]
-            yield s["src_points"]
+    for i in rng.choice(len(source), size=min(draws, len(source)), replace=False):
+        s = source.sample(int(i), rng)
+        yield s["ref_points"]
+        yield s["src_points"]
 
 
 def test_fragments(root: pathlib.Path):
@@ -64,10 +65,11 @@ def main(argv=None) -> int:
     ap.add_argument("--cache-dir", default=None)
     ap.add_argument("--json", action="store_true", help="print the rows as JSON")
     args = ap.parse_args(argv)
-    paths = fetch(args.cache_dir, only="furniture") | fetch(args.cache_dir, only="scans")
+    paths = fetch(args.cache_dir, only="furniture") | fetch(args.cache_dir, only="scans") | \
+        fetch(args.cache_dir, only="rooms")
     rows = []
     for name, what, clouds in (("objects", "training crops", object_clouds(paths["furniture"])),
-                               ("scans", "training crops", scan_clouds(paths["scans"])),
+                               ("scans", "training crops", scan_clouds()),
                                ("scans", "test fragments (whole)", test_fragments(paths["scans"]))):
         stats = np.array([cloud_statistics(c) for c in clouds])
         q = np.percentile(stats, [1, 50, 99], axis=0)

@@ -3,8 +3,10 @@
     objects  the default: the demo architecture trained on real CAD shapes (Sweet Home 3D furniture
              and pybullet robot links), objects scaled into the unit sphere, ~717-point crops; its
              prior is the estimate of objects_geotransformer (the paper's two stages)
-    scans    tabletop-sized scan fragments in metres, 2.5 cm voxels: the object model fine-tuned on
-             1 m crops of the packaged real scans (configs/scans.py)
+    scans    scan fragments in metres, 2.5 cm voxels: PSReg trained the paper's way (configs/rooms.py)
+             on the rendered rooms and the packaged real scans; its prior is the estimate of
+             scans_geotransformer
+    scans_geotransformer  its first model: GeoTransformer on the rendered rooms
     objects_geotransformer  the first model: GeoTransformer (no prior) on the same shapes
     demo     `make demo`'s model: 15 minutes on pybullet's procedural blobs; not in the package (the
              weights budget), `make demo` trains it: checkpoint='runs/demo'
@@ -74,8 +76,10 @@ class ShippedModel:
 
 # Domains measured on the training inputs (experiments/model_domains.py -> experiments/results/model_domains.md):
 # objects: 717-point ModelNet-protocol crops of furniture_train + robots_train at p_keep 0.5 and 0.7;
-# scans: configs/scans.py's training draws (1 m crops of room_lidar and table_lms400 pairs).
+# scans: configs/rooms.py:mix's training draws (1.25 m crops of the rendered rooms and the packaged real scans).
 _OBJECTS = Domain("objects centred and scaled into the unit sphere", radius=(0.56, 1.22), spacing=(0.010, 0.054))
+_SCANS = Domain("scan fragments in metres, 2.5 cm voxels, about 1.5-3 m across", radius=(0.81, 1.64),
+                spacing=(0.011, 0.068))
 SHIPPED_MODELS: dict[str, ShippedModel] = {
     "objects": ShippedModel(
         "objects", "objects.psreg",
@@ -85,15 +89,19 @@ SHIPPED_MODELS: dict[str, ShippedModel] = {
         inference=("prior.fallback=search",)),
     "scans": ShippedModel(
         "scans", "scans.psreg",
-        "PSReg for scan fragments in metres at 2.5 cm voxels, fine-tuned from 'objects' on 1 m crops of real scans",
-        Domain("scan fragments in metres, 2.5 cm voxels, about 1-2 m across", radius=(0.67, 1.30),
-               spacing=(0.014, 0.13)),
-        how_to_get="the package was installed without it; train it with `python -m psreg_jax.train "
-                   "--config=configs/scans.py --workdir=runs/scans` (about 1.5 h on 2 CPU cores) and pass "
-                   "checkpoint='runs/scans'", input_voxel=0.025,
-        # chosen on the rendered rooms' validation pairs (experiments/results/any_pose.md): FPFH with
-        # pose-independent normals as the prior, and the fittest of the prior and the passes
-        inference=("prior.select=fitness", "eval.fpfh_orient=centroid")),
+        "PSReg for scan fragments in metres at 2.5 cm voxels, trained on its first model's priors on rendered "
+        "rooms and real scans",
+        _SCANS,
+        how_to_get="the package was installed without it; train it in the paper's two stages with configs/rooms.py "
+                   "(its docstring has the commands, about 3 h on 2 CPU cores) and pass checkpoint=",
+        input_voxel=0.025,
+        # chosen on 48 validation pairs of the rendered rooms (experiments/results/scans_two_stage.md): the
+        # first model's estimate as the prior, and the fittest of the prior and the passes
+        inference=("prior.select=fitness",)),
+    "scans_geotransformer": ShippedModel(
+        "scans_geotransformer", "scans_geotransformer.psreg",
+        "GeoTransformer (no prior) on the rendered rooms: the first model, whose estimate is the 'scans' model's "
+        "prior", _SCANS, input_voxel=0.025),
     "objects_geotransformer": ShippedModel(
         "objects_geotransformer", "objects_geotransformer.psreg",
         "GeoTransformer (no prior) on the same real CAD shapes: the first model, whose estimate is the "

@@ -1,7 +1,11 @@
 """Single-file model exports, for sharing and for `register --checkpoint`.
 
-    python -m psreg_jax.export --workdir runs/demo --out demo.psreg
+    python -m psreg_jax.export --workdir runs/demo --out demo.psreg [--set prior.model_checkpoint=NAME ...]
     python -m psreg_jax.export --geotransformer geotransformer-3dmatch.pth.tar --out geotr.psreg
+
+`--set KEY=VALUE` changes the config stored with the weights (checked as a config): e.g. the
+first model a two-stage model takes its prior from, named as it will be found where the export is
+used (a shipped model's name instead of a path on the training machine).
 
 The second form converts an official GeoTransformer 3DMatch checkpoint (torch not needed) into
 the `configs/geotransformer_3dmatch.py` model; every tensor is checked by name and shape.
@@ -17,10 +21,14 @@ import sys
 import numpy as np
 
 
-def export_workdir(workdir, out, description: str = "", best: bool = False) -> pathlib.Path:
+def export_workdir(workdir, out, description: str = "", best: bool = False, overrides=()) -> pathlib.Path:
     from psreg_jax.checkpoints import export_params, restore_workdir
+    from psreg_jax.config import apply_overrides, translate
 
     variables, config, step = restore_workdir(workdir, best=best)
+    if overrides:
+        config = apply_overrides(config, list(overrides))
+        translate(config)  # a bad value fails here, not when the export is loaded
     return export_params(out, variables, config, description or f"{config.name}: {workdir}, step {step}")
 
 
@@ -70,12 +78,16 @@ def main(argv=None) -> int:
                                                "3DMatch architecture of configs/geotransformer_3dmatch.py)")
     ap.add_argument("--out", required=True, help="the export file to write (.psreg)")
     ap.add_argument("--description", default="", help="one line saying what the model is (shown when loaded)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="--workdir: change the stored config, e.g. prior.model_checkpoint=scans_geotransformer")
     ap.add_argument("--debug", action="store_true", help="show the full traceback on errors")
     args = ap.parse_args(argv)
+    if args.set and not args.workdir:
+        ap.error("--set applies to --workdir exports")
 
     def run() -> int:
         if args.workdir:
-            path = export_workdir(args.workdir, args.out, args.description, best=args.best)
+            path = export_workdir(args.workdir, args.out, args.description, best=args.best, overrides=args.set)
         else:
             ref = pathlib.Path(args.reference_config) if args.reference_config else None
             if ref is not None and not ref.is_file():

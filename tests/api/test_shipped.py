@@ -44,8 +44,8 @@ def test_every_shipped_model_is_described_and_the_default_loads():
             assert Registrar.load(model=m.name).info["model"] == m.name  # the weights fit their config
     assert shipped.SHIPPED_MODELS["scans"].path.is_file()
     weights = sum(f.stat().st_size for f in shipped.DATA_DIR.glob("*.psreg"))
-    # ~20 MB: objects and scans (7.8 MB each) and the objects model's first model (5.3 MB)
-    assert weights < 21e6, f"{weights / 1e6:.1f} MB of shipped weights (budget ~20 MB)"
+    # ~26 MB: objects and scans (7.8 MB each) and their first models (5.3 MB each)
+    assert weights < 27e6, f"{weights / 1e6:.1f} MB of shipped weights (budget ~26 MB)"
     reg = Registrar.load()
     assert reg.info["model"] == shipped.DEFAULT_MODEL == "objects"
     assert reg.info["source"].endswith("objects.psreg")

@@ -83,6 +83,17 @@ def test_logging_validation_and_the_best_checkpoint(tmp_path, capsys):
     best_step = min(val, key=lambda v: v["loss"])["step"]
     assert json.loads((tmp_path / "best.json").read_text())["step"] == best_step
     assert restore_workdir(tmp_path, best=True)[2] == best_step
+    # an export of the best step, its stored config changed by --set (checked as a config)
+    from psreg_jax.checkpoints import load_model
+    from psreg_jax.cli.export import main as export_main
+
+    out_file = tmp_path / "best.psreg"
+    assert export_main(["--workdir", str(tmp_path), "--best", "--out", str(out_file),
+                        "--set", "prior.model_checkpoint=objects_geotransformer", "--set", "prior.iterations=2"]) == 0
+    stored = load_model(out_file)[1]
+    assert stored.prior.model_checkpoint == "objects_geotransformer" and stored.prior.iterations == 2
+    assert export_main(["--workdir", str(tmp_path), "--out", str(out_file), "--set", "prior.iterations=zero"]) == 2
+    assert "prior.iterations" in capsys.readouterr().err
     # resuming (the message, no model init, the saved weights): the exported-step test below
 
 
