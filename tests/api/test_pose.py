@@ -61,7 +61,7 @@ def test_the_scan_model_registers_a_real_pair_in_any_pose(tmp_path_factory):
     """A real packaged scan pair (Kinect tabletop, test scene) that `register(..., model="scans")`
     registers in its own pose, turned about the source's centroid by random rotations: still
     registered (RRE < 15 deg, RTE < 0.3 m, the tables' success). Over 17 such test pairs the
-    success rate was 9 / 17 in the pairs' own pose and 17 / 34 turned (any_pose.md)."""
+    success rate was 9 / 17 in the pairs' own pose and 17 / 34 turned (experiments/scans_any_pose.py)."""
     import os
     import pathlib
 

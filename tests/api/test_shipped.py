@@ -71,7 +71,7 @@ def test_unknown_or_missing_models_are_one_line_errors(monkeypatch, tmp_path):
         Registrar.load(model="nope")
     absent = dataclasses.replace(shipped.SHIPPED_MODELS["scans"], file="absent.psreg")
     monkeypatch.setitem(shipped.SHIPPED_MODELS, "scans", absent)
-    with pytest.raises(CheckpointError, match="'scans' model's weights .* not available: .*configs/scans.py"):
+    with pytest.raises(CheckpointError, match="'scans' model's weights .* not available: .*configs/rooms.py"):
         Registrar.load(model="scans")
     with pytest.raises(ValueError, match="not both"):
         Registrar.load(tmp_path / "x.psreg", model="objects")
