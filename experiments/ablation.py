@@ -1,7 +1,8 @@
 """The paper's comparison at equal training budget: GeoTransformer (the prior model), PEAL, PSReg rows.
 
-    python experiments/ablation.py --dataset packaged_objects|packaged_scans --budget-min M --seeds S
+    python experiments/ablation.py --dataset packaged_objects|packaged_scans|rooms --budget-min M --seeds S
         --out DIR [--config BASE.py] [--rows ...] [--tau] [--eval-pairs N] [--max-steps K] [--json]
+        [--prior-model EXPORT --prior-root DIR] [--iterations K]
 
 Rows (names as in PSReg Tab. 3): geotransformer (no prior; trained first, it is every other row's
 prior model), peal (prior anchors + one-way attention, dense FFN), vanilla (+ Switch MoE, router
@@ -9,14 +10,19 @@ sees tokens only), binary (+ PSMoE, binary coding), ordered (+ PSMoE, ordered co
 --tau adds ordered_tau01 / ordered_tau03. Every row trains for the same wall-clock budget
 (--budget-min per row and seed, XLA compiles not counted; or --max-steps) from the same base config (--config; default
 configs/demo.py for packaged_objects, configs/scans.py for packaged_scans: 1 m overlap crops of
-the training fragments, the whole fragments at test) and from scratch: the base's train.init_from
-is cleared, so no row inherits another model's training (--set train.init_from=... puts it back).
+the training fragments, the whole fragments at test; configs/rooms.py for rooms, the rendered
+corpus) and from scratch: the base's train.init_from is cleared, so no row inherits another
+model's training (--set train.init_from=... puts it back; with train.init_from_partial=True and
+train.init_upcycle=True every row starts from one dense model, its FFNs copied into the experts).
 
 Priors, the paper's two stages: datasets of fixed pairs (3DMatch format) get the geotransformer
 row's estimates dumped once (python -m psreg_jax.priors.dump) and train with prior.train_source =
 file; datasets that draw crops per epoch run the geotransformer row on every augmented crop
-(prior.train_source = model). PEAL's safeguard is live in both. Evaluation: the prior model's
-estimate, then 6 updates (prior.iterations = 7), on data.eval_splits (objects: RRE / RTE / CD /
+(prior.train_source = model). PEAL's safeguard is live in both. --prior-model EXPORT --prior-root DIR instead gives every row
+and seed one trained prior model and its dumped training priors (dumped into DIR where missing;
+the geotransformer row then trains like the others and is no row's prior), and evaluation runs
+that model on each test pair. Evaluation: the prior model's
+estimate, then 6 updates (prior.iterations = 7, or --iterations), on data.eval_splits (objects: RRE / RTE / CD /
 success for LGR and RANSAC; scans: FMR / IR / RR for LGR and RANSAC at eval.ransac_samples, FMR, IR
 and the first RR per scene then averaged over scenes, as the papers report them); MoE
 rows add the routing diagnostic (same-expert fraction of ground-truth superpoint pairs against
@@ -40,7 +46,8 @@ import time
 import numpy as np
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-DEFAULT_BASE = {"packaged_objects": REPO / "configs" / "demo.py", "packaged_scans": REPO / "configs" / "scans.py"}
+DEFAULT_BASE = {"packaged_objects": REPO / "configs" / "demo.py", "packaged_scans": REPO / "configs" / "scans.py",
+                "rooms": REPO / "configs" / "rooms.py"}
 ROWS = {  # row -> model overrides on the base config
     "geotransformer": ["model.moe='none'", "model.one_way_attention=False"],
     "peal": ["model.moe='none'", "model.one_way_attention=True"],
@@ -107,10 +114,14 @@ def row_config(base: pathlib.Path, row: str, seed: int, args, prior: dict | None
         c = apply_overrides(c, ["prior.train_source='none'", "prior.eval_source='none'", "prior.iterations=1"])
     elif prior["kind"] == "file":
         c = apply_overrides(c, ["prior.train_source='file'", "prior.eval_source='file'",
-                                f"prior.file_root='{prior['root']}'", "prior.iterations=7"])
+                                f"prior.file_root='{prior['root']}'", f"prior.iterations={args.iterations}"])
+    elif prior["kind"] == "given":  # dumped training priors, the model itself on every test pair
+        c = apply_overrides(c, ["prior.train_source='file'", "prior.eval_source='model'",
+                                f"prior.file_root='{prior['root']}'", f"prior.model_checkpoint='{prior['checkpoint']}'",
+                                f"prior.iterations={args.iterations}"])
     else:
         c = apply_overrides(c, ["prior.train_source='model'", "prior.eval_source='model'",
-                                f"prior.model_checkpoint='{prior['checkpoint']}'", "prior.iterations=7"])
+                                f"prior.model_checkpoint='{prior['checkpoint']}'", f"prior.iterations={args.iterations}"])
     return translate(c)
 
 
@@ -222,6 +233,22 @@ def prepare_prior(base, seed, args, out: pathlib.Path) -> dict:
     return result, {"kind": "file", "root": str(root)}
 
 
+def given_prior(base, args) -> dict:
+    """--prior-model / --prior-root: the training split's priors of that model, dumped where missing."""
+    from psreg_jax.api import Registrar
+    from psreg_jax.cli.dump_priors import dump_priors
+    from psreg_jax.priors.files import FORMAT_DATASETS
+
+    export, root = pathlib.Path(args.prior_model), pathlib.Path(args.prior_root)
+    if not export.is_file():
+        raise SystemExit(f"--prior-model {export}: no such export file")
+    cfg = row_config(base, PRIOR_MODEL, 0, args, None)
+    if cfg.data.dataset not in FORMAT_DATASETS:
+        raise SystemExit(f"--prior-model needs a dataset of fixed pairs; {cfg.data.dataset} draws its crops")
+    dump_priors(cfg, Registrar.load(export), cfg.data.train_split, root, progress=True)  # skips pairs dumped
+    return {"kind": "given", "root": str(root), "checkpoint": str(export)}
+
+
 def markdown(rows: list[dict]) -> str:
     lines = []
     splits = sorted({s for r in rows for s in r["metrics"]})
@@ -313,6 +340,9 @@ def main(argv=None) -> int:
                         choices=sorted(ROWS))
     parser.add_argument("--tau", action="store_true", help="add the tau_o = 0.1 / 0.3 rows")
     parser.add_argument("--eval-pairs", type=int, default=100, help="evaluation pairs per split")
+    parser.add_argument("--iterations", type=int, default=7, help="passes at evaluation (the prior + updates)")
+    parser.add_argument("--prior-model", metavar="EXPORT", help="one trained prior model for every row and seed")
+    parser.add_argument("--prior-root", metavar="DIR", help="its dumped priors (with --prior-model)")
     parser.add_argument("--routing-pairs", type=int, default=8)
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override on every row")
     parser.add_argument("--out", required=True)
@@ -324,6 +354,10 @@ def main(argv=None) -> int:
         parser.error("--seeds must be >= 1")
     if args.first_seed < 0:
         parser.error("--first-seed must be >= 0")
+    if args.iterations < 1:
+        parser.error("--iterations must be >= 1")
+    if (args.prior_model is None) != (args.prior_root is None):
+        parser.error("give --prior-model and --prior-root together")
     from absl import logging
 
     from psreg_jax.runtime.compile_cache import enable_compile_cache
@@ -335,7 +369,7 @@ def main(argv=None) -> int:
     if args.config is None and args.dataset in DEFAULT_BASE:
         from psreg_jax.data.fetch import fetch
 
-        fetch(only="objects" if args.dataset == "packaged_objects" else "scans")
+        fetch(only={"packaged_objects": "objects", "packaged_scans": "scans"}.get(args.dataset, args.dataset))
         d = row_config(base, PRIOR_MODEL, 0, args, None).data
         splits = "+".join([d.train_split, d.val_split, *d.eval_splits]).split("+")
         if args.dataset == "packaged_objects" and any(s.startswith(("furniture", "robots")) for s in splits):
@@ -345,9 +379,14 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     results = earlier_rows(out, seeds)
+    given = given_prior(base, args) if args.prior_model else None
     for seed in seeds:
-        first, prior = prepare_prior(base, seed, args, out)
-        results.append(first)
+        if given is None:
+            first, prior = prepare_prior(base, seed, args, out)
+            results.append(first)
+        else:
+            prior = given
+            results.append(run_row(base, PRIOR_MODEL, seed, args, None, out))
         for row in dict.fromkeys(rows):
             results.append(run_row(base, row, seed, args, prior, out))
         results.sort(key=lambda r: (r["seed"], _row_order(r["row"])))

@@ -175,6 +175,10 @@ class TrainConfig:
     # or PEAL model from a PSReg one: all but the FFNs / MoEs and the prior embedding); the others
     # keep their fresh init, and WORKDIR/init_from.json lists both
     init_from_partial: bool = False
+    # with init_from_partial: a MoE whose layer has a dense FFN in init_from starts every expert as a
+    # copy of it (sparse upcycling; the output weights scaled by E, since the gate is ~1/E at init),
+    # so a PSReg or vanilla-MoE model fine-tunes from a GeoTransformer or PEAL one without fresh experts
+    init_upcycle: bool = False
 
     def __post_init__(self):
         w = "train."
@@ -183,6 +187,8 @@ class TrainConfig:
         checks.positive(w + "max_seconds", self.max_seconds, optional=True)
         checks.integer_at_least(w + "eval_every", self.eval_every, 1, optional=True)
         checks.choice(w + "best_metric", self.best_metric, ("loss", "rre_median", "rte_median", "rr_error"))
+        if self.init_upcycle and not self.init_from_partial:
+            checks.fail(w + "init_upcycle", True, "only with train.init_from_partial = True (experts and FFN differ in shape)")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -152,11 +152,35 @@ def _own_iterator_state(data: dict, step: int) -> dict:
     return states[jax.process_index()]
 
 
-def pretrained_variables(source: str, expected: dict, partial: bool = False) -> tuple[dict, dict]:
+# a MoE expert parameter [E, ...] -> the dense FFN parameter it is upcycled from, and whether it is
+# scaled by E (the output side: y = p_e E_e(x) with p_e ~ 1/E for a fresh router)
+UPCYCLE_FROM = {"['moe']['w1']": ("['expand']['kernel']", False), "['moe']['b1']": ("['expand']['bias']", False),
+                "['moe']['w2']": ("['squeeze']['kernel']", True), "['moe']['b2']": ("['squeeze']['bias']", True)}
+
+
+def upcycled(name: str, expected, got: dict):
+    """The value of MoE expert parameter `name` (shape [E, ...]) tiled from the dense FFN of the
+    same layer in `got`, or None when `name` is no expert parameter or `got` has no such FFN."""
+    for suffix, (dense, scaled) in UPCYCLE_FROM.items():
+        if name.endswith(suffix):
+            v = got.get(name[: -len(suffix)] + dense)
+            e = np.shape(expected)[0]
+            if v is None or np.shape(v) != np.shape(expected)[1:]:
+                return None
+            v = np.asarray(v, np.asarray(expected).dtype) * (e if scaled else 1)
+            return np.ascontiguousarray(np.broadcast_to(v, np.shape(expected)))
+    return None
+
+
+def pretrained_variables(source: str, expected: dict, partial: bool = False,
+                         upcycle: bool = False) -> tuple[dict, dict]:
     """The variables of `source` (a shipped model's name, an export file or a workdir) in place of
     `expected` (same tree and shapes: CheckpointError otherwise), as float32 host arrays; with
-    `partial`, only the parameters whose path and shape both share, the rest as in `expected`.
-    Returns (variables, report {copied, fresh, ignored: [paths], copied_fraction})."""
+    `partial`, only the parameters whose path and shape both share, the rest as in `expected`;
+    with `upcycle` too, MoE experts copied from the dense FFN `source` has in their place.
+    Returns (variables, report {copied, upcycled, fresh, ignored: [paths], copied_fraction})."""
+    if upcycle and not partial:
+        raise CheckpointError("train.init_upcycle needs train.init_from_partial (the MoE and the FFN differ in shape)")
     path = shipped_model_path(source) if source in SHIPPED_MODELS else pathlib.Path(source)
     if not path.exists():
         raise CheckpointError(f"train.init_from: {path} not found (a shipped model name: "
@@ -167,13 +191,18 @@ def pretrained_variables(source: str, expected: dict, partial: bool = False) -> 
         check_compatible({"params": variables["params"]}, {"params": expected["params"]}, f"train.init_from {source}")
     got = {keystr(k): v for k, v in jax.tree_util.tree_flatten_with_path(variables["params"])[0]}
     want, treedef = jax.tree_util.tree_flatten_with_path(expected["params"])
-    leaves, copied, fresh, size, total = [], [], [], 0, 0
+    leaves, copied, grown, fresh, size, total = [], [], [], [], 0, 0
     for k, e in want:
         name, v = keystr(k), got.get(keystr(k))
         total += int(np.size(e))
+        up = upcycled(name, e, got) if upcycle and partial else None
         if v is not None and np.shape(v) == np.shape(e):
             leaves.append(np.asarray(v, np.asarray(e).dtype))
             copied.append(name)
+            size += int(np.size(e))
+        elif up is not None:
+            leaves.append(up)
+            grown.append(name)
             size += int(np.size(e))
         else:
             leaves.append(e)
@@ -182,8 +211,9 @@ def pretrained_variables(source: str, expected: dict, partial: bool = False) -> 
         raise CheckpointError(f"train.init_from {source} shares no parameter (path and shape) with this model")
     out = dict(expected)
     out["params"] = jax.tree_util.tree_unflatten(treedef, leaves)
-    ignored = sorted(set(got) - set(copied))
-    return out, {"source": str(path), "copied": copied, "fresh": fresh, "ignored": ignored,
+    used = set(copied) | {n[: -len(sfx)] + UPCYCLE_FROM[sfx][0] for n in grown for sfx in UPCYCLE_FROM if n.endswith(sfx)}
+    ignored = sorted(set(got) - used)
+    return out, {"source": str(path), "copied": copied, "upcycled": grown, "fresh": fresh, "ignored": ignored,
                  "copied_fraction": size / max(total, 1)}
 
 
@@ -192,9 +222,11 @@ def initial_state(cfg: Config, first: LoadedBatch, tx, workdir: pathlib.Path | N
     with train.init_from_partial, what was copied goes to WORKDIR/init_from.json)."""
     variables = init_variables(cfg.model, first.batch, seed=cfg.seed)
     if cfg.train.init_from:
-        variables, report = pretrained_variables(cfg.train.init_from, variables, cfg.train.init_from_partial)
+        variables, report = pretrained_variables(cfg.train.init_from, variables, cfg.train.init_from_partial,
+                                                 cfg.train.init_upcycle)
         if cfg.train.init_from_partial and is_writer():
-            print(f"train.init_from {cfg.train.init_from}: {len(report['copied'])} parameter arrays copied "
+            print(f"train.init_from {cfg.train.init_from}: {len(report['copied'])} parameter arrays copied, "
+                  f"{len(report['upcycled'])} upcycled "
                   f"({100 * report['copied_fraction']:.1f} % of the parameters), {len(report['fresh'])} fresh, "
                   f"{len(report['ignored'])} of the source unused", flush=True)
             if workdir is not None:

@@ -60,7 +60,7 @@ def test_scan_ablation_rows_train_from_scratch_on_dumped_priors():
     import ablation
 
     base = ablation.DEFAULT_BASE["packaged_scans"]
-    args = argparse.Namespace(max_steps=5, set=[])
+    args = argparse.Namespace(max_steps=5, set=[], iterations=7)
     prior = {"kind": "file", "root": "/priors"}
     cfg = ablation.row_config(base, "ordered", 1, args, prior)
     assert cfg.train.init_from == ""  # the base fine-tunes the object model; ablation rows do not
@@ -69,8 +69,34 @@ def test_scan_ablation_rows_train_from_scratch_on_dumped_priors():
     assert cfg.model.moe.enabled and cfg.prior.iterations == 7
     first = ablation.row_config(base, "geotransformer", 1, args, None)
     assert not first.model.moe.enabled and first.prior.train_source == "none" and first.train.init_from == ""
-    kept = ablation.row_config(base, "peal", 0, argparse.Namespace(max_steps=5, set=["train.init_from='objects'"]), prior)
+    kept = ablation.row_config(base, "peal", 0, argparse.Namespace(max_steps=5, set=["train.init_from='objects'"], iterations=7), prior)
     assert kept.train.init_from == "objects"  # --set wins over the row defaults
+
+
+def test_room_ablation_rows_fine_tune_one_first_model_on_its_given_priors():
+    """--dataset rooms with --prior-model / --prior-root: every row's training priors from that
+    model's dump, its estimate on each test pair, the passes of --iterations; with the upcycling
+    flags every row starts from one dense model."""
+    import argparse
+
+    import ablation
+
+    base = ablation.DEFAULT_BASE["rooms"]
+    start = ["train.init_from='scans_geotransformer'", "train.init_from_partial=True", "train.init_upcycle=True"]
+    args = argparse.Namespace(max_steps=300, set=start, iterations=3)
+    prior = {"kind": "given", "root": "/priors", "checkpoint": "/first.psreg"}
+    cfg = ablation.row_config(base, "ordered", 2, args, prior)
+    assert cfg.data.dataset == "rooms" and cfg.seed == 2 and cfg.train.num_steps == 300
+    assert (cfg.prior.train_source, cfg.prior.eval_source) == ("file", "model")
+    assert (cfg.prior.file_root, cfg.prior.model_checkpoint, cfg.prior.iterations) == ("/priors", "/first.psreg", 3)
+    assert cfg.train.init_from == "scans_geotransformer" and cfg.train.init_upcycle and cfg.model.moe.enabled
+    first = ablation.row_config(base, "geotransformer", 2, args, None)
+    assert first.prior.train_source == "none" and not first.model.moe.enabled
+    with pytest.raises(SystemExit):
+        ablation.main(["--dataset", "rooms", "--max-steps", "1", "--out", "x", "--prior-model", "m.psreg"])
+    with pytest.raises(SystemExit, match="no such export"):
+        ablation.given_prior(base, argparse.Namespace(prior_model="/nonexistent.psreg", prior_root="/p",
+                                                      max_steps=1, set=[], iterations=3))
 
 
 def test_tables_summarise_several_seeds_and_keep_earlier_seeds(tmp_path):
