@@ -22,7 +22,7 @@ import jax
 import numpy as np
 
 from psreg_jax.checkpoints import CheckpointError, check_compatible, load_model
-from psreg_jax.confidence import AlignmentFitness, fitness_margin, select_by_fitness
+from psreg_jax.confidence import AlignmentFitness, confidence_score, fitness_margin, select_by_fitness
 from psreg_jax.config import Config, apply_overrides, translate
 from psreg_jax.data.synthetic import fragment_pair
 from psreg_jax.geometry import build_pair_pyramid, collate_pairs
@@ -46,7 +46,7 @@ MAX_INPUT_POINTS = 500_000
 class Registration:
     """What a registration returns. transform maps the source onto the target (4x4)."""
     transform: np.ndarray
-    valid: bool  # enough correspondences for LGR, and fitness >= the config's eval.min_fitness
+    valid: bool  # enough correspondences for LGR, and fitness / margin / confidence above the config's minima
     inlier_ratio: float  # correspondences within acceptance_radius under `transform`
     target_points: np.ndarray  # [C, 3] correspondences, target side
     source_points: np.ndarray  # [C, 3]
@@ -56,17 +56,22 @@ class Registration:
     timings: dict[str, float]
     fitness: float = float("nan")  # fraction of source points on the target surface under `transform`
     chosen: str = ""  # which estimate `transform` is: "pass k", "prior" (prior.select = fitness), "model"
-    # after a pose search: the chosen fitness minus that of the fittest different pose (> 30 deg
-    # away); near 0 when another pose fits as well (a symmetric shape). NaN without a search.
+    # the fitness minus that of the fittest other estimate considered that is a different pose (> 30 deg
+    # away); near 0 when another pose fits as well (a symmetric shape); the fitness itself when none is
     margin: float = float("nan")
     setup: Any = None  # psreg_jax.input_setup.InputSetup: the model, unit and voxel chosen (register())
+    # the probability that the estimate is right, from fitness, margin and inlier ratio (weights
+    # calibrated on validation pairs: eval.confidence_weights); NaN for a model without them
+    confidence: float = float("nan")
+    candidates: tuple = ()  # every estimate considered: (name, [4, 4], fitness)
 
     def to_json(self) -> dict[str, Any]:
         return {"transform": self.transform.tolist(), "valid": bool(self.valid),
                 "inlier_ratio": float(self.inlier_ratio), "num_correspondences": int(len(self.scores)),
                 "prior_transform": None if self.prior_transform is None else self.prior_transform.tolist(),
                 "iterations": self.iterations, "timings_s": self.timings, "fitness": float(self.fitness),
-                "chosen": self.chosen, "margin": float(self.margin),
+                "chosen": self.chosen, "margin": float(self.margin), "confidence": float(self.confidence),
+                "candidates": [{"name": c[0], "fitness": c[2]} for c in self.candidates],
                 "setup": None if self.setup is None else self.setup.to_json()}
 
 
@@ -171,7 +176,8 @@ class Registrar:
                                       f"runs on; thin it first (the CLI's --voxel-size / --max-points, or "
                                       f"psreg_jax.geometry.grid.grid_subsample)")
         timings["preprocess"] = 0.0
-        prior_transform, n, chosen, margin = None, 1, "model", float("nan")
+        prior_transform, n, chosen = None, 1, "model"
+        candidates, scores = [], []
         fitness = AlignmentFitness(target, source)
         if cfg.model.needs_prior:
             t1 = time.perf_counter()
@@ -181,27 +187,32 @@ class Registrar:
             t1 = time.perf_counter()
             out, candidates = self._prior_guided(target, source, prior_transform, n, cfg.prior.canonical, timings)
             p = cfg.prior
-            first_choice = out["transform"] if p.select == "last" else candidates[
-                select_by_fitness(candidates, fitness)[0]][1]
-            if p.fallback == "search" and fitness(first_choice) < p.fallback_below:
-                t2 = time.perf_counter()
-                found = self.pose_search(target, source, fitness)
-                timings["search"] = time.perf_counter() - t2
-                found_out, found_candidates = self._prior_guided(target, source, found, n, True, timings)
-                candidates = [(f"first {name}", t) for name, t in candidates] + [
-                    ("search", found)] + [(f"search {name}", t) for name, t in found_candidates[1:]]
-                best, scores = select_by_fitness(candidates, fitness, p.search_tie)
-                margin = fitness_margin(candidates, scores, best)
-                chosen, t_best = candidates[best]
-                if chosen.startswith("search"):
-                    out = found_out
-                out = {**out, "transform": t_best, "valid": bool(out["valid"]) or "pass" not in chosen}
-            elif p.select == "fitness":
-                best, _ = select_by_fitness(candidates, fitness)
+            scores = [fitness(t) for _, t in candidates]
+            # the first path's answer: the last pass's, or (select = fitness) the fittest estimate's
+            if p.select == "fitness":
+                best = max(range(len(scores)), key=lambda i: (scores[i], i))
                 chosen, out["transform"] = candidates[best]
                 out["valid"] = bool(out["valid"]) or chosen == "prior"
             else:
                 chosen = f"pass {n}"
+            first_fit = fitness(out["transform"])
+            if p.fallback == "search" and first_fit < p.fallback_below:
+                t2 = time.perf_counter()
+                found = self.pose_search(target, source, fitness)
+                timings["search"] = time.perf_counter() - t2
+                found_out, found_candidates = self._prior_guided(target, source, found, n, True, timings)
+                search = [("search", found)] + [(f"search {name}", t) for name, t in found_candidates[1:]]
+                every = [(f"first {name}", t) for name, t in candidates] + search
+                best, every_scores = select_by_fitness(every, fitness, p.search_tie)
+                # a search estimate replaces the first path's answer only when it fits clearly better:
+                # within 45 degrees a flip of a symmetric shape often fits a little better than the truth
+                if every[best][0].startswith("search") and every_scores[best] < first_fit + p.search_gain:
+                    best = max(range(len(candidates)), key=lambda i: (every_scores[i], i))
+                chosen, t_best = every[best]
+                if chosen.startswith("search"):
+                    out = found_out
+                out = {**out, "transform": t_best, "valid": bool(out["valid"]) or "pass" not in chosen}
+                candidates, scores = every, every_scores
             timings["model"] = time.perf_counter() - t1 - timings.get("search", 0.0) - timings["preprocess"]
         else:
             t1 = time.perf_counter()
@@ -217,9 +228,17 @@ class Registrar:
         t = np.asarray(out["transform"], np.float64)
         ir = inlier_ratio(ref_c, src_c, t, cfg.model.acceptance_radius)
         fit = fitness(t)
-        valid = bool(out["valid"]) and fit >= cfg.eval.min_fitness and not margin < cfg.eval.min_margin
+        # every estimate considered, the returned one included: the margin over a different pose
+        candidates = [*candidates, ("returned", t)]
+        scores = [*scores, fit]
+        margin = fitness_margin(candidates, scores, len(candidates) - 1)
+        conf = confidence_score(cfg.eval.confidence_weights, fit, margin, ir)
+        valid = (bool(out["valid"]) and fit >= cfg.eval.min_fitness and not margin < cfg.eval.min_margin
+                 and not conf < cfg.eval.min_confidence)
         return Registration(t, valid, ir, ref_c, src_c, np.asarray(out["corr_scores"])[m], prior_transform, n,
-                            timings, fitness=fit, chosen=chosen, margin=margin)
+                            timings, fitness=fit, chosen=chosen, margin=margin, confidence=conf,
+                            candidates=tuple((name, np.asarray(ct, np.float64), float(sc))
+                                             for (name, ct), sc in zip(candidates[:-1], scores[:-1])))
 
     def _prior_guided(self, target, source, prior_transform, n, canonical, timings):
         """n prior-guided passes from prior_transform: (the last pass's outputs in the input frame,

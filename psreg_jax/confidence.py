@@ -3,6 +3,8 @@
     fit = AlignmentFitness(target, source)        # a KD-tree of the target, built once
     fit(transform)                                # fraction of source points on the target surface
 
+    confidence_score(weights, fitness, margin, inlier_ratio)   # P(right), weights from fit_confidence
+
 `fitness` is the fraction of (up to `max_points`) source points whose nearest target point lies
 within `radius` once moved by the estimate: about the overlap ratio for a right estimate, less for
 a wrong one. `radius` defaults to 1.5x the larger median point spacing of the two clouds.
@@ -61,3 +63,40 @@ def fitness_margin(candidates: list[tuple[str, np.ndarray]], scores: list[float]
     r_best = candidates[best][1][:3, :3]
     far = [s for (_, t), s in zip(candidates, scores) if rotation_error_deg(t[:3, :3], r_best) > distinct_deg]
     return float(scores[best] - max(far, default=0.0))
+
+
+CONFIDENCE_FEATURES = ("fitness", "margin", "inlier_ratio")
+
+
+def confidence_score(weights, fitness: float, margin: float, inlier_ratio: float) -> float:
+    """sigmoid(w0 + w1 fitness + w2 margin + w3 inlier_ratio): the probability that an estimate is
+    right, for weights fitted on validation pairs (`fit_confidence`); NaN for no weights."""
+    if len(weights) == 0:
+        return float("nan")
+    x = np.array([1.0, fitness, margin, inlier_ratio], np.float64)
+    if not np.all(np.isfinite(x)):
+        return float("nan")
+    return float(1.0 / (1.0 + np.exp(-float(np.dot(np.asarray(weights, np.float64), x)))))
+
+
+def fit_confidence(features: np.ndarray, right: np.ndarray, l2: float = 1e-2, steps: int = 50) -> np.ndarray:
+    """Logistic regression (Newton's method, an L2 penalty on the weights but not the bias) of
+    `right` [N] (bool) on `features` [N, 3] (CONFIDENCE_FEATURES): the 4 weights of confidence_score."""
+    x = np.asarray(features, np.float64)
+    y = np.asarray(right, np.float64)
+    if x.ndim != 2 or x.shape[1] != len(CONFIDENCE_FEATURES) or len(x) != len(y):
+        raise ValueError(f"fit_confidence: features [N, {len(CONFIDENCE_FEATURES)}] and N labels, got "
+                         f"{x.shape} and {y.shape}")
+    if len(np.unique(y)) < 2:
+        raise ValueError("fit_confidence: the pairs need both right and wrong estimates")
+    x = np.concatenate([np.ones((len(x), 1)), x], axis=1)
+    w, penalty = np.zeros(x.shape[1]), np.diag([0.0] + [l2] * (x.shape[1] - 1)) * len(x)
+    for _ in range(steps):
+        p = 1.0 / (1.0 + np.exp(-x @ w))
+        grad = x.T @ (p - y) + penalty @ w
+        hess = (x * (p * (1 - p))[:, None]).T @ x + penalty + 1e-9 * np.eye(len(w))
+        step = np.linalg.solve(hess, grad)
+        w -= step
+        if np.max(np.abs(step)) < 1e-10:
+            break
+    return w

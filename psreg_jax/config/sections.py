@@ -231,8 +231,13 @@ class EvalConfig:
     # a registration whose fitness (psreg_jax.confidence) is below this is reported valid=False;
     # calibrate on a validation split: experiments/calibrate_confidence.py
     min_fitness: float = 0.0
-    # ... and one whose fitness margin over a different pose (after a pose search) is below this
+    # ... and one whose fitness margin over a different pose is below this
     min_margin: float = 0.0
+    # confidence = sigmoid(w0 + w1 fitness + w2 margin + w3 inlier ratio) (psreg_jax.confidence), the
+    # weights fitted on validation pairs (experiments/calibrate_confidence.py --fit); () = none (NaN)
+    confidence_weights: tuple[float, ...] = ()
+    # ... and one whose confidence is below this is reported valid=False
+    min_confidence: float = 0.0
 
     def __post_init__(self):
         w = "eval."
@@ -249,6 +254,10 @@ class EvalConfig:
         checks.fraction(w + "fmr_inlier_ratio", self.fmr_inlier_ratio)
         checks.fraction(w + "min_fitness", self.min_fitness)
         checks.fraction(w + "min_margin", self.min_margin)
+        checks.fraction(w + "min_confidence", self.min_confidence)
+        if len(self.confidence_weights) not in (0, 4):
+            checks.fail(w + "confidence_weights", self.confidence_weights,
+                        "() or 4 numbers (a bias, then the weights of fitness, margin and inlier ratio)")
         checks.choice(w + "fpfh_orient", self.fpfh_orient, ("none", "centroid"))
 
 

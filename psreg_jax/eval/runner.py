@@ -56,14 +56,10 @@ BASELINES = {"fpfh_ransac": EvalMethod("fpfh_ransac", "FPFH + RANSAC"),
              "icp": EvalMethod("icp", "ICP (point-to-plane, from I)")}
 
 
-def pair_row(cfg: Config, method: EvalMethod, t_est, sample, seconds: float, corr=None) -> dict[str, Any]:
-    """Metrics of one estimate on one pair (see the module docstring)."""
+def estimate_metrics(cfg: Config, t_est, sample) -> dict[str, Any]:
+    """rre, rte and success of one estimate (objects: cd too; scans: rmse too)."""
     t_gt = np.asarray(sample["transform"], np.float64)
-    row = {"method": method.label, "method_kind": method.kind, "samples": method.samples,
-           "index": int(sample.get("index", -1)), "scene": str(sample.get("scene", "")),
-           "ref_frame": int(sample.get("ref_frame", -1)), "src_frame": int(sample.get("src_frame", -1)),
-           "rre": rotation_error_deg(t_est[:3, :3], t_gt[:3, :3]), "rte": translation_error(t_est[:3, 3], t_gt[:3, 3]),
-           "time_s": seconds, "transform": np.asarray(t_est).tolist()}
+    row = {"rre": rotation_error_deg(t_est[:3, :3], t_gt[:3, :3]), "rte": translation_error(t_est[:3, 3], t_gt[:3, 3])}
     e = cfg.eval
     if cfg.data.kind == "objects":
         raw = np.asarray(sample["raw_points"], np.float64)
@@ -73,9 +69,18 @@ def pair_row(cfg: Config, method: EvalMethod, t_est, sample, seconds: float, cor
     else:
         row["rmse"] = rmse_under(t_est, t_gt, sample["src_points"])
         row["success"] = bool(row["rmse"] < e.rr_rmse)
-        if corr is not None:
-            row["ir"] = inlier_ratio(corr[0], corr[1], t_gt, e.inlier_radius)
-            row["num_corr"] = int(len(corr[0]))
+    return row
+
+
+def pair_row(cfg: Config, method: EvalMethod, t_est, sample, seconds: float, corr=None) -> dict[str, Any]:
+    """Metrics of one estimate on one pair (see the module docstring)."""
+    row = {"method": method.label, "method_kind": method.kind, "samples": method.samples,
+           "index": int(sample.get("index", -1)), "scene": str(sample.get("scene", "")),
+           "ref_frame": int(sample.get("ref_frame", -1)), "src_frame": int(sample.get("src_frame", -1)),
+           **estimate_metrics(cfg, t_est, sample), "time_s": seconds, "transform": np.asarray(t_est).tolist()}
+    if cfg.data.kind != "objects" and corr is not None:
+        row["ir"] = inlier_ratio(corr[0], corr[1], np.asarray(sample["transform"], np.float64), cfg.eval.inlier_radius)
+        row["num_corr"] = int(len(corr[0]))
     return row
 
 
@@ -119,6 +124,16 @@ def baseline_rows(cfg: Config, sample, methods) -> tuple[list[dict], tuple | Non
     return rows, fpfh
 
 
+def candidate_rows(cfg: Config, res, sample) -> list[dict]:
+    """Every estimate a registration considered, with its fitness and whether it was right (what
+    prior.search_gain and the confidence are chosen on)."""
+    out = []
+    for name, t, fit in res.candidates:
+        out.append({"name": name, "fitness": fit, **estimate_metrics(cfg, t, sample),
+                    "transform": np.asarray(t).tolist()})
+    return out
+
+
 def model_rows(cfg: Config, registrar, sample, fpfh=None) -> list[dict]:
     """The model's LGR row and its RANSAC rows for one pair. An FPFH prior reuses the baseline's
     estimate (same seed, same result) and its time is counted."""
@@ -136,7 +151,8 @@ def model_rows(cfg: Config, registrar, sample, fpfh=None) -> list[dict]:
             rows.append(pair_row(cfg, m, res.transform, sample, dt, (res.target_points, res.source_points)))
             # what a confidence is calibrated on (psreg_jax.confidence)
             rows[-1].update(valid=bool(res.valid), fitness=float(res.fitness), chosen=res.chosen,
-                            model_inlier_ratio=float(res.inlier_ratio), margin=float(res.margin))
+                            model_inlier_ratio=float(res.inlier_ratio), margin=float(res.margin),
+                            confidence=float(res.confidence), candidates=candidate_rows(cfg, res, sample))
             continue
         sel = order[: m.samples] if m.samples else order
         corr = (res.target_points[sel], res.source_points[sel])

@@ -73,6 +73,9 @@ class PriorConfig:
     search_group: str = "O"
     # after a search: of the estimates within search_tie of the best fitness, the smallest rotation
     search_tie: float = 0.0
+    # after a search: a search estimate replaces the first estimates only when its fitness beats the
+    # first answer's by at least this much (else the fittest of the first estimates)
+    search_gain: float = 0.0
 
     def __post_init__(self):
         w = "prior."
@@ -94,6 +97,7 @@ class PriorConfig:
         checks.fraction(w + "fallback_below", self.fallback_below)
         checks.choice(w + "search_group", self.search_group, ("T", "O", "I"))
         checks.fraction(w + "search_tie", self.search_tie)
+        checks.fraction(w + "search_gain", self.search_gain)
 
 
 def prior_arrays(pair, prior_transform, config: PriorConfig = PriorConfig()) -> dict:
