@@ -1,17 +1,25 @@
-"""Choose `eval.min_fitness` on validation pairs: the fitness below which a registration is reported
-valid=False (psreg_jax.confidence).
+"""Choose, on validation pairs, how far a registration is trusted (psreg_jax.confidence):
+`eval.min_fitness` / `eval.min_margin`, the weights of the logistic `confidence` and its
+`eval.min_confidence`, and the pose search's `prior.search_gain`.
 
     python -m psreg_jax.evaluate --config configs/objects.py --model objects --splits furniture_val \
         --methods model --out runs/val_objects
     python experiments/calibrate_confidence.py runs/val_objects/partial/furniture_val.jsonl [more.jsonl ...] \
-        [--method "objects (LGR)"] [--score fitness|margin] [--max-false-accept 0.1] [--json]
+        [--method "objects (LGR)"] [--score fitness|margin|confidence] [--max-false-accept 0.1] [--json]
+    python experiments/calibrate_confidence.py VAL.jsonl [more.jsonl ...] --search-gain [--json]
 
 Reads the per-pair rows an evaluation writes (OUT/partial/<split>.jsonl): each model row holds the
-fitness (and, after a pose search, the margin) of its estimate and whether the estimate succeeded;
---score picks the one to threshold (eval.min_fitness or eval.min_margin). For every threshold it prints how many
-wrong estimates would still be accepted (false accepts, over all wrong ones) and how many right ones
+fitness, margin and inlier ratio of its estimate and whether the estimate succeeded, and every
+estimate the registration considered (`candidates`, with their fitness and success).
+--score picks what to threshold: fitness or margin directly, or `confidence`: a logistic
+regression of success on (fitness, margin, inlier ratio) is fitted first (its weights printed as
+the `--set eval.confidence_weights=...` to use). For every threshold it prints how many wrong
+estimates would still be accepted (false accepts, over all wrong ones) and how many right ones
 would be rejected; the choice is the smallest threshold whose false-accept rate is at most
---max-false-accept. Test splits are refused: a threshold is chosen on validation pairs only.
+--max-false-accept. --search-gain replays each pose search's choice from its candidates for
+gains 0 .. 0.3 (a search estimate replaces the first ones only when it fits better by the gain)
+and prints the success per file and on average; the choice is the gain with the best average.
+Test splits are refused: everything is chosen on validation pairs only.
 """
 
 from __future__ import annotations
@@ -23,6 +31,8 @@ import re
 import sys
 
 import numpy as np
+
+from psreg_jax.confidence import CONFIDENCE_FEATURES, confidence_score, fit_confidence
 
 TEST_SPLIT = re.compile(r"(^|[_+])test|3DMatch|3DLoMatch", re.IGNORECASE)
 
@@ -48,6 +58,40 @@ def read_rows(paths, method: str | None, score: str = "fitness") -> list[dict]:
     return rows
 
 
+def replay_choice(row: dict, gain: float) -> bool | None:
+    """Success of the estimate a registration would return with prior.search_gain = gain, from its
+    candidates (the first path's "first ..." and the search's "search ..."); None without a search."""
+    cands = row.get("candidates") or []
+    if not any(c["name"].startswith("search") for c in cands):
+        return None
+    fit = [c["fitness"] for c in cands]
+    best = max(range(len(cands)), key=lambda i: (fit[i], i))
+    first = [i for i, c in enumerate(cands) if c["name"].startswith("first")]
+    if cands[best]["name"].startswith("search") and first:
+        last = [i for i in first if cands[i]["name"].startswith("first pass")]
+        first_fit = fit[last[-1]] if last else max(fit[i] for i in first)
+        if fit[best] < first_fit + gain:
+            best = max(first, key=lambda i: (fit[i], i))
+    return bool(cands[best]["success"])
+
+
+def search_gain_table(files: dict[str, list[dict]], gains) -> list[dict]:
+    """Per gain: the success rate on each file's rows (pairs without a search keep theirs)."""
+    out = []
+    for g in gains:
+        per = {}
+        for name, rows in files.items():
+            got = [replay_choice(r, g) for r in rows]
+            per[name] = float(np.mean([r["success"] if x is None else x for r, x in zip(rows, got)]))
+        out.append({"search_gain": float(g), "success": per, "mean": float(np.mean(list(per.values())))})
+    return out
+
+
+def confidence_features(rows: list[dict]) -> np.ndarray:
+    """[N, 3] (fitness, margin, inlier ratio) of the rows' estimates."""
+    return np.array([[r["fitness"], r["margin"], r["model_inlier_ratio"]] for r in rows], np.float64)
+
+
 def threshold_table(fitness: np.ndarray, success: np.ndarray, thresholds) -> list[dict]:
     out = []
     for t in thresholds:
@@ -69,18 +113,34 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("partial", nargs="+", help="OUT/partial/<validation split>.jsonl files of evaluations")
     p.add_argument("--method", default=None, help="only rows of this method label (default: every model row)")
-    p.add_argument("--score", choices=["fitness", "margin"], default="fitness")
+    p.add_argument("--score", choices=["fitness", "margin", "confidence"], default="fitness")
+    p.add_argument("--search-gain", action="store_true", help="choose prior.search_gain instead")
     p.add_argument("--max-false-accept", type=float, default=0.1)
     p.add_argument("--json", action="store_true", help="print the table as a JSON list of rows")
     args = p.parse_args(argv)
-    rows = read_rows(args.partial, args.method, args.score)
-    fitness = np.array([r[args.score] for r in rows], np.float64)
+    if args.search_gain:
+        return search_gain_main(args)
+    rows = read_rows(args.partial, args.method, "fitness" if args.score == "confidence" else args.score)
     success = np.array([bool(r["success"]) for r in rows])
+    weights = None
+    if args.score == "confidence":
+        rows = [r for r in rows if np.all(np.isfinite(confidence_features([r])))]
+        success = np.array([bool(r["success"]) for r in rows])
+        feats = confidence_features(rows)
+        weights = fit_confidence(feats, success)
+        fitness = np.array([confidence_score(weights, *f) for f in feats])
+    else:
+        fitness = np.array([r[args.score] for r in rows], np.float64)
     table = threshold_table(fitness, success, np.round(np.arange(0.0, 1.0001, 0.05), 2))
     best = choose(table, args.max_false_accept)
     if args.json:
-        print(json.dumps([{**r, "chosen": r is best, "pairs": len(rows)} for r in table]))
+        extra = {} if weights is None else {"confidence_weights": [float(w) for w in weights]}
+        print(json.dumps([{**r, "chosen": r is best, "pairs": len(rows), **extra} for r in table]))
         return 0
+    if weights is not None:
+        print("confidence = sigmoid(" + " + ".join(
+            f"{w:.3f}" + ("" if k is None else f" {k}") for w, k in zip(weights, (None, *CONFIDENCE_FEATURES))) + ")")
+        print("--set \"eval.confidence_weights=(" + ", ".join(f"{w:.4f}" for w in weights) + ")\"")
     print(f"{len(rows)} validation estimates, {success.mean():.1%} right; {args.score} right: median "
           f"{np.median(fitness[success]) if success.any() else float('nan'):.3f}, wrong: median "
           f"{np.median(fitness[~success]) if (~success).any() else float('nan'):.3f}")
@@ -91,6 +151,34 @@ def main(argv=None) -> int:
         print(f"| {r['min_fitness']:.2f}{mark} | {r['accepted']:.1%} | {r['false_accept']:.1%} | "
               f"{r['false_reject']:.1%} | {r['precision']:.1%} |")
     print(f"chosen: eval.min_{args.score} = {best['min_fitness']:.2f} (false accepts <= {args.max_false_accept:.0%})")
+    return 0
+
+
+def search_gain_main(args) -> int:
+    files = {}
+    for path in args.partial:
+        rows = read_rows([path], args.method)
+        if not any(replay_choice(r, 0.0) is not None for r in rows):
+            raise SystemExit(f"calibrate_confidence: {path} has no pose search's candidates (evaluate with "
+                             f"prior.fallback=search and this version)")
+        replays = [(replay_choice(r, r["search_gain"]), bool(r["success"])) for r in rows if "search_gain" in r]
+        off = sum(got is not None and got != ran for got, ran in replays)
+        if off:  # a last pass that LGR rejected is no candidate: the replay then starts from the one before
+            print(f"{path}: {off} of {len(replays)} replays at the gain that ran differ from the row", file=sys.stderr)
+        files[pathlib.Path(path).parent.parent.name + "/" + pathlib.Path(path).stem] = rows
+    table = search_gain_table(files, np.round(np.arange(0.0, 0.3001, 0.02), 2))
+    best = max(table, key=lambda r: (round(r["mean"], 9), -r["search_gain"]))
+    if args.json:
+        print(json.dumps([{**r, "chosen": r is best} for r in table]))
+        return 0
+    names = list(files)
+    print("| search_gain | " + " | ".join(f"{n} ({len(files[n])})" for n in names) + " | mean |")
+    print("|---|" + "---|" * (len(names) + 1))
+    for r in table:
+        mark = " **chosen**" if r is best else ""
+        print(f"| {r['search_gain']:.2f}{mark} | " + " | ".join(f"{r['success'][n]:.1%}" for n in names)
+              + f" | {r['mean']:.1%} |")
+    print(f"chosen: prior.search_gain = {best['search_gain']:.2f} (the best mean success; ties: the smaller gain)")
     return 0
 
 

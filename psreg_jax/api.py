@@ -22,7 +22,7 @@ import jax
 import numpy as np
 
 from psreg_jax.checkpoints import CheckpointError, check_compatible, load_model
-from psreg_jax.confidence import AlignmentFitness, confidence_score, fitness_margin, select_by_fitness
+from psreg_jax.confidence import AlignmentFitness, confidence_score, fitness_margin, select_after_search
 from psreg_jax.config import Config, apply_overrides, translate
 from psreg_jax.data.synthetic import fragment_pair
 from psreg_jax.geometry import build_pair_pyramid, collate_pairs
@@ -203,11 +203,8 @@ class Registrar:
                 found_out, found_candidates = self._prior_guided(target, source, found, n, True, timings)
                 search = [("search", found)] + [(f"search {name}", t) for name, t in found_candidates[1:]]
                 every = [(f"first {name}", t) for name, t in candidates] + search
-                best, every_scores = select_by_fitness(every, fitness, p.search_tie)
-                # a search estimate replaces the first path's answer only when it fits clearly better:
-                # within 45 degrees a flip of a symmetric shape often fits a little better than the truth
-                if every[best][0].startswith("search") and every_scores[best] < first_fit + p.search_gain:
-                    best = max(range(len(candidates)), key=lambda i: (every_scores[i], i))
+                best, every_scores = select_after_search(every, fitness, len(candidates), first_fit,
+                                                         p.search_gain, p.search_tie)
                 chosen, t_best = every[best]
                 if chosen.startswith("search"):
                     out = found_out

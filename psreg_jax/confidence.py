@@ -52,6 +52,19 @@ def select_by_fitness(candidates: list[tuple[str, np.ndarray]], fitness: Alignme
     return best, scores
 
 
+def select_after_search(candidates: list[tuple[str, np.ndarray]], fitness, num_first: int, first_fit: float,
+                        gain: float = 0.0, tie: float = 0.0) -> tuple[int, list[float]]:
+    """After a pose search: candidates = the first path's num_first estimates, then the search's.
+    The fittest (select_by_fitness), except that a search estimate replaces the first ones only
+    when its fitness beats the first path's answer (first_fit) by at least `gain`: within 45
+    degrees a flip of a symmetric shape often fits a little better than the truth. Returns
+    (index, every candidate's fitness)."""
+    best, scores = select_by_fitness(candidates, fitness, tie)
+    if best >= num_first and scores[best] < first_fit + gain:
+        best = max(range(num_first), key=lambda i: (scores[i], i))
+    return best, scores
+
+
 DISTINCT_DEG = 30.0
 
 

@@ -85,8 +85,11 @@ SHIPPED_MODELS: dict[str, ShippedModel] = {
         "objects", "objects.psreg",
         "PSReg trained on real CAD shapes (furniture + robot links) in the unit sphere, 717-point crops",
         _OBJECTS,
-        # clouds in any pose: a pose search when the estimate fits badly (experiments/results/any_pose.md)
-        inference=("prior.fallback=search",)),
+        # clouds in any pose: a pose search when the estimate fits badly, whose estimate replaces the
+        # first one only when it fits 0.12 better; the confidence and its threshold (false accepts
+        # <= 10 %), all chosen on furniture_val (experiments/results/any_pose.md)
+        inference=("prior.fallback=search", "prior.search_gain=0.12",
+                   "eval.confidence_weights=(-2.1498, 0.1558, 2.0188, 2.4667)", "eval.min_confidence=0.65")),
     "scans": ShippedModel(
         "scans", "scans.psreg",
         "PSReg for scan fragments in metres at 2.5 cm voxels, trained on its first model's priors on rendered "

@@ -191,11 +191,12 @@ def run(args) -> int:
         print(f"model: {reg.info['description']}")
     print(f"transform (source -> target):\n{result.transform}")
     margin = "" if result.margin != result.margin else f"  margin: {result.margin:.3f}"
-    print(f"valid: {result.valid}  correspondences: {len(result.scores)}  inlier ratio: {result.inlier_ratio:.3f}  "
-          f"fitness: {result.fitness:.3f}{margin}  time: {result.timings['total']:.2f} s")
+    conf = "" if result.confidence != result.confidence else f"  confidence: {result.confidence:.2f}"
+    print(f"valid: {result.valid}{conf}  correspondences: {len(result.scores)}  inlier ratio: "
+          f"{result.inlier_ratio:.3f}  fitness: {result.fitness:.3f}{margin}  time: {result.timings['total']:.2f} s")
     if not result.valid:
-        print("warning: the estimate is not reliable (too few correspondences, or a fitness / margin below the "
-              "model's calibrated thresholds)", file=sys.stderr)
+        print("warning: the estimate is not reliable (too few correspondences, or a fitness / margin / confidence "
+              "below the model's calibrated thresholds)", file=sys.stderr)
     return 0
 
 

@@ -152,7 +152,8 @@ def model_rows(cfg: Config, registrar, sample, fpfh=None) -> list[dict]:
             # what a confidence is calibrated on (psreg_jax.confidence)
             rows[-1].update(valid=bool(res.valid), fitness=float(res.fitness), chosen=res.chosen,
                             model_inlier_ratio=float(res.inlier_ratio), margin=float(res.margin),
-                            confidence=float(res.confidence), candidates=candidate_rows(cfg, res, sample))
+                            confidence=float(res.confidence), search_gain=cfg.prior.search_gain,
+                            candidates=candidate_rows(cfg, res, sample))
             continue
         sel = order[: m.samples] if m.samples else order
         corr = (res.target_points[sel], res.source_points[sel])

@@ -80,6 +80,14 @@ class GeoTransformer(nn.Module):
 def fine_matching(cfg: ModelConfig, pyramid: PyramidArrays, points_f, feats_f, ref_idx, src_idx, corr_valid,
                   alpha) -> dict[str, Any]:
     """Patches of the node correspondences -> Sinkhorn -> mutual top-k point matches -> LGR."""
+    patches = patch_assignment(cfg, pyramid, points_f, feats_f, ref_idx, src_idx, corr_valid, alpha)
+    return {**patches, **patch_registration(cfg, patches)}
+
+
+def patch_assignment(cfg: ModelConfig, pyramid: PyramidArrays, points_f, feats_f, ref_idx, src_idx, corr_valid,
+                     alpha) -> dict[str, Any]:
+    """The [P, K] point patches of P node correspondences and their Sinkhorn log-assignment
+    matching_scores [P, K + 1, K + 1] (dustbins last)."""
     knn, knn_mask = pyramid.node_knn_indices, pyramid.node_knn_masks
     ref_knn, src_knn = knn[0][ref_idx], knn[1][src_idx]  # [P, K]
     ref_kmask = knn_mask[0][ref_idx] & corr_valid[:, None]
@@ -89,8 +97,18 @@ def fine_matching(cfg: ModelConfig, pyramid: PyramidArrays, points_f, feats_f, r
     patch_scores = jnp.einsum("pkc,plc->pkl", ref_kfeat, src_kfeat) / jnp.sqrt(jnp.float32(feats_f.shape[-1]))
     log_assign = log_optimal_transport(patch_scores, ref_kmask, src_kmask, alpha, cfg.num_sinkhorn_iterations,
                                        domain=cfg.sinkhorn_domain)
+    return {
+        "ref_node_corr_knn_masks": ref_kmask, "src_node_corr_knn_masks": src_kmask,
+        "ref_node_corr_knn_points": ref_kpts, "src_node_corr_knn_points": src_kpts,
+        "patch_scores": patch_scores, "matching_scores": log_assign,
+    }
 
-    probs = jnp.exp(jax.lax.stop_gradient(log_assign[:, :-1, :-1]))
+
+def patch_registration(cfg: ModelConfig, patches: dict[str, Any]) -> dict[str, Any]:
+    """patch_assignment's outputs -> mutual top-k point correspondences [P * K * k] -> LGR's transform."""
+    ref_kmask, src_kmask = patches["ref_node_corr_knn_masks"], patches["src_node_corr_knn_masks"]
+    ref_kpts, src_kpts = patches["ref_node_corr_knn_points"], patches["src_node_corr_knn_points"]
+    probs = jnp.exp(jax.lax.stop_gradient(patches["matching_scores"][:, :-1, :-1]))
     cand, keep = mutual_topk_candidates(probs, ref_kmask, src_kmask, cfg.fine_topk, cfg.confidence_threshold,
                                         cfg.fine_mutual)
     p, k = cand.shape[0], cand.shape[1]
@@ -104,9 +122,6 @@ def fine_matching(cfg: ModelConfig, pyramid: PyramidArrays, points_f, feats_f, r
         num_refinement_steps=cfg.num_refinement_steps, max_correspondences=cfg.max_correspondences,
     )
     return {
-        "ref_node_corr_knn_masks": ref_kmask, "src_node_corr_knn_masks": src_kmask,
-        "ref_node_corr_knn_points": ref_kpts, "src_node_corr_knn_points": src_kpts,
-        "patch_scores": patch_scores, "matching_scores": log_assign,
         "ref_corr_points": corr_ref.reshape(-1, 3), "src_corr_points": corr_src.reshape(-1, 3),
         "corr_scores": corr_scores.reshape(-1), "corr_valid": keep.reshape(-1),
         "transform": transform, "valid": ok, "corr_overflow": overflow,

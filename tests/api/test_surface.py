@@ -300,3 +300,39 @@ def test_search_tie_prefers_the_smallest_motion_among_equal_fits():
     assert select_by_fitness(cands, score, tie=0.01)[0] == 0
     best, scores = select_by_fitness(cands, score)
     assert fitness_margin(cands, scores, best) == pytest.approx(0.80 - 0.77)  # the flip vs the other pose
+
+
+def test_a_search_estimate_replaces_the_first_answer_only_by_the_gain():
+    """prior.search_gain: a flip that fits a little better than the first path's answer stays out;
+    one that fits much better comes in; gain 0 is the plain fittest."""
+    from psreg_jax.confidence import select_after_search
+
+    cands = [("first prior", 0), ("first pass 1", 1), ("search", 2), ("search pass 1", 3)]
+    fit = {0: 0.50, 1: 0.62, 2: 0.60, 3: 0.66}
+    score = lambda t: fit[t]  # noqa: E731
+    assert select_after_search(cands, score, 2, 0.62)[0] == 3
+    assert select_after_search(cands, score, 2, 0.62, gain=0.05)[0] == 1  # 0.66 < 0.62 + 0.05
+    assert select_after_search(cands, score, 2, 0.62, gain=0.04)[0] == 3
+    best, scores = select_after_search(cands, score, 2, 0.55, gain=0.2)
+    assert best == 1 and scores == [0.50, 0.62, 0.60, 0.66]  # back to the fittest of the first ones
+    fit[1] = 0.70
+    assert select_after_search(cands, score, 2, 0.70, gain=0.0)[0] == 1  # a first estimate wins anyway
+
+
+def test_the_confidence_is_a_fitted_probability():
+    """fit_confidence recovers which estimates are right from (fitness, margin, inlier ratio);
+    confidence_score is NaN without weights or with a missing feature; bad shapes are named."""
+    from psreg_jax.confidence import confidence_score, fit_confidence
+
+    rng = np.random.default_rng(0)
+    feats = rng.uniform(size=(400, 3))
+    right = feats[:, 1] + feats[:, 2] + 0.1 * rng.normal(size=400) > 1.0
+    w = fit_confidence(feats, right)
+    assert w.shape == (4,) and w[2] > 1 and w[3] > 1 and abs(w[1]) < abs(w[2])  # fitness carries nothing here
+    p = np.array([confidence_score(w, *f) for f in feats])
+    assert np.all((p > 0) & (p < 1)) and np.mean((p > 0.5) == right) > 0.9
+    assert np.isnan(confidence_score((), 0.5, 0.5, 0.5)) and np.isnan(confidence_score(w, 0.5, float("nan"), 0.5))
+    with pytest.raises(ValueError, match="features"):
+        fit_confidence(feats[:, :2], right)
+    with pytest.raises(ValueError, match="both right and wrong"):
+        fit_confidence(feats, np.ones(400, bool))

@@ -319,3 +319,50 @@ def test_confidence_calibration_chooses_on_validation_rows_only(tmp_path, capsys
     test.write_text(val.read_text())
     with pytest.raises(SystemExit, match="test split"):
         calibrate_confidence.main([str(test)])
+
+
+def test_the_confidence_and_the_search_gain_are_chosen_on_validation_rows(tmp_path, capsys):
+    """--score confidence fits the logistic weights and thresholds them; --search-gain replays
+    each search's choice from its candidates and keeps the gain with the best success."""
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2] / "experiments"))
+    import calibrate_confidence
+
+    rng = np.random.default_rng(1)
+
+    def cand(name, fit, ok):
+        return {"name": name, "fitness": fit, "success": ok, "rre": 1.0 if ok else 170.0, "rte": 0.0}
+
+    lines = []
+    for i in range(120):
+        ok = bool(i % 2)
+        ir = float(np.clip(rng.normal(0.7 if ok else 0.3, 0.1), 0, 1))
+        if i % 4 < 2:  # within 45 degrees: the first answer is right, a flip fits 0.03 better
+            cands = [cand("first prior", 0.5, True), cand("first pass 1", 0.55, True), cand("search", 0.58, False)]
+            chosen_ok = False
+        else:  # any pose: the first answer is wrong, the search finds the truth, far fitter
+            cands = [cand("first prior", 0.2, False), cand("first pass 1", 0.25, False), cand("search", 0.6, True)]
+            chosen_ok = True
+        row = {"method": "m (LGR)", "success": chosen_ok, "fitness": 0.58 if chosen_ok else 0.6,
+               "margin": float(rng.uniform(0.3, 0.6)), "model_inlier_ratio": ir if chosen_ok else 0.2,
+               "candidates": cands, "search_gain": 0.0}
+        lines.append(json.dumps({"digest": "d", "pair": i, "rows": [row]}))
+    val = tmp_path / "so3" / "partial" / "furniture_val.jsonl"
+    val.parent.mkdir(parents=True)
+    val.write_text("\n".join(lines) + "\n")
+    assert calibrate_confidence.main([str(val), "--search-gain", "--json"]) == 0
+    table = json.loads(capsys.readouterr().out)
+    chosen = next(r for r in table if r["chosen"])
+    assert table[0]["search_gain"] == 0.0 and table[0]["mean"] == pytest.approx(0.5)  # what ran
+    assert 0.03 < chosen["search_gain"] <= 0.35 and chosen["mean"] == pytest.approx(1.0)
+    assert calibrate_confidence.main([str(val), "--score", "confidence", "--json"]) == 0
+    table = json.loads(capsys.readouterr().out)
+    chosen = next(r for r in table if r["chosen"])
+    assert len(chosen["confidence_weights"]) == 4 and chosen["false_accept"] <= 0.1
+    assert chosen["false_reject"] < 0.2  # the inlier ratio separates them
+    no_search = tmp_path / "near" / "partial" / "furniture_val.jsonl"
+    no_search.parent.mkdir(parents=True)
+    no_search.write_text(json.dumps({"digest": "d", "pair": 0, "rows": [
+        {"method": "m (LGR)", "success": True, "fitness": 0.5, "margin": 0.5, "model_inlier_ratio": 0.5,
+         "candidates": [cand("prior", 0.5, True)]}]}) + "\n")
+    with pytest.raises(SystemExit, match="no pose search"):
+        calibrate_confidence.main([str(no_search), "--search-gain"])

@@ -48,3 +48,26 @@ def test_a_measurement_runs_in_a_fresh_process_and_a_failure_is_named():
     assert "error" in row and "TypeError" in row["error"]
     with pytest.raises(SystemExit, match="failed in its process"):
         harness.in_process("harness:no_such_function")
+
+
+def test_a_stage_row_places_the_stage_under_its_roof():
+    """bench_stages: XLA's FLOP and byte counts of a compiled stage, the rates they imply, and the
+    roof that limits it (a GEMM is compute-bound, a streaming add memory-bound)."""
+    import jax
+    import jax.numpy as jnp
+
+    import bench_stages
+
+    peaks = {"peak_gflops": 100.0, "peak_gbs": 10.0}
+    a = jnp.ones((256, 256), jnp.float32)
+    gemm = jax.jit(lambda x: x @ x).lower(a).compile()
+    flops, nbytes = bench_stages._cost(gemm)
+    assert flops == pytest.approx(2 * 256**3, rel=0.01) and nbytes >= 2 * 256 * 256 * 4
+    row = bench_stages._row("gemm", gemm, (a,), 2, peaks, (flops, nbytes))
+    assert row["bound"] == "compute" and row["flop_per_byte"] > 10 and row["gflop"] == pytest.approx(0.034, abs=1e-3)
+    add = jax.jit(lambda x: x + 1.0).lower(a).compile()
+    row = bench_stages._row("add", add, (a,), 2, peaks, bench_stages._cost(add))
+    assert row["bound"] == "memory" and row["flop_per_byte"] < 1
+    assert row["of_roof"] == pytest.approx(row["gbs"] / peaks["peak_gbs"], rel=0.05)
+    grad = bench_stages.grad_of(lambda w, x: {"y": w * x, "n": jnp.arange(3)})(2.0, 3.0)
+    assert grad == (3.0, 2.0)  # d sum(float outputs) / d (w, x); the integer output is left out
