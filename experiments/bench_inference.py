@@ -2,12 +2,16 @@
 
     python experiments/bench_inference.py [--sizes 5000 20000 40000] [--repeats 5] [--json]
                                           [--superpoint-scan] [--allocator mimalloc system]
+                                          [--batched 1 4 8 [--batched-points 5000]]
 
 Per size (synthetic 3DMatch-like pair, ~N points per cloud): forward time per pair (median after
 compile, preprocessing excluded), compile time, XLA's peak temporary buffer size of the compiled
 forward, and the peak RSS of a fresh process that ran it. `--superpoint-scan` adds the
 transformer's temporary memory against the number of superpoints (it grows linearly: the
 N x N x D geometric embedding is never materialised, rows are processed in blocks).
+`--batched B ...`: pairs per second through the jitted function (it vmaps over the batch axis) with
+B different pairs of --batched-points in one call, against the same B pairs one call each
+(padded to the same bucket, so each pair's work is the same).
 `--allocator`: the malloc of each row's process, one row each (default mimalloc, as the entry
 points run; `system`: glibc's, which faults XLA's per-call buffers in again; psreg_jax/runtime/allocator.py).
 
@@ -57,6 +61,36 @@ def measure(points: int, repeats: int) -> dict:
     }
 
 
+def measure_batched(points: int, batches: list[int], repeats: int) -> list[dict]:
+    import jax
+
+    from psreg_jax.data.synthetic import fragment_pair
+    from psreg_jax.geometry import BucketRule, PyramidConfig, build_pair_pyramid, collate_pairs
+    from psreg_jax.geometry.pyramid import pair_bucket_sizes
+    from psreg_jax.inference import init_variables, registration_fn
+    from psreg_jax.model.geotransformer import ModelConfig
+
+    pairs = [build_pair_pyramid(*fragment_pair(points, seed=points + i)[:2], PyramidConfig()) for i in range(max(batches))]
+    sizes = pair_bucket_sizes(pairs, BucketRule(128))
+    config = ModelConfig()
+    fn = registration_fn(config)
+    one = [collate_pairs([p], sizes=sizes) for p in pairs]
+    variables = init_variables(config, one[0])
+    single = fn.lower(variables, one[0]).compile()
+    rows = []
+    for b in batches:
+        batch = collate_pairs(pairs[:b], sizes=sizes)
+        compiled = fn.lower(variables, batch).compile()
+        together = time_calls(lambda: compiled(variables, batch), repeats)
+        apart = time_calls(lambda: [jax.block_until_ready(single(variables, x)) for x in one[:b]], repeats)
+        rows.append({"points": points, "batch": b, "batched_ms": round(together.median_ms, 1),
+                     "one_at_a_time_ms": round(apart.median_ms, 1),
+                     "pairs_per_s": round(b / together.median_ms * 1e3, 2),
+                     "pairs_per_s_one_at_a_time": round(b / apart.median_ms * 1e3, 2),
+                     "gain": round(apart.median_ms / together.median_ms, 2)})
+    return rows
+
+
 def superpoint_scan(sizes=(256, 512, 1024, 2048)) -> list[dict]:
     import jax
     import jax.numpy as jnp
@@ -83,7 +117,14 @@ def main(argv=None):
     parser = bench_parser(__doc__, repeats=5, allocator=True)
     parser.add_argument("--sizes", type=int, nargs="+", default=[5000, 20000, 40000])
     parser.add_argument("--superpoint-scan", action="store_true")
+    parser.add_argument("--batched", type=int, nargs="+", metavar="B", help="pairs per call instead (e.g. 1 4 8)")
+    parser.add_argument("--batched-points", type=int, default=5000)
     args = parser.parse_args(argv)
+    if args.batched:
+        rows = in_process("bench_inference:measure_batched", args.batched_points, args.batched, args.repeats)
+        emit(rows, args.json, [("points", ""), ("batch", ""), ("batched_ms", ".0f"), ("one_at_a_time_ms", ".0f"),
+                               ("pairs_per_s", ".2f"), ("pairs_per_s_one_at_a_time", ".2f"), ("gain", ".2f")])
+        return
     rows = []
     for n in args.sizes:  # a fresh process per size, so peak RSS belongs to that size alone
         for alloc in args.allocator:

@@ -11,7 +11,9 @@ XLA formulation when it did not (`model.cpu_kernels="auto"`).
 
 The shared library is cached under $PSREG_KERNEL_CACHE (default ~/.cache/psreg_jax/kernels), one
 file per source, jaxlib version, compiler flags and CPU, so a fresh machine compiles once (~3 s).
-PSREG_KERNELS=0 turns the kernels off.
+PSREG_KERNELS=0 turns the kernels off. PSREG_KERNEL_MARCH sets the compiler's -march (default
+native; x86-64-v3 = AVX2 without AVX-512, to time the code path of such CPUs here, together with
+XLA_FLAGS=--xla_cpu_max_isa=AVX2 for XLA's own code).
 """
 
 from __future__ import annotations
@@ -38,7 +40,15 @@ from psreg_jax.kernels.reference import SHADOW_COORDINATE, linear_influence, pad
 SOURCES = tuple(pathlib.Path(__file__).with_name(n) for n in ("kpconv.cc", "max_pool.cc", "embedding_lookup.cc",
                                                                "group_norm.cc"))
 HEADERS = (pathlib.Path(__file__).with_name("common.h"),)
-FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
+FLAGS = ("-O3", "-fno-math-errno", "-std=c++17", "-shared", "-fPIC")
+
+
+def compile_flags() -> tuple[str, ...]:
+    """The compiler flags: FLAGS and -march from $PSREG_KERNEL_MARCH (default native)."""
+    march = os.environ.get("PSREG_KERNEL_MARCH", "").strip() or "native"
+    if not all(c.isalnum() or c in "-_." for c in march):
+        raise RuntimeError(f"PSREG_KERNEL_MARCH={march!r}: not an -march value (e.g. native, x86-64-v3)")
+    return (FLAGS[0], f"-march={march}", *FLAGS[1:])
 TARGETS = {"psreg_kpconv_point_weighting_forward": "PsregKpconvPointWeightingForward",
            "psreg_kpconv_point_weighting_backward": "PsregKpconvPointWeightingBackward",
            "psreg_max_pool_forward": "PsregMaxPoolForward", "psreg_max_pool_backward": "PsregMaxPoolBackward",
@@ -69,7 +79,7 @@ def _cpu_signature() -> str:
 
 def library_path() -> pathlib.Path:
     key = hashlib.sha256()
-    for part in (*(f.read_bytes() for f in (*SOURCES, *HEADERS)), jax.lib.__version__.encode(), " ".join(FLAGS).encode(),
+    for part in (*(f.read_bytes() for f in (*SOURCES, *HEADERS)), jax.lib.__version__.encode(), " ".join(compile_flags()).encode(),
                  _cpu_signature().encode()):
         key.update(part)
     return cache_dir() / f"psreg_kernels-{key.hexdigest()[:16]}.so"
@@ -83,7 +93,7 @@ def _build(path: pathlib.Path) -> None:
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
     os.close(fd)
     try:
-        cmd = [compiler, *FLAGS, f"-I{jax.ffi.include_dir()}", *map(str, SOURCES), "-o", tmp]
+        cmd = [compiler, *compile_flags(), f"-I{jax.ffi.include_dir()}", *map(str, SOURCES), "-o", tmp]
         done = subprocess.run(cmd, capture_output=True, text=True)
         if done.returncode:
             raise RuntimeError(f"{compiler} failed (exit {done.returncode}): {done.stderr.strip()[-400:]}")

@@ -104,3 +104,27 @@ def test_estimate_many_gives_what_one_pair_at_a_time_gives():
     assert first.estimate_many(ref, []) == []
     with pytest.raises(ValueError, match="needs a prior"):
         Registrar.load(model="objects").estimate_many(ref, sources)
+
+
+@pytest.mark.slow
+def test_a_wrong_pose_comes_back_invalid_with_a_low_confidence():
+    """The shipped object model's calibrated confidence: the same pair from a prior flipped by 180
+    degrees (one pass, no search: the estimate stays wrong) against one from the truth."""
+    import psreg_jax
+
+    pair = make_pair(asymmetric_object(seed=3), ModelNetProtocol(p_keep=(0.7, 0.7)), np.random.default_rng(4))
+    ref, src, gt = pair["ref_points"], pair["src_points"], np.asarray(pair["transform"], np.float64)
+    flip = np.eye(4)
+    flip[:3, :3] = Rotation.from_euler("x", 180, degrees=True).as_matrix()
+    results = {}
+    for name, prior in (("right", gt), ("flipped", gt @ flip)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            results[name] = psreg_jax.register(src, ref, prior=prior, iterations=1, pose="near")
+    right, wrong = results["right"], results["flipped"]
+    assert rotation_error_deg(right.transform[:3, :3], gt[:3, :3]) < 5.0
+    # the fixture: a wrong estimate (a failure by the protocol's RRE < 5 degrees, off the surface)
+    assert rotation_error_deg(wrong.transform[:3, :3], gt[:3, :3]) > 5.0 and wrong.fitness < 0.3
+    assert 0.0 < wrong.confidence < 0.65 and not wrong.valid, (wrong.confidence, wrong.fitness, wrong.inlier_ratio)
+    assert right.confidence > wrong.confidence
+    assert right.to_json()["confidence"] == pytest.approx(right.confidence)

@@ -216,14 +216,17 @@ def test_how_the_package_runs_its_models_and_the_pose_switch():
     from psreg_jax.api import with_pose
 
     objects = Registrar.load(model="objects")
-    assert objects.config.prior.fallback == "search" and objects.info["inference"] == ["prior.fallback=search"]
+    assert objects.config.prior.fallback == "search" and objects.info["inference"][0] == "prior.fallback=search"
+    assert objects.config.prior.search_gain == 0.12 and len(objects.config.eval.confidence_weights) == 4
+    assert objects.config.eval.min_confidence == 0.65
     near = with_pose(objects, "near")
     assert near.config.prior.fallback == "none" and near.variables is objects.variables
     assert with_pose(objects, "any") is objects and with_pose(objects, None) is objects
     with pytest.raises(ValueError, match="pose 'sideways'"):
         with_pose(objects, "sideways")
     # loaded from its file rather than by name: the config stored with the weights, unchanged
-    assert Registrar.load(shipped.SHIPPED_MODELS["objects"].path).config.prior.fallback == "none"
+    stored = Registrar.load(shipped.SHIPPED_MODELS["objects"].path).config
+    assert stored.prior.fallback == "none" and stored.eval.confidence_weights == ()
     if shipped.SHIPPED_MODELS["scans"].path.is_file():
         scans = Registrar.load(model="scans")
         assert scans.config.prior.select == "fitness" and scans.config.eval.fpfh_orient == "centroid"

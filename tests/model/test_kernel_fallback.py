@@ -58,3 +58,17 @@ def test_the_kernels_fall_back_to_xla_with_one_warning_that_says_how_to_get_them
 def test_switching_the_kernels_off_is_silent(tmp_path):
     (first, second, impl, count), _ = probe(tmp_path, PSREG_KERNELS="0")
     assert (first, impl, count) == ("False", "xla", "0")
+
+
+def test_the_kernels_march_is_a_setting_with_its_own_cached_library(tmp_path, monkeypatch):
+    """PSREG_KERNEL_MARCH (e.g. x86-64-v3, AVX2 only) builds and caches a library of its own; an
+    unusable value falls back to XLA with the warning that names it."""
+    from psreg_jax import kernels
+
+    monkeypatch.delenv("PSREG_KERNEL_MARCH", raising=False)
+    native = kernels.library_path()
+    assert "-march=native" in kernels.compile_flags()
+    monkeypatch.setenv("PSREG_KERNEL_MARCH", "x86-64-v3")
+    assert "-march=x86-64-v3" in kernels.compile_flags() and kernels.library_path() != native
+    head, message = probe(tmp_path, PSREG_KERNEL_MARCH="x86-64-v3; rm")
+    assert head[:3] == ["False", "False", "xla"] and "PSREG_KERNEL_MARCH" in message
