@@ -7,6 +7,7 @@
     python experiments/calibrate_confidence.py runs/val_objects/partial/furniture_val.jsonl [more.jsonl ...] \
         [--method "objects (LGR)"] [--score fitness|margin|confidence] [--max-false-accept 0.1] [--json]
     python experiments/calibrate_confidence.py VAL.jsonl [more.jsonl ...] --search-gain [--json]
+    python experiments/calibrate_confidence.py VAL.jsonl [more.jsonl ...] --search-policy [--json]
 
 Reads the per-pair rows an evaluation writes (OUT/partial/<split>.jsonl): each model row holds the
 fitness, margin and inlier ratio of its estimate and whether the estimate succeeded, and every
@@ -19,6 +20,12 @@ would be rejected; the choice is the smallest threshold whose false-accept rate 
 --max-false-accept. --search-gain replays each pose search's choice from its candidates for
 gains 0 .. 0.3 (a search estimate replaces the first ones only when it fits better by the gain)
 and prints the success per file and on average; the choice is the gain with the best average.
+--search-policy compares when to search and what comes back after: the fitness trigger
+(prior.fallback_below) with the fitness choice and its gain, against the confidence trigger
+(prior.search_below_confidence) with the confidence choice (prior.search_select = confidence);
+it needs evaluations that searched every pair (--set prior.fallback_below=1.0), which record the
+first answer (`first_answer`) and every candidate's inlier ratio, and --weights (the shipped
+eval.confidence_weights). The choice is the setting with the best average; ties: the smaller threshold.
 Test splits are refused: everything is chosen on validation pairs only.
 """
 
@@ -32,7 +39,8 @@ import sys
 
 import numpy as np
 
-from psreg_jax.confidence import CONFIDENCE_FEATURES, confidence_score, fit_confidence
+from psreg_jax.confidence import (CONFIDENCE_FEATURES, confidence_score, fit_confidence,
+                                  select_after_search_by_confidence)
 
 TEST_SPLIT = re.compile(r"(^|[_+])test|3DMatch|3DLoMatch", re.IGNORECASE)
 
@@ -87,6 +95,41 @@ def search_gain_table(files: dict[str, list[dict]], gains) -> list[dict]:
     return out
 
 
+def replay_policy(row: dict, trigger: str, threshold: float, select: str, weights, gain: float = 0.0) -> bool:
+    """Success of what a registration would return when it searches on trigger ('fitness': the first
+    answer's fitness below threshold; 'confidence': its confidence below threshold) and then chooses
+    by `select` ('fitness' with `gain`, or 'confidence'), from a row that searched every pair."""
+    first, cands = row["first_answer"], row["candidates"]
+    value = first["fitness"] if trigger == "fitness" else first["confidence"]
+    search = [i for i, c in enumerate(cands) if c["name"].startswith("search")]
+    if value >= threshold or not search:
+        return bool(first["success"])
+    if select == "fitness":
+        fit = [c["fitness"] for c in cands]
+        best = max(range(len(cands)), key=lambda i: (fit[i], i))
+        if best in search and fit[best] < first["fitness"] + gain:  # the fittest of the first path's
+            best = max((i for i in range(len(cands)) if i not in search), key=lambda i: (fit[i], i))
+        return bool(cands[best]["success"])
+    ts = [(c["name"], np.asarray(c["transform"], np.float64)) for c in cands]
+    best, _ = select_after_search_by_confidence(ts, [c["fitness"] for c in cands], [c["inlier_ratio"] for c in cands],
+                                                search[0], first["confidence"], weights)
+    return bool(first["success"]) if best is None else bool(cands[best]["success"])
+
+
+def search_policy_table(files: dict[str, list[dict]], weights) -> list[dict]:
+    settings = [("fitness", 0.6, "fitness", g) for g in (0.0, 0.12)]
+    settings += [("confidence", t, "confidence", 0.0) for t in (0.3, 0.4, 0.5, 0.6, 0.65, 0.7, 0.8, 0.9, 1.01)]
+    out = []
+    for trig, thr, sel, gain in settings:
+        per = {n: float(np.mean([replay_policy(r, trig, thr, sel, weights, gain) for r in rows]))
+               for n, rows in files.items()}
+        searched = float(np.mean([(r["first_answer"]["fitness"] if trig == "fitness" else r["first_answer"]["confidence"])
+                                  < thr for rows in files.values() for r in rows]))
+        out.append({"trigger": trig, "threshold": thr, "select": sel, "search_gain": gain, "success": per,
+                    "searched": searched, "mean": float(np.mean(list(per.values())))})
+    return out
+
+
 def confidence_features(rows: list[dict]) -> np.ndarray:
     """[N, 3] (fitness, margin, inlier ratio) of the rows' estimates."""
     return np.array([[r["fitness"], r["margin"], r["model_inlier_ratio"]] for r in rows], np.float64)
@@ -115,11 +158,16 @@ def main(argv=None) -> int:
     p.add_argument("--method", default=None, help="only rows of this method label (default: every model row)")
     p.add_argument("--score", choices=["fitness", "margin", "confidence"], default="fitness")
     p.add_argument("--search-gain", action="store_true", help="choose prior.search_gain instead")
+    p.add_argument("--search-policy", action="store_true",
+                   help="choose when to search and what comes back (fitness vs confidence)")
+    p.add_argument("--weights", default="", help="--search-policy: the confidence weights, 4 numbers 'w0,w1,w2,w3'")
     p.add_argument("--max-false-accept", type=float, default=0.1)
     p.add_argument("--json", action="store_true", help="print the table as a JSON list of rows")
     args = p.parse_args(argv)
     if args.search_gain:
         return search_gain_main(args)
+    if args.search_policy:
+        return search_policy_main(args)
     rows = read_rows(args.partial, args.method, "fitness" if args.score == "confidence" else args.score)
     success = np.array([bool(r["success"]) for r in rows])
     weights = None
@@ -179,6 +227,38 @@ def search_gain_main(args) -> int:
         print(f"| {r['search_gain']:.2f}{mark} | " + " | ".join(f"{r['success'][n]:.1%}" for n in names)
               + f" | {r['mean']:.1%} |")
     print(f"chosen: prior.search_gain = {best['search_gain']:.2f} (the best mean success; ties: the smaller gain)")
+    return 0
+
+
+def search_policy_main(args) -> int:
+    weights = tuple(float(x) for x in args.weights.replace("(", "").replace(")", "").split(",") if x.strip())
+    if len(weights) != 4:
+        raise SystemExit("calibrate_confidence: --search-policy needs --weights w0,w1,w2,w3 (eval.confidence_weights)")
+    files = {}
+    for path in args.partial:
+        rows = read_rows([path], args.method)
+        if not all("first_answer" in r and any(c["name"].startswith("search") for c in r["candidates"]) for r in rows):
+            raise SystemExit(f"calibrate_confidence: {path}: every pair needs the first answer and a search "
+                             f"(evaluate with --set prior.fallback=search --set prior.fallback_below=1.0)")
+        files[pathlib.Path(path).parent.parent.name + "/" + pathlib.Path(path).stem] = rows
+    table = search_policy_table(files, weights)
+    best = max(table, key=lambda r: (round(r["mean"], 9), -r["threshold"]))
+    if args.json:
+        print(json.dumps([{**r, "chosen": r is best} for r in table]))
+        return 0
+    names = list(files)
+    print("| search when | then return | " + " | ".join(f"{n} ({len(files[n])})" for n in names)
+          + " | mean | pairs searched |")
+    print("|---|---|" + "---|" * (len(names) + 2))
+    for r in table:
+        mark = " **chosen**" if r is best else ""
+        when = f"{r['trigger']} < {r['threshold']:.2f}"
+        then = "fittest" + (f" (gain {r['search_gain']:.2f})" if r["search_gain"] else "") \
+            if r["select"] == "fitness" else "most confident"
+        print(f"| {when}{mark} | {then} | " + " | ".join(f"{r['success'][n]:.1%}" for n in names)
+              + f" | {r['mean']:.1%} | {r['searched']:.0%} |")
+    print(f"chosen: search when {best['trigger']} < {best['threshold']:.2f}, return the "
+          f"{'most confident' if best['select'] == 'confidence' else 'fittest'} estimate")
     return 0
 
 

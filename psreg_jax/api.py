@@ -22,7 +22,8 @@ import jax
 import numpy as np
 
 from psreg_jax.checkpoints import CheckpointError, check_compatible, load_model
-from psreg_jax.confidence import AlignmentFitness, confidence_score, fitness_margin, select_after_search
+from psreg_jax.confidence import (AlignmentFitness, confidence_score, fitness_margin, select_after_search,
+                                  select_after_search_by_confidence)
 from psreg_jax.config import Config, apply_overrides, translate
 from psreg_jax.data.synthetic import fragment_pair
 from psreg_jax.geometry import build_pair_pyramid, collate_pairs
@@ -63,7 +64,11 @@ class Registration:
     # the probability that the estimate is right, from fitness, margin and inlier ratio (weights
     # calibrated on validation pairs: eval.confidence_weights); NaN for a model without them
     confidence: float = float("nan")
-    candidates: tuple = ()  # every estimate considered: (name, [4, 4], fitness)
+    # every estimate considered: (name, [4, 4], fitness, inlier ratio of its path's correspondences)
+    candidates: tuple = ()
+    # the first path's answer before any pose search: fitness, margin (over the first path's
+    # estimates), inlier_ratio, confidence; None for a model without prior
+    first_answer: dict | None = None
 
     def to_json(self) -> dict[str, Any]:
         return {"transform": self.transform.tolist(), "valid": bool(self.valid),
@@ -71,7 +76,7 @@ class Registration:
                 "prior_transform": None if self.prior_transform is None else self.prior_transform.tolist(),
                 "iterations": self.iterations, "timings_s": self.timings, "fitness": float(self.fitness),
                 "chosen": self.chosen, "margin": float(self.margin), "confidence": float(self.confidence),
-                "candidates": [{"name": c[0], "fitness": c[2]} for c in self.candidates],
+                "candidates": [{"name": c[0], "fitness": c[2], "inlier_ratio": c[3]} for c in self.candidates],
                 "setup": None if self.setup is None else self.setup.to_json()}
 
 
@@ -177,7 +182,7 @@ class Registrar:
                                       f"psreg_jax.geometry.grid.grid_subsample)")
         timings["preprocess"] = 0.0
         prior_transform, n, chosen = None, 1, "model"
-        candidates, scores = [], []
+        candidates, scores, irs, first = [], [], [], None
         fitness = AlignmentFitness(target, source)
         if cfg.model.needs_prior:
             t1 = time.perf_counter()
@@ -196,16 +201,29 @@ class Registrar:
             else:
                 chosen = f"pass {n}"
             first_fit = fitness(out["transform"])
-            if p.fallback == "search" and first_fit < p.fallback_below:
+            radius = cfg.model.acceptance_radius
+            irs = path_inlier_ratios(out, candidates, radius)
+            first = answer_summary(cfg.eval.confidence_weights, out, candidates, scores, first_fit, radius)
+            weights = cfg.eval.confidence_weights
+            weak = (first["confidence"] < p.search_below_confidence if p.search_below_confidence > 0
+                    else first_fit < p.fallback_below)
+            if p.fallback == "search" and weak:
                 t2 = time.perf_counter()
                 found = self.pose_search(target, source, fitness)
                 timings["search"] = time.perf_counter() - t2
                 found_out, found_candidates = self._prior_guided(target, source, found, n, True, timings)
                 search = [("search", found)] + [(f"search {name}", t) for name, t in found_candidates[1:]]
+                irs += path_inlier_ratios(found_out, search, radius)
                 every = [(f"first {name}", t) for name, t in candidates] + search
-                best, every_scores = select_after_search(every, fitness, len(candidates), first_fit,
-                                                         p.search_gain, p.search_tie)
-                chosen, t_best = every[best]
+                if p.search_select == "confidence":
+                    every_scores = scores + [fitness(t) for _, t in search]
+                    best, _ = select_after_search_by_confidence(every, every_scores, irs, len(candidates),
+                                                                first["confidence"], weights)
+                    chosen, t_best = (f"first {chosen}", out["transform"]) if best is None else every[best]
+                else:
+                    best, every_scores = select_after_search(every, fitness, len(candidates), first_fit,
+                                                             p.search_gain, p.search_tie)
+                    chosen, t_best = every[best]
                 if chosen.startswith("search"):
                     out = found_out
                 out = {**out, "transform": t_best, "valid": bool(out["valid"]) or "pass" not in chosen}
@@ -234,8 +252,9 @@ class Registrar:
                  and not conf < cfg.eval.min_confidence)
         return Registration(t, valid, ir, ref_c, src_c, np.asarray(out["corr_scores"])[m], prior_transform, n,
                             timings, fitness=fit, chosen=chosen, margin=margin, confidence=conf,
-                            candidates=tuple((name, np.asarray(ct, np.float64), float(sc))
-                                             for (name, ct), sc in zip(candidates[:-1], scores[:-1])))
+                            candidates=tuple((name, np.asarray(ct, np.float64), float(sc), float(ci))
+                                             for (name, ct), sc, ci in zip(candidates[:-1], scores[:-1], irs)),
+                            first_answer=first)
 
     def _prior_guided(self, target, source, prior_transform, n, canonical, timings):
         """n prior-guided passes from prior_transform: (the last pass's outputs in the input frame,
@@ -296,6 +315,22 @@ class Registrar:
         return plot_experts(self.variables, self.config, path, target, source, prior_transform, transform, layer)
 
 
+def path_inlier_ratios(out: dict, candidates, radius: float) -> list[float]:
+    """The inlier ratio of one path's (last pass's) correspondences under each candidate's transform."""
+    m = np.asarray(out["corr_valid"], bool)
+    ref_c, src_c = np.asarray(out["ref_corr_points"])[m], np.asarray(out["src_corr_points"])[m]
+    return [inlier_ratio(ref_c, src_c, np.asarray(t, np.float64), radius) for _, t in candidates]
+
+
+def answer_summary(weights, out: dict, candidates, scores, fit: float, radius: float) -> dict:
+    """fitness, margin (over `candidates`), inlier_ratio and confidence of a path's answer out["transform"]."""
+    t = np.asarray(out["transform"], np.float64)
+    ir = path_inlier_ratios(out, [("answer", t)], radius)[0]
+    margin = fitness_margin([*candidates, ("answer", t)], [*scores, fit], len(candidates))
+    return {"fitness": float(fit), "margin": margin, "inlier_ratio": float(ir),
+            "confidence": confidence_score(weights, fit, margin, ir), "transform": t.tolist()}
+
+
 _CACHE: dict[str, Registrar] = {}
 
 
@@ -317,7 +352,7 @@ POSES = {"any": "search", "near": "none"}  # pose= -> prior.fallback
 
 
 def with_pose(reg: Registrar, pose: str | None) -> Registrar:
-    """The registrar for clouds in any pose (pose search when the estimate fits badly) or near the
+    """The registrar for clouds in any pose (a pose search when the first estimate is weak) or near the
     right pose (the ModelNet protocol's 45 degrees: no search); None: as configured."""
     if pose is None:
         return reg
@@ -351,8 +386,8 @@ def register(source, target, *, model: str | None = None, checkpoint=None, param
     prior: 'model' (the config's prior model) | 'fpfh' | 'identity' | a [4, 4] array in input units
     (default: the config's prior.eval_source; for 'objects' its first model, 'objects_geotransformer').
     iterations: prior-guided passes (default: the config's prior.iterations).
-    pose: 'any' searches the pose when the estimate fits badly (the shipped object model's default:
-    clouds in any pose), 'near' does not (faster; the ModelNet protocol's pairs within 45 degrees).
+    pose: 'any' searches the pose when the first estimate is not confident (the shipped object model's
+    default: clouds in any pose), 'near' does not (faster; the ModelNet protocol's pairs within 45 degrees).
     The result's fitness / margin / valid say how far to trust it (`psreg_jax.confidence`).
     """
 

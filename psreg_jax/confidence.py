@@ -65,6 +65,21 @@ def select_after_search(candidates: list[tuple[str, np.ndarray]], fitness, num_f
     return best, scores
 
 
+def select_after_search_by_confidence(candidates: list[tuple[str, np.ndarray]], scores: list[float],
+                                      inlier_ratios: list[float], num_first: int, first_confidence: float,
+                                      weights) -> tuple[int | None, list[float]]:
+    """After a pose search, by confidence: candidates = the first path's num_first estimates, then the
+    search's, with their fitness `scores` and `inlier_ratios`. Index of the search estimate with the
+    highest confidence (its margin over every candidate) when that beats the first answer's
+    `first_confidence`, else None (the first answer stays); and every search estimate's confidence."""
+    confs = [confidence_score(weights, scores[i], fitness_margin(candidates, scores, i), inlier_ratios[i])
+             for i in range(num_first, len(candidates))]
+    if not confs:
+        return None, confs
+    k = max(range(len(confs)), key=lambda j: (confs[j], j))
+    return (num_first + k if confs[k] > first_confidence else None), confs
+
+
 DISTINCT_DEG = 30.0
 
 

@@ -85,10 +85,11 @@ SHIPPED_MODELS: dict[str, ShippedModel] = {
         "objects", "objects.psreg",
         "PSReg trained on real CAD shapes (furniture + robot links) in the unit sphere, 717-point crops",
         _OBJECTS,
-        # clouds in any pose: a pose search when the estimate fits badly, whose estimate replaces the
-        # first one only when it fits 0.12 better; the confidence and its threshold (false accepts
-        # <= 10 %), all chosen on furniture_val (experiments/results/any_pose.md)
-        inference=("prior.fallback=search", "prior.search_gain=0.12",
+        # clouds in any pose: the confidence and its threshold (false accepts <= 10 %); a pose search
+        # when the first answer's confidence is below that threshold, whose most confident estimate
+        # replaces the first answer only when it is more confident; all chosen on furniture_val
+        # (experiments/results/any_pose.md)
+        inference=("prior.fallback=search", "prior.search_below_confidence=0.65", "prior.search_select=confidence",
                    "eval.confidence_weights=(-2.1498, 0.1558, 2.0188, 2.4667)", "eval.min_confidence=0.65")),
     "scans": ShippedModel(
         "scans", "scans.psreg",

@@ -44,7 +44,7 @@ def build_parser():
                         "'objects' model's default), 'fpfh' (FPFH + RANSAC), 'identity', or a file holding a "
                         "4x4 matrix (.npy or text); default: the model config's prior")
     p.add_argument("--pose", choices=["any", "near"], default=None,
-                   help="any: search the pose when the estimate fits badly (the object model's default: clouds in "
+                   help="any: search the pose when the first estimate is not confident (the object model's default: clouds in "
                         "any pose); near: do not (faster; pairs already within ~45 degrees)")
     p.add_argument("--iterations", type=int, default=None,
                    help="prior-guided passes, each using the previous estimate as prior (default: config)")

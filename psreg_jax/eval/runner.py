@@ -128,8 +128,8 @@ def candidate_rows(cfg: Config, res, sample) -> list[dict]:
     """Every estimate a registration considered, with its fitness and whether it was right (what
     prior.search_gain and the confidence are chosen on)."""
     out = []
-    for name, t, fit in res.candidates:
-        out.append({"name": name, "fitness": fit, **estimate_metrics(cfg, t, sample),
+    for name, t, fit, ir in res.candidates:
+        out.append({"name": name, "fitness": fit, "inlier_ratio": ir, **estimate_metrics(cfg, t, sample),
                     "transform": np.asarray(t).tolist()})
     return out
 
@@ -154,6 +154,10 @@ def model_rows(cfg: Config, registrar, sample, fpfh=None) -> list[dict]:
                             model_inlier_ratio=float(res.inlier_ratio), margin=float(res.margin),
                             confidence=float(res.confidence), search_gain=cfg.prior.search_gain,
                             candidates=candidate_rows(cfg, res, sample))
+            if res.first_answer is not None:  # the first path's answer, before any pose search
+                f = res.first_answer
+                rows[-1]["first_answer"] = {**{k: v for k, v in f.items() if k != "transform"},
+                                            **estimate_metrics(cfg, np.asarray(f["transform"]), sample)}
             continue
         sel = order[: m.samples] if m.samples else order
         corr = (res.target_points[sel], res.source_points[sel])

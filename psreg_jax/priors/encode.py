@@ -76,6 +76,12 @@ class PriorConfig:
     # after a search: a search estimate replaces the first estimates only when its fitness beats the
     # first answer's by at least this much (else the fittest of the first estimates)
     search_gain: float = 0.0
+    # search when the first answer's confidence (eval.confidence_weights) is below this, instead of
+    # when its fitness is below fallback_below; 0 = the fitness trigger
+    search_below_confidence: float = 0.0
+    # after a search, which estimate comes back: fitness (the fittest, with search_gain) or confidence
+    # (the most confident search estimate, when it is more confident than the first answer)
+    search_select: str = "fitness"
 
     def __post_init__(self):
         w = "prior."
@@ -98,6 +104,8 @@ class PriorConfig:
         checks.choice(w + "search_group", self.search_group, ("T", "O", "I"))
         checks.fraction(w + "search_tie", self.search_tie)
         checks.fraction(w + "search_gain", self.search_gain)
+        checks.fraction(w + "search_below_confidence", self.search_below_confidence)
+        checks.choice(w + "search_select", self.search_select, ("fitness", "confidence"))
 
 
 def prior_arrays(pair, prior_transform, config: PriorConfig = PriorConfig()) -> dict:

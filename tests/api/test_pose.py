@@ -50,6 +50,13 @@ def test_the_default_register_gives_the_same_result_in_any_pose():
             warnings.simplefilter("ignore")
             r = psreg_jax.register(src @ turn.T, ref)
         assert r.setup.model == "objects" and r.valid, (r.chosen, r.fitness)
+        # what the search decided on: the first answer's confidence, every estimate's inlier ratio
+        assert set(r.first_answer) >= {"fitness", "margin", "inlier_ratio", "confidence"}
+        if r.first_answer["confidence"] >= 0.65:
+            assert not r.chosen.startswith("search") and r.transform is not None
+        else:
+            assert any(name.startswith("search") for name, *_ in r.candidates)
+        assert all(0.0 <= c[3] <= 1.0 for c in r.candidates) and "inlier_ratio" in r.to_json()["candidates"][0]
         estimates.append(_relative(r, turn))
     for t in estimates:
         assert rotation_error_deg(t[:3, :3], gt[:3, :3]) < 5.0

@@ -1,5 +1,6 @@
 """The front door: psreg_jax.register, the Registrar, exports, and the command line."""
 
+import dataclasses
 import json
 import pathlib
 import subprocess
@@ -317,6 +318,37 @@ def test_a_search_estimate_replaces_the_first_answer_only_by_the_gain():
     assert best == 1 and scores == [0.50, 0.62, 0.60, 0.66]  # back to the fittest of the first ones
     fit[1] = 0.70
     assert select_after_search(cands, score, 2, 0.70, gain=0.0)[0] == 1  # a first estimate wins anyway
+
+
+def test_after_a_search_the_most_confident_estimate_comes_back():
+    """prior.search_select = confidence: a search estimate replaces the first answer only when it is
+    more confident (its margin over every candidate: a flip that fits as well as another pose gets
+    a low one); a config that asks for it without confidence weights is refused."""
+    from scipy.spatial.transform import Rotation
+
+    from psreg_jax.confidence import confidence_score, select_after_search_by_confidence
+    from psreg_jax.config import ConfigError
+
+    def turn(deg):
+        t = np.eye(4)
+        t[:3, :3] = Rotation.from_euler("z", deg, degrees=True).as_matrix()
+        return t
+
+    w = (-2.1498, 0.1558, 2.0188, 2.4667)
+    cands = [("first prior", turn(0)), ("first pass 1", turn(2)), ("search", turn(178)), ("search pass 1", turn(179))]
+    fits, irs = [0.55, 0.60, 0.62, 0.63], [0.10, 0.60, 0.25, 0.30]
+    first = confidence_score(w, 0.60, 0.60 - 0.0, 0.60)  # the first answer, before the search saw any flip
+    best, confs = select_after_search_by_confidence(cands, fits, irs, 2, first, w)
+    assert best is None and len(confs) == 2 and max(confs) < first  # a flip fitting a bit better stays out
+    irs = [0.10, 0.20, 0.70, 0.75]  # the search found many agreeing correspondences
+    best, confs = select_after_search_by_confidence(cands, fits, irs, 2, confidence_score(w, 0.6, 0.6, 0.2), w)
+    assert best == 3 and confs[1] == max(confs)
+    assert select_after_search_by_confidence(cands[:2], fits[:2], irs[:2], 2, 0.5, w) == (None, [])
+    cfg = translate(load_config_file("configs/objects.py"))
+    with pytest.raises(ConfigError, match="confidence_weights"):
+        dataclasses.replace(cfg, prior=dataclasses.replace(cfg.prior, search_select="confidence"))
+    with pytest.raises(ConfigError, match="search_below_confidence"):
+        dataclasses.replace(cfg, prior=dataclasses.replace(cfg.prior, search_below_confidence=0.5))
 
 
 def test_the_confidence_is_a_fitted_probability():

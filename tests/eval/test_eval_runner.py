@@ -366,3 +366,52 @@ def test_the_confidence_and_the_search_gain_are_chosen_on_validation_rows(tmp_pa
          "candidates": [cand("prior", 0.5, True)]}]}) + "\n")
     with pytest.raises(SystemExit, match="no pose search"):
         calibrate_confidence.main([str(no_search), "--search-gain"])
+
+
+def test_the_search_policy_is_replayed_from_rows_that_searched_every_pair(tmp_path, capsys):
+    """--search-policy: on rows whose first answer and every candidate (transform, fitness, inlier
+    ratio) were recorded, the confidence trigger and choice keep a right, confident first answer
+    that a flip out-fits, and still take the search's answer when the first one is wrong."""
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2] / "experiments"))
+    import calibrate_confidence
+    from psreg_jax.confidence import confidence_score
+
+    w = (-2.1498, 0.1558, 2.0188, 2.4667)
+    flip = np.diag([-1.0, -1.0, 1.0, 1.0]).tolist()
+    eye = np.eye(4).tolist()
+
+    def cand(name, t, fit, ir, ok):
+        return {"name": name, "transform": t, "fitness": fit, "inlier_ratio": ir, "success": ok}
+
+    lines = []
+    for i in range(40):
+        if i % 2:  # right and confident; a flip fits 0.05 better
+            first = {"fitness": 0.58, "margin": 0.58, "inlier_ratio": 0.7, "success": True}
+            cands = [cand("first prior", eye, 0.55, 0.6, True), cand("first pass 1", eye, 0.58, 0.7, True),
+                     cand("search", flip, 0.65, 0.3, False)]
+        else:  # wrong; the search finds the truth
+            first = {"fitness": 0.3, "margin": 0.3, "inlier_ratio": 0.1, "success": False}
+            cands = [cand("first prior", flip, 0.25, 0.1, False), cand("first pass 1", flip, 0.3, 0.1, False),
+                     cand("search", eye, 0.7, 0.6, True)]
+        first["confidence"] = confidence_score(w, first["fitness"], first["margin"], first["inlier_ratio"])
+        row = {"method": "m (LGR)", "success": True, "fitness": 0.6, "first_answer": first, "candidates": cands}
+        lines.append(json.dumps({"digest": "d", "pair": i, "rows": [row]}))
+    val = tmp_path / "m45" / "partial" / "furniture_val.jsonl"
+    val.parent.mkdir(parents=True)
+    val.write_text("\n".join(lines) + "\n")
+    assert calibrate_confidence.main([str(val), "--search-policy", "--weights=" + ",".join(map(str, w)), "--json"]) == 0
+    table = json.loads(capsys.readouterr().out)
+    by = {(r["trigger"], r["threshold"], r["search_gain"]): r for r in table}
+    assert by[("fitness", 0.6, 0.0)]["mean"] == pytest.approx(0.5)  # the flip wins on fitness
+    assert by[("fitness", 0.6, 0.12)]["mean"] == pytest.approx(1.0)
+    assert by[("confidence", 1.01, 0.0)]["mean"] == pytest.approx(1.0)  # the first answer is more confident
+    chosen = next(r for r in table if r["chosen"])
+    assert chosen["mean"] == pytest.approx(1.0) and chosen["searched"] <= 1.0
+    with pytest.raises(SystemExit, match="--weights"):
+        calibrate_confidence.main([str(val), "--search-policy"])
+    plain = tmp_path / "plain" / "partial" / "furniture_val.jsonl"
+    plain.parent.mkdir(parents=True)
+    plain.write_text(json.dumps({"digest": "d", "pair": 0, "rows": [{"method": "m (LGR)", "success": True, "fitness": 0.5,
+                                                                     "candidates": []}]}) + "\n")
+    with pytest.raises(SystemExit, match="first answer and a search"):
+        calibrate_confidence.main([str(plain), "--search-policy", "--weights=1,1,1,1"])
