@@ -1,5 +1,6 @@
 """Collate object evaluations (psreg_jax.evaluate's results.json) into one markdown table, with
-how often a wrong estimate was still reported valid.
+how many wrong estimates were still reported valid (of the wrong ones) and the share of right ones
+among the valid.
 
     python experiments/pose_tables.py "LABEL=DIR[:METHOD=NAME;...]" ... [--splits a,b] [--json]
 
@@ -35,11 +36,16 @@ def rows_of(label, folder, renames, splits):
             if renames is not None and method not in renames:
                 continue
             pairs = [p for p in entry["pairs"] if p["method"] == method]
-            wrong_valid = [p for p in pairs if "valid" in p and not p["success"]]
+            judged = [p for p in pairs if "valid" in p]
+            wrong = [p for p in judged if not p["success"]]
+            valid = [p for p in judged if p["valid"]]
             out.append({"group": label, "split": split, "method": renames[method] if renames else method,
                         "pairs": s["pairs"], "rre_median": s["rre_median"], "rre_mean": s["rre_mean"],
                         "rte_median": s["rte_median"], "cd": s["cd_mean"], "success": s["success_rate"],
-                        "wrong_valid": (float(np.mean([p["valid"] for p in wrong_valid])) if wrong_valid else None),
+                        "wrong_valid": (float(np.mean([p["valid"] for p in wrong])) if wrong else None),
+                        "wrong_valid_count": sum(bool(p["valid"]) for p in wrong) if judged else None,
+                        "wrong_count": len(wrong) if judged else None,
+                        "right_among_valid": (float(np.mean([p["success"] for p in valid])) if valid else None),
                         "s_per_pair": s["time_s_mean"]})
     return out
 
@@ -56,12 +62,13 @@ def main(argv=None) -> int:
         print(json.dumps(rows))
         return 0
     print("| setting | split (pairs) | method | RRE median (deg) | RRE mean | RTE median | CD | success | "
-          "wrong but valid | s/pair |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "wrong but valid | right among valid | s/pair |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        wv = "-" if r["wrong_valid"] is None else f"{r['wrong_valid']:.0%}"
+        wv = "-" if r["wrong_count"] is None else f"{r['wrong_valid_count']} / {r['wrong_count']}"
+        rv = "-" if r["right_among_valid"] is None else f"{r['right_among_valid']:.1%}"
         print(f"| {r['group']} | {r['split']} ({r['pairs']}) | {r['method']} | {r['rre_median']:.2f} | "
-              f"{r['rre_mean']:.2f} | {r['rte_median']:.4f} | {r['cd']:.5f} | {r['success']:.1%} | {wv} | "
+              f"{r['rre_mean']:.2f} | {r['rte_median']:.4f} | {r['cd']:.5f} | {r['success']:.1%} | {wv} | {rv} | "
               f"{r['s_per_pair']:.2f} |")
     return 0
 

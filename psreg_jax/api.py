@@ -23,7 +23,7 @@ import numpy as np
 
 from psreg_jax.checkpoints import CheckpointError, check_compatible, load_model
 from psreg_jax.confidence import (AlignmentFitness, confidence_score, fitness_margin, select_after_search,
-                                  select_after_search_by_confidence)
+                                  select_after_search_by_agreement, select_after_search_by_confidence)
 from psreg_jax.config import Config, apply_overrides, translate
 from psreg_jax.data.synthetic import fragment_pair
 from psreg_jax.geometry import build_pair_pyramid, collate_pairs
@@ -31,7 +31,7 @@ from psreg_jax.inference import init_variables, register_batch
 from psreg_jax.input_setup import choose_input_setup, choose_model
 from psreg_jax.io import PointCloudError, check_points, load_points, scale_warning
 from psreg_jax.metrics import inlier_ratio
-from psreg_jax.pose_search import estimate_many, pose_search
+from psreg_jax.pose_search import estimate_many, pose_search, pose_search_seeds
 from psreg_jax.priors.encode import prior_arrays
 from psreg_jax.priors.sources import ModelPrior, iterative_registration, make_prior_source
 from psreg_jax.routing import plot_experts
@@ -57,8 +57,9 @@ class Registration:
     timings: dict[str, float]
     fitness: float = float("nan")  # fraction of source points on the target surface under `transform`
     chosen: str = ""  # which estimate `transform` is: "pass k", "prior" (prior.select = fitness), "model"
-    # the fitness minus that of the fittest other estimate considered that is a different pose (> 30 deg
-    # away); near 0 when another pose fits as well (a symmetric shape); the fitness itself when none is
+    # the fitness minus that of the fittest other estimate that is a different pose (> 30 deg away), of
+    # the first path's and (a search estimate) its seed path's; near 0 when another pose fits as well (a
+    # symmetric shape); the fitness itself when none is
     margin: float = float("nan")
     setup: Any = None  # psreg_jax.input_setup.InputSetup: the model, unit and voxel chosen (register())
     # the probability that the estimate is right, from fitness, margin and inlier ratio (weights
@@ -183,6 +184,7 @@ class Registrar:
         timings["preprocess"] = 0.0
         prior_transform, n, chosen = None, 1, "model"
         candidates, scores, irs, first = [], [], [], None
+        paths, own = [], 0  # each candidate's path (0: the first one, j: the search's j-th seed's); the answer's
         fitness = AlignmentFitness(target, source)
         if cfg.model.needs_prior:
             t1 = time.perf_counter()
@@ -191,6 +193,7 @@ class Registrar:
             n = iterations or cfg.prior.iterations
             t1 = time.perf_counter()
             out, candidates = self._prior_guided(target, source, prior_transform, n, cfg.prior.canonical, timings)
+            paths = [0] * len(candidates)
             p = cfg.prior
             scores = [fitness(t) for _, t in candidates]
             # the first path's answer: the last pass's, or (select = fitness) the fittest estimate's
@@ -209,23 +212,34 @@ class Registrar:
                     else first_fit < p.fallback_below)
             if p.fallback == "search" and weak:
                 t2 = time.perf_counter()
-                found = self.pose_search(target, source, fitness)
+                seeds = pose_search_seeds(self, target, source, fitness, p.search_seeds)
                 timings["search"] = time.perf_counter() - t2
-                found_out, found_candidates = self._prior_guided(target, source, found, n, True, timings)
-                search = [("search", found)] + [(f"search {name}", t) for name, t in found_candidates[1:]]
-                irs += path_inlier_ratios(found_out, search, radius)
+                search, path_outs = [], []
+                for j, seed in enumerate(seeds):
+                    found_out, found_candidates = self._prior_guided(target, source, seed, n, True, timings)
+                    tag = "search" if j == 0 else f"search seed {j + 1}"
+                    path = [(tag, seed)] + [(f"{tag} {name}", t) for name, t in found_candidates[1:]]
+                    irs += path_inlier_ratios(found_out, path, radius)
+                    search += path
+                    path_outs += [found_out] * len(path)
+                    paths += [j + 1] * len(path)
                 every = [(f"first {name}", t) for name, t in candidates] + search
-                if p.search_select == "confidence":
+                if p.search_select in ("confidence", "agreement"):
                     every_scores = scores + [fitness(t) for _, t in search]
-                    best, _ = select_after_search_by_confidence(every, every_scores, irs, len(candidates),
-                                                                first["confidence"], weights)
+                    if p.search_select == "confidence":
+                        best, _ = select_after_search_by_confidence(every, every_scores, irs, len(candidates),
+                                                                    first["confidence"], weights)
+                    else:
+                        best, _ = select_after_search_by_agreement(every, every_scores, irs, paths,
+                                                                   first["confidence"], weights)
                     chosen, t_best = (f"first {chosen}", out["transform"]) if best is None else every[best]
                 else:
                     best, every_scores = select_after_search(every, fitness, len(candidates), first_fit,
                                                              p.search_gain, p.search_tie)
                     chosen, t_best = every[best]
                 if chosen.startswith("search"):
-                    out = found_out
+                    out = path_outs[best - len(candidates)]
+                    own = paths[best]
                 out = {**out, "transform": t_best, "valid": bool(out["valid"]) or "pass" not in chosen}
                 candidates, scores = every, every_scores
             timings["model"] = time.perf_counter() - t1 - timings.get("search", 0.0) - timings["preprocess"]
@@ -243,17 +257,19 @@ class Registrar:
         t = np.asarray(out["transform"], np.float64)
         ir = inlier_ratio(ref_c, src_c, t, cfg.model.acceptance_radius)
         fit = fitness(t)
-        # every estimate considered, the returned one included: the margin over a different pose
-        candidates = [*candidates, ("returned", t)]
-        scores = [*scores, fit]
-        margin = fitness_margin(candidates, scores, len(candidates) - 1)
+        # the margin over a different pose: of the first path's estimates and those of the path the
+        # answer came from (what the confidence was fitted on; other seeds' flips would make every
+        # answer of a symmetric shape ambiguous)
+        near = [i for i, j in enumerate(paths) if j in (0, own)]
+        margin = fitness_margin([*(candidates[i] for i in near), ("returned", t)], [*(scores[i] for i in near), fit],
+                                len(near))
         conf = confidence_score(cfg.eval.confidence_weights, fit, margin, ir)
         valid = (bool(out["valid"]) and fit >= cfg.eval.min_fitness and not margin < cfg.eval.min_margin
                  and not conf < cfg.eval.min_confidence)
         return Registration(t, valid, ir, ref_c, src_c, np.asarray(out["corr_scores"])[m], prior_transform, n,
                             timings, fitness=fit, chosen=chosen, margin=margin, confidence=conf,
                             candidates=tuple((name, np.asarray(ct, np.float64), float(sc), float(ci))
-                                             for (name, ct), sc, ci in zip(candidates[:-1], scores[:-1], irs)),
+                                             for (name, ct), sc, ci in zip(candidates, scores, irs)),
                             first_answer=first)
 
     def _prior_guided(self, target, source, prior_transform, n, canonical, timings):

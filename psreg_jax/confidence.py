@@ -80,6 +80,26 @@ def select_after_search_by_confidence(candidates: list[tuple[str, np.ndarray]], 
     return (num_first + k if confs[k] > first_confidence else None), confs
 
 
+def select_after_search_by_agreement(candidates: list[tuple[str, np.ndarray]], scores: list[float],
+                                     inlier_ratios: list[float], paths: list[int], first_confidence: float,
+                                     weights) -> tuple[int | None, float]:
+    """After a pose search that ran the passes from several seeds: candidates (name, transform) with
+    their fitness `scores`, `inlier_ratios` (under their own path's correspondences) and `paths`
+    (0: the first path's, j > 0: the j-th seed's). The search estimate its path's correspondences
+    agree with most (ties: the later one): unlike the fitness or a margin, that tells the right seed
+    of a symmetric shape from its flips, whose matches rarely agree. It replaces the first answer only
+    when it is more confident than `first_confidence` (its margin over the first path's estimates and
+    its own path's). Returns (its index or None, its confidence)."""
+    search = [i for i, j in enumerate(paths) if j > 0]
+    if not search:
+        return None, float("nan")
+    k = max(search, key=lambda i: (inlier_ratios[i], i))
+    near = [i for i, j in enumerate(paths) if j in (0, paths[k])]
+    margin = fitness_margin([candidates[i] for i in near], [scores[i] for i in near], near.index(k))
+    conf = confidence_score(weights, scores[k], margin, inlier_ratios[k])
+    return (k if conf > first_confidence else None), conf
+
+
 DISTINCT_DEG = 30.0
 
 

@@ -1,5 +1,6 @@
 """Clouds in any pose: the first model run on the source turned by every rotation of a group, and
-FPFH + RANSAC with pose-independent normals, the fittest of them kept (`prior.fallback = 'search'`).
+FPFH + RANSAC with pose-independent normals, the fittest of them kept (`prior.fallback = 'search'`),
+or the fittest few distinct poses as seeds for the passes (`prior.search_seeds`).
 
 `estimate_many` is the batched part: one target, many sources, one compiled shape.
 """
@@ -9,19 +10,49 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from psreg_jax.confidence import AlignmentFitness, select_by_fitness
+from psreg_jax.confidence import DISTINCT_DEG, AlignmentFitness, select_by_fitness
 from psreg_jax.geometry import PairPyramid, collate_pairs
 from psreg_jax.geometry.pyramid import build_cloud_pyramid, pair_bucket_sizes
 from psreg_jax.inference import register_batch
 from psreg_jax.io import check_points
+from psreg_jax.metrics import rotation_error_deg
 from psreg_jax.priors.sources import FPFHRansacPrior, ModelPrior
 
 
 def pose_search(registrar, target: np.ndarray, source: np.ndarray, fitness=None) -> np.ndarray:
     """[4, 4]: the best, by fitness, of FPFH + RANSAC with pose-independent normals and the prior
     model (registrar.config.prior.model_checkpoint) run on the source turned by each rotation of
-    prior.search_group (any input pose lands within ~60 degrees of one of the cube group's 24),
+    prior.search_group (any input pose lands within ~63 degrees of one of the cube group's 24, within
+    ~45, the training range, of one of the icosahedral group's 60),
     each composed back. registrar: an `api.Registrar`; target [N, 3], source [M, 3]."""
+    return pose_search_seeds(registrar, target, source, fitness, 1)[0]
+
+
+def pose_search_seeds(registrar, target: np.ndarray, source: np.ndarray, fitness=None, k: int = 1) -> list[np.ndarray]:
+    """Up to k [4, 4] seeds of `pose_search`, fittest first, each a different pose
+    (`distinct_fittest`): a symmetric shape's flips are separate seeds."""
+    candidates, scores = search_candidates(registrar, target, source, fitness)
+    return [candidates[i][1] for i in distinct_fittest([t for _, t in candidates], scores, k)]
+
+
+def distinct_fittest(transforms: list[np.ndarray], scores: list[float], k: int,
+                     distinct_deg: float = DISTINCT_DEG) -> list[int]:
+    """Indices of up to k of `transforms` [4, 4], highest score first (ties: the later one), each
+    rotated more than distinct_deg away from every one before it."""
+    order = sorted(range(len(transforms)), key=lambda i: (-scores[i], -i))
+    kept: list[int] = []
+    for i in order:
+        r = transforms[i][:3, :3]
+        if all(rotation_error_deg(r, transforms[j][:3, :3]) > distinct_deg for j in kept):
+            kept.append(i)
+        if len(kept) == k:
+            break
+    return kept
+
+
+def search_candidates(registrar, target: np.ndarray, source: np.ndarray, fitness=None):
+    """([(name, [4, 4])], their fitness): FPFH + RANSAC with pose-independent normals, then the
+    prior model on the source turned by each rotation of prior.search_group, composed back."""
     cfg = registrar.config
     fitness = fitness or AlignmentFitness(target, source)
     e = cfg.eval
@@ -36,8 +67,8 @@ def pose_search(registrar, target: np.ndarray, source: np.ndarray, fitness=None)
             turn = np.eye(4)
             turn[:3, :3] = r
             candidates.append((f"rotation {k}", t @ turn))
-    best, _ = select_by_fitness(candidates, fitness)
-    return candidates[best][1]
+    _, scores = select_by_fitness(candidates, fitness)
+    return candidates, scores
 
 
 def estimate_many(variables, cfg, target: np.ndarray, sources: list[np.ndarray], batch_size: int = 8) -> list[np.ndarray]:

@@ -86,10 +86,12 @@ SHIPPED_MODELS: dict[str, ShippedModel] = {
         "PSReg trained on real CAD shapes (furniture + robot links) in the unit sphere, 717-point crops",
         _OBJECTS,
         # clouds in any pose: the confidence and its threshold (false accepts <= 10 %); a pose search
-        # when the first answer's confidence is below that threshold, whose most confident estimate
-        # replaces the first answer only when it is more confident; all chosen on furniture_val
-        # (experiments/results/any_pose.md)
-        inference=("prior.fallback=search", "prior.search_below_confidence=0.65", "prior.search_select=confidence",
+        # over the icosahedral group's 60 rotations when the first answer's confidence is below that
+        # threshold, the passes run from its 8 fittest distinct seeds, and the search estimate its
+        # correspondences agree with most replaces the first answer when it is more confident; all
+        # chosen on furniture_val (experiments/results/any_pose.md)
+        inference=("prior.fallback=search", "prior.search_below_confidence=0.65", "prior.search_group=I",
+                   "prior.search_seeds=8", "prior.search_select=agreement",
                    "eval.confidence_weights=(-2.1498, 0.1558, 2.0188, 2.4667)", "eval.min_confidence=0.65")),
     "scans": ShippedModel(
         "scans", "scans.psreg",

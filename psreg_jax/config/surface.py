@@ -49,8 +49,9 @@ class Config:
                         f"must divide model.num_experts = {moe.num_experts} of a MoE model" if moe.enabled
                         else "needs a MoE model (model.moe = 'vanilla' or 'prior')")
         p = self.prior
-        if (p.search_select == "confidence" or p.search_below_confidence > 0) and not self.eval.confidence_weights:
-            raise ConfigError("prior.search_select = 'confidence' and prior.search_below_confidence need a "
+        if (p.search_select in ("confidence", "agreement") or p.search_below_confidence > 0) \
+                and not self.eval.confidence_weights:
+            raise ConfigError(f"prior.search_select = {p.search_select!r} and prior.search_below_confidence need a "
                               "calibrated confidence: set eval.confidence_weights (experiments/calibrate_confidence.py)")
         if self.model.geometry != self.pyramid:
             raise ConfigError("model.geometry must be the config's pyramid (build configs with translate())")

@@ -79,9 +79,14 @@ class PriorConfig:
     # search when the first answer's confidence (eval.confidence_weights) is below this, instead of
     # when its fitness is below fallback_below; 0 = the fitness trigger
     search_below_confidence: float = 0.0
-    # after a search, which estimate comes back: fitness (the fittest, with search_gain) or confidence
-    # (the most confident search estimate, when it is more confident than the first answer)
+    # after a search, which estimate comes back: fitness (the fittest, with search_gain), confidence
+    # (the most confident search estimate, when it is more confident than the first answer) or
+    # agreement (the search estimate its own path's correspondences agree with most, when it is
+    # more confident than the first answer)
     search_select: str = "fitness"
+    # a search runs the passes from this many of its fittest seeds (distinct poses, more than 30
+    # degrees apart), each in its own frame; every estimate of every seed competes in the choice
+    search_seeds: int = 1
 
     def __post_init__(self):
         w = "prior."
@@ -105,7 +110,8 @@ class PriorConfig:
         checks.fraction(w + "search_tie", self.search_tie)
         checks.fraction(w + "search_gain", self.search_gain)
         checks.fraction(w + "search_below_confidence", self.search_below_confidence)
-        checks.choice(w + "search_select", self.search_select, ("fitness", "confidence"))
+        checks.choice(w + "search_select", self.search_select, ("fitness", "confidence", "agreement"))
+        checks.integer_at_least(w + "search_seeds", self.search_seeds, 1)
 
 
 def prior_arrays(pair, prior_transform, config: PriorConfig = PriorConfig()) -> dict:

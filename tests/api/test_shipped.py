@@ -217,7 +217,8 @@ def test_how_the_package_runs_its_models_and_the_pose_switch():
 
     objects = Registrar.load(model="objects")
     assert objects.config.prior.fallback == "search" and objects.info["inference"][0] == "prior.fallback=search"
-    assert objects.config.prior.search_select == "confidence" and objects.config.prior.search_below_confidence == 0.65
+    assert objects.config.prior.search_select == "agreement" and objects.config.prior.search_below_confidence == 0.65
+    assert objects.config.prior.search_seeds == 8 and objects.config.prior.search_group == "I"
     assert len(objects.config.eval.confidence_weights) == 4
     assert objects.config.eval.min_confidence == 0.65
     near = with_pose(objects, "near")

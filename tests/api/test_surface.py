@@ -351,6 +351,46 @@ def test_after_a_search_the_most_confident_estimate_comes_back():
         dataclasses.replace(cfg, prior=dataclasses.replace(cfg.prior, search_below_confidence=0.5))
 
 
+def test_the_search_seeds_are_distinct_poses_and_the_most_agreed_with_estimate_comes_back():
+    """prior.search_seeds: the fittest poses more than 30 degrees apart (a near-duplicate of a fitter
+    seed is skipped); prior.search_select = agreement: the search estimate whose own path's
+    correspondences agree with it most, only when it is more confident than the first answer (its
+    margin over the first path's estimates and its own path's: another seed's flip does not count)."""
+    from scipy.spatial.transform import Rotation
+
+    from psreg_jax.confidence import confidence_score, select_after_search_by_agreement
+    from psreg_jax.config import ConfigError
+    from psreg_jax.pose_search import distinct_fittest
+
+    def turn(deg):
+        t = np.eye(4)
+        t[:3, :3] = Rotation.from_euler("z", deg, degrees=True).as_matrix()
+        return t
+
+    poses = [turn(0), turn(10), turn(180), turn(90), turn(95), turn(-170)]
+    scores = [0.50, 0.70, 0.69, 0.30, 0.31, 0.69]
+    assert distinct_fittest(poses, scores, 3) == [1, 5, 4]  # ties: the later; 180 is 10 degrees from -170
+    assert distinct_fittest(poses, scores, 10) == [1, 5, 4]
+    assert distinct_fittest(poses, scores, 1) == [1]
+    assert distinct_fittest(poses, scores, 10, distinct_deg=4.0) == [1, 5, 2, 0, 4, 3]
+
+    w = (-2.1498, 0.1558, 2.0188, 2.4667)
+    cands = [(n, turn(d)) for n, d in (("first prior", 90), ("first pass 1", 92), ("search", 178),
+                                        ("search pass 1", 179), ("search seed 2", 1), ("search seed 2 pass 1", 0.5))]
+    fits, irs, paths = [0.40, 0.45, 0.62, 0.63, 0.58, 0.61], [0.1, 0.2, 0.3, 0.35, 0.5, 0.75], [0, 0, 1, 1, 2, 2]
+    best, conf = select_after_search_by_agreement(cands, fits, irs, paths, 0.2, w)
+    # the second seed's last pass: its margin over the first path (90 degrees away), not over the flips
+    assert best == 5 and conf == pytest.approx(confidence_score(w, 0.61, 0.61 - 0.45, 0.75))
+    assert select_after_search_by_agreement(cands, fits, irs, paths, 0.99, w)[0] is None  # the first answer stays
+    assert select_after_search_by_agreement(cands[:2], fits[:2], irs[:2], paths[:2], 0.2, w)[0] is None
+    cfg = translate(load_config_file("configs/objects.py"))
+    with pytest.raises(ConfigError, match="confidence_weights"):
+        dataclasses.replace(cfg, prior=dataclasses.replace(cfg.prior, search_select="agreement"))
+    assert dataclasses.replace(cfg.prior, search_select="agreement", search_seeds=4).search_seeds == 4
+    with pytest.raises(ConfigError, match="search_seeds"):
+        dataclasses.replace(cfg.prior, search_seeds=0)
+
+
 def test_the_confidence_is_a_fitted_probability():
     """fit_confidence recovers which estimates are right from (fitness, margin, inlier ratio);
     confidence_score is NaN without weights or with a missing feature; bad shapes are named."""

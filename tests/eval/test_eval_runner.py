@@ -415,3 +415,44 @@ def test_the_search_policy_is_replayed_from_rows_that_searched_every_pair(tmp_pa
                                                                      "candidates": []}]}) + "\n")
     with pytest.raises(SystemExit, match="first answer and a search"):
         calibrate_confidence.main([str(plain), "--search-policy", "--weights=1,1,1,1"])
+
+
+def test_more_seeds_and_the_agreement_choice_are_replayed_from_the_rows(tmp_path, capsys):
+    """--search-policy on rows whose search ran the passes from two seeds: with one seed (the
+    fittest, a flip) the pair fails; with two, the agreement choice (prior.search_select =
+    agreement) takes the second seed's estimate, which its correspondences agree with."""
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2] / "experiments"))
+    import calibrate_confidence
+    from psreg_jax.confidence import confidence_score
+
+    w = (-2.1498, 0.1558, 2.0188, 2.4667)
+    flip, eye = np.diag([-1.0, -1.0, 1.0, 1.0]).tolist(), np.eye(4).tolist()
+    quarter = [[0.0, -1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+
+    def cand(name, t, fit, ir, ok):
+        return {"name": name, "transform": t, "fitness": fit, "inlier_ratio": ir, "success": ok}
+
+    first = {"fitness": 0.3, "margin": 0.3, "inlier_ratio": 0.1, "success": False}
+    first["confidence"] = confidence_score(w, 0.3, 0.3, 0.1)
+    cands = [cand("first prior", quarter, 0.25, 0.1, False), cand("first pass 1", quarter, 0.3, 0.1, False),
+             cand("search", flip, 0.72, 0.2, False), cand("search pass 1", flip, 0.74, 0.25, False),
+             cand("search seed 2", eye, 0.6, 0.5, True), cand("search seed 2 pass 1", eye, 0.7, 0.8, True)]
+    row = {"method": "m (LGR)", "success": False, "fitness": 0.74, "first_answer": first, "candidates": cands}
+    lost = {**row, "candidates": [{**c, "success": False} for c in cands]}  # no seed is right
+    val = tmp_path / "so3" / "partial" / "furniture_val.jsonl"
+    val.parent.mkdir(parents=True)
+    val.write_text("".join(json.dumps({"digest": "d", "pair": i, "rows": [r]}) + "\n" for i, r in enumerate([row, lost])))
+    assert calibrate_confidence.main([str(val), "--search-policy", "--weights=" + ",".join(map(str, w)), "--json",
+                                      "--refit"]) == 0
+    table = json.loads(capsys.readouterr().out)
+    by = {(r["select"], r["seeds"], r["threshold"]): r["mean"] for r in table}
+    assert by[("confidence", 1, 1.01)] == 0.0 and by[("agreement", 1, 1.01)] == 0.0
+    assert by[("agreement", 2, 1.01)] == 0.5
+    chosen = next(r for r in table if r["chosen"])
+    assert chosen["mean"] == 0.5 and chosen["seeds"] == 2 and chosen["wrong_valid"][1] == 1
+    # the confidence refitted on what that setting returns: the right answer scores above the wrong one
+    refit = chosen["refit"]
+    assert len(refit["confidence_weights"]) == 4 and refit["estimates"] == 2
+    assert refit["chosen"]["false_accept"] <= 0.1
+    assert calibrate_confidence.search_seed("search seed 12 pass 3") == 12
+    assert calibrate_confidence.search_seed("search pass 1") == 1 and calibrate_confidence.search_seed("first prior") == 0
