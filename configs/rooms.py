@@ -3,11 +3,12 @@
 
     first   the first model: GeoTransformer (the object model's narrow architecture without priors:
             dense FFNs, no prior embedding, no one-way attention), started from the shipped
-            `objects_geotransformer`. Pairs cut to a 1.25 m ball around a random point of their
-            overlap (the scale of the scans the `scans` model registers), at most 5000 points per
-            cloud, any rotation of one cloud (GeoTransformer's augmentation); validation on 48
-            pairs drawn per validation room, cut the same way but fixed per pair
-            (`data.crop_eval`); the best checkpoint is the one with the best registration recall.
+            `objects_geotransformer`. Training pairs: each cloud cut to a 1.25 m ball around a
+            point of its own in the overlap (the scale of the scans the `scans` model registers),
+            at most 5000 points per cloud, any rotation of one cloud (GeoTransformer's
+            augmentation); validation on 48 pairs drawn per validation room, whole fragments as
+            3DMatch evaluates them; the best checkpoint is the one with the best registration
+            recall.
             (old name: configs/rooms_geotransformer.py)
     (none)  the second stage: PSReg (the `scans` architecture, with the PSMoE and the prior
             embedding), cut as `first` cuts; training priors are the first model's estimate of
@@ -38,7 +39,7 @@ import pathlib
 
 from psreg_jax.config import load_config_file
 
-VARIANTS = ("first", "mix")
+VARIANTS = ("first", "mix", "real")
 
 
 def get_config(variant=None):
@@ -47,7 +48,7 @@ def get_config(variant=None):
         return first
     c = load_config_file(pathlib.Path(__file__).with_name("scans.py"))
     c.name = "rooms"
-    for key in ("dataset", "train_split", "val_split", "eval_splits", "crop_radius", "crop_eval", "point_limit"):
+    for key in ("dataset", "train_split", "val_split", "eval_splits", "crop_radius", "point_limit"):
         c.data[key] = first.data[key]
     c.pyramid.bucket_shapes = first.pyramid.bucket_shapes
     for key in ("fpfh_voxel", "fpfh_normal_factor", "fpfh_feature_factor", "fpfh_orient"):
@@ -67,6 +68,29 @@ def get_config(variant=None):
         c.optim.learning_rate = 2.5e-4  # a fine-tune of a trained second stage
         c.optim.warmup_steps = 100
         c.train.max_seconds = 4800.0
+    if variant == "real":
+        # the scan model for real sensors: validated on the real-scan validation split (the packaged
+        # training scenes cut otherwise), the rendered rooms mixed in, priors as imperfect as a
+        # classical first method's (the ground truth moved, or a random motion 40 % of the time),
+        # FPFH + spectral consistency as the prior at evaluation, started from the shipped model
+        c.name = "scans_real"
+        c.data.dataset = "packaged_scans"
+        c.data.val_split = "val"
+        c.data.train_mix = ("rooms:0.6",)
+        c.prior.train_source = "noisy_gt"
+        c.prior.noise_outlier = 0.4
+        c.prior.eval_source = "fpfh_sc2"
+        c.prior.select = "fitness"
+        c.prior.select_gain = 0.05
+        c.eval.fpfh_voxel = 0.05  # FPFH + SC2 on the real-scan validation split (experiments/results/sweeps)
+        c.eval.fpfh_normal_factor = 2.0
+        c.eval.fpfh_feature_factor = 5.0
+        c.eval.fpfh_orient = "centroid"
+        c.train.init_from = "scans"
+        c.train.eval_pairs = 60
+        c.optim.learning_rate = 2.5e-4
+        c.optim.warmup_steps = 100
+        c.train.max_seconds = 4800.0
     return c
 
 
@@ -78,7 +102,6 @@ def _first():
     c.data.val_split = "val"
     c.data.eval_splits = ("3DMatch", "3DLoMatch")
     c.data.crop_radius = 1.25
-    c.data.crop_eval = True
     c.data.point_limit = 5000
     # python -m psreg_jax.geometry.buckets --config configs/rooms.py:first --train-draws 2 --sample 128
     # --multiple 32: 256 training draws, 12 shapes -> 6, padding 5.6 % at stage 0
@@ -90,10 +113,10 @@ def _first():
     c.prior.eval_source = "none"
     c.prior.model_checkpoint = ""
     c.prior.iterations = 1
-    # the FPFH + RANSAC baseline tuned on 48 validation pairs drawn per room (cut the same way): python -m
-    # psreg_jax.tune_baselines --config=configs/rooms.py:first --max-pairs 48 --voxels 0.05,0.075,0.1
-    # --normal-factors 2,3 --feature-factors 5,8 --orients none,centroid   (RR 54.2 %; the 0.075 / 3 / 8 with
-    # Open3D's normals chosen before on 24 evenly spaced pairs: 43.8 %)
+    # the FPFH + RANSAC baseline tuned on 48 validation pairs drawn per room, whole fragments:
+    # python experiments/sweep_fpfh_sc2.py --dataset rooms --split val --max-pairs 48
+    # --settings 0.05,2,5,centroid 0.075,2,5,centroid 0.1,2,5,centroid   (RR 10.2 / 15.8 / 9.1 %;
+    # experiments/results/sweeps/fpfh_sc2_rooms_val.json)
     c.eval.fpfh_voxel = 0.075
     c.eval.fpfh_normal_factor = 2.0
     c.eval.fpfh_feature_factor = 5.0

@@ -4,8 +4,8 @@ model's narrow architecture fine-tuned on the packaged real scans.
 The packaged test fragments (Kinect and stereo tabletop views, 2.5 cm voxels) are 0.5-1.4 m across
 their centroid and hold 0.5k-2.5k points, the scale and spacing the shipped object model already
 sees; the training scenes are a tabletop (lms400, ~3.3k points) and a 13 m room lidar scan
-(~16.5k points). Training pairs are therefore cut to a 1 m ball around a random overlap point
-(`data.crop_radius`; the tabletops are barely cut, the room crops hold ~0.9k-3k points) and the
+(~16.5k points). Training pairs are therefore cut, each cloud to a 1 m ball around a point of its own
+in the overlap (`data.crop_radius`; the tabletops are barely cut, the room crops hold ~0.9k-3k points) and the
 run starts from the shipped object model (`train.init_from`). Stage 0 stays at the input's
 2.5 cm spacing; the pyramid's coarser stages are the object model's (0.1 and 0.2 m voxels).
 Priors: the ground truth perturbed in training (or a random motion 30 % of the time), FPFH +
@@ -32,16 +32,18 @@ def get_config():
     c.name = "scans"
     c.data.dataset = "packaged_scans"
     c.data.train_split = "train"
-    c.data.val_split = "train"  # no validation split: train.eval_every is off, the last step ships
+    c.data.val_split = "val"  # the training scenes cut in other ways (psreg_jax/data/scan_validation.py)
     c.data.eval_splits = ("3DMatch", "3DLoMatch")
     c.data.train_p_keep_choices = ()
     c.prior.eval_source = "fpfh"  # the object model's first model is not a scan model
-    # the FPFH + RANSAC baseline (and prior), tuned on the training scenes (this dataset has no
-    # validation split, and its test scenes choose nothing): python -m psreg_jax.tune_baselines
-    # --config=configs/scans.py --max-pairs 16 --normal-factors 2,3 --feature-factors 5,8
-    c.eval.fpfh_voxel = 0.075
+    # the FPFH + RANSAC baseline (and prior), tuned on the real-scan validation split (the training
+    # scenes cut in other ways; its test scenes choose nothing): python -m psreg_jax.tune_baselines
+    # --config=configs/scans.py --max-pairs 60 --voxels 0.025,0.05,0.075 --normal-factors 2
+    # --feature-factors 5,8 --orients none,centroid   (RR 38.4 %; experiments/results/sweeps/fpfh_scans_val.json)
+    c.eval.fpfh_voxel = 0.05
     c.eval.fpfh_normal_factor = 2.0
     c.eval.fpfh_feature_factor = 5.0
+    c.eval.fpfh_orient = "centroid"
     c.prior.model_checkpoint = ""
     c.data.augment = True  # GeoTransformer's: full rotation of one cloud, 5 mm noise
     c.data.crop_radius = 1.0

@@ -265,8 +265,8 @@ def markdown(rows: list[dict]) -> str:
                             f"{100 * s['success_rate']:.1f} %"]
                 else:
                     vals = [f"{100 * s.get('fmr', float('nan')):.1f} %", f"{100 * s.get('ir', float('nan')):.1f} %",
-                            f"{100 * s.get('rr_per_scene_mean', float('nan')):.1f} %",
-                            f"{100 * s.get('rr', float('nan')):.1f} %", f"{s['rre_median']:.2f}", f"{s['rte_median']:.3f}"]
+                            f"{100 * s.get('rr', float('nan')):.1f} %",
+                            f"{100 * s.get('rr_pairs', float('nan')):.1f} %", f"{s['rre_median']:.2f}", f"{s['rte_median']:.3f}"]
                 lines.append(f"| {r['row']} | {r['seed']} | {r['steps']} | {r['train_seconds']:.0f} | {kind} | "
                              + " | ".join(vals) + " |")
     if len({r["seed"] for r in rows}) > 1:
@@ -292,7 +292,7 @@ def seed_summary(rows: list[dict]) -> list[str]:
     splits = sorted({s for r in rows for s in r["metrics"]})
     for split in splits:
         objects = _objects(rows, split)
-        keys = (["rre_median", "success_rate"] if objects else ["fmr", "ir", "rr_per_scene_mean", "rr"])
+        keys = (["rre_median", "success_rate"] if objects else ["fmr", "ir", "rr", "rr_pairs"])
         head = ("RRE med (deg) | success |" if objects else "FMR | IR | RR (scenes) | RR (pairs) |")
         lines += [f"\n### {split}: mean ± std over seeds\n", "| row | seeds | steps | method | " + head,
                   "|" + "---|" * (4 + len(keys))]

@@ -199,6 +199,8 @@ class Registrar:
             # the first path's answer: the last pass's, or (select = fitness) the fittest estimate's
             if p.select == "fitness":
                 best = max(range(len(scores)), key=lambda i: (scores[i], i))
+                if best != 0 and scores[best] < scores[0] + p.select_gain:  # candidates[0] is the prior
+                    best = 0
                 chosen, out["transform"] = candidates[best]
                 out["valid"] = bool(out["valid"]) or chosen == "prior"
             else:

@@ -1,6 +1,8 @@
 """The classical registration baselines (Open3D), used by the evaluator and the `fpfh` prior.
 
 * fpfh_ransac: FPFH features + RANSAC feature matching (the papers' "RANSAC-50k" setting).
+* fpfh_sc2: the same FPFH correspondences solved by second-order spectral consistency (SC2-PCR's
+  estimator, `geometry.consistency`) instead of RANSAC.
 * ransac_on_correspondences: RANSAC over given correspondences (the model's, top-N).
 * icp_point_to_plane: point-to-plane ICP from the identity.
 Every function maps src onto ref and returns a [4, 4] float64 transform. Open3D is imported on
@@ -34,6 +36,22 @@ def _ransac_options(distance: float, iterations: int, confidence: float):
 NORMAL_ORIENTATIONS = ("none", "centroid")
 
 
+def adaptive_voxel(clouds, voxel_size: float, max_points: int = 0, growth: float = 1.5, steps: int = 3) -> float:
+    """The FPFH voxel for these clouds: voxel_size, grown by `growth` (at most `steps` times) until the
+    larger cloud has at most max_points points on that grid (0: voxel_size as given). Large, dense
+    fragments (whole room scans) get coarser features than a tabletop view, from the clouds alone."""
+    if max_points <= 0:
+        return voxel_size
+    from psreg_jax.geometry.grid import grid_subsample
+
+    v = voxel_size
+    for _ in range(steps):
+        if max(len(grid_subsample(np.asarray(c, np.float32), v)) for c in clouds) <= max_points:
+            break
+        v *= growth
+    return v
+
+
 def fpfh_features(points, voxel_size: float, normal_factor: float = 2.0, feature_factor: float = 5.0,
                   orient: str = "none"):
     """Voxel-downsampled cloud and its FPFH features (normals within normal_factor voxels, features
@@ -54,9 +72,10 @@ def fpfh_features(points, voxel_size: float, normal_factor: float = 2.0, feature
 
 def fpfh_ransac(ref, src, voxel_size: float = 0.05, iterations: int = 50000, confidence: float = 0.999,
                 seed: int = 0, normal_factor: float = 2.0, feature_factor: float = 5.0,
-                orient: str = "none") -> np.ndarray:
-    """Open3D FPFH + RANSAC feature matching, distance 1.5 voxels."""
+                orient: str = "none", max_points: int = 0) -> np.ndarray:
+    """Open3D FPFH + RANSAC feature matching, distance 1.5 voxels (the voxel: `adaptive_voxel`)."""
     o3d = _open3d()
+    voxel_size = adaptive_voxel((ref, src), voxel_size, max_points)
     o3d.utility.random.seed(seed)
     ref_pcd, ref_f = fpfh_features(ref, voxel_size, normal_factor, feature_factor, orient)
     src_pcd, src_f = fpfh_features(src, voxel_size, normal_factor, feature_factor, orient)
@@ -64,6 +83,43 @@ def fpfh_ransac(ref, src, voxel_size: float = 0.05, iterations: int = 50000, con
     result = o3d.pipelines.registration.registration_ransac_based_on_feature_matching(
         src_pcd, ref_pcd, src_f, ref_f, True, dist, *_ransac_options(dist, iterations, confidence))
     return np.asarray(result.transformation)
+
+
+def fpfh_correspondences(ref, src, voxel_size: float, normal_factor: float = 2.0, feature_factor: float = 5.0,
+                         orient: str = "none", max_correspondences: int = 3000) -> tuple[np.ndarray, np.ndarray]:
+    """Putative correspondences (ref_c [M, 3], src_c [M, 3]) of the voxelised clouds: every point's
+    nearest FPFH neighbour in the other cloud, both ways (duplicates once); above
+    max_correspondences, those whose nearest neighbour stands out most (Lowe's ratio) are kept."""
+    from scipy.spatial import cKDTree
+
+    ref_pcd, ref_f = fpfh_features(ref, voxel_size, normal_factor, feature_factor, orient)
+    src_pcd, src_f = fpfh_features(src, voxel_size, normal_factor, feature_factor, orient)
+    ref_p, src_p = np.asarray(ref_pcd.points), np.asarray(src_pcd.points)
+    rf, sf = np.asarray(ref_f.data).T, np.asarray(src_f.data).T
+    if len(ref_p) < 2 or len(src_p) < 2:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    d_sr, j_sr = cKDTree(rf).query(sf, k=2)  # source -> reference
+    d_rs, j_rs = cKDTree(sf).query(rf, k=2)  # reference -> source
+    pairs = np.concatenate([np.stack([j_sr[:, 0], np.arange(len(sf))], 1), np.stack([np.arange(len(rf)), j_rs[:, 0]], 1)])
+    ratio = np.concatenate([d_sr[:, 0] / np.maximum(d_sr[:, 1], 1e-12), d_rs[:, 0] / np.maximum(d_rs[:, 1], 1e-12)])
+    pairs, first = np.unique(pairs, axis=0, return_index=True)
+    ratio = ratio[first]
+    if len(pairs) > max_correspondences:
+        keep = np.argsort(ratio, kind="stable")[:max_correspondences]
+        pairs = pairs[np.sort(keep)]
+    return ref_p[pairs[:, 0]], src_p[pairs[:, 1]]
+
+
+def fpfh_sc2(ref, src, voxel_size: float = 0.05, normal_factor: float = 2.0, feature_factor: float = 5.0,
+             orient: str = "none", max_correspondences: int = 3000, max_points: int = 0) -> np.ndarray:
+    """FPFH correspondences (`fpfh_correspondences`) solved by spectral consistency, inlier threshold
+    1.5 voxels (as fpfh_ransac's distance; the voxel: `adaptive_voxel`); deterministic."""
+    from psreg_jax.geometry.consistency import spectral_consistency_registration
+
+    voxel_size = adaptive_voxel((ref, src), voxel_size, max_points)
+    ref_c, src_c = fpfh_correspondences(ref, src, voxel_size, normal_factor, feature_factor, orient,
+                                        max_correspondences)
+    return spectral_consistency_registration(src_c, ref_c, 1.5 * voxel_size)[0]
 
 
 def ransac_on_correspondences(ref_c, src_c, distance: float, iterations: int = 50000, confidence: float = 0.999,

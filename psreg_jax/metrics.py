@@ -64,3 +64,26 @@ def per_scene_mean(values, scenes) -> float:
     """Mean over scenes of the per-scene mean of `values` (the 3DMatch averaging)."""
     values, scenes = np.asarray(values, np.float64), np.asarray(scenes)
     return float(np.mean([values[scenes == s].mean() for s in np.unique(scenes)]))
+
+
+def scored_pairs(ref_frames, src_frames) -> np.ndarray:
+    """Which pairs 3DMatch's registration recall counts [P] bool: fragments i, j with |i - j| > 1
+    (consecutive fragments share most of a trajectory's frames and are left out); a pair whose
+    fragment numbers are unknown (< 0) counts."""
+    i, j = np.asarray(ref_frames, np.int64), np.asarray(src_frames, np.int64)
+    return (i < 0) | (j < 0) | (np.abs(j - i) > 1)
+
+
+def threedmatch_recall(success, scenes, ref_frames, src_frames) -> dict[str, float]:
+    """Registration recall as 3DMatch scores it: over the non-consecutive pairs, per scene, then the
+    mean of scenes (`rr`); also pooled over those pairs (`rr_pairs`), their count (`rr_scored`)
+    and the scene mean over every pair, consecutive ones included (`rr_with_consecutive`)."""
+    success, scenes = np.asarray(success, np.float64), np.asarray(scenes)
+    keep = scored_pairs(ref_frames, src_frames)
+    out = {"rr_scored": int(keep.sum()), "rr_with_consecutive": per_scene_mean(success, scenes)}
+    if keep.any():
+        out["rr"] = per_scene_mean(success[keep], scenes[keep])
+        out["rr_pairs"] = float(success[keep].mean())
+    else:
+        out["rr"] = out["rr_pairs"] = float("nan")
+    return out

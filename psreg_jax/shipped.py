@@ -101,9 +101,13 @@ SHIPPED_MODELS: dict[str, ShippedModel] = {
         how_to_get="the package was installed without it; train it in the paper's two stages with configs/rooms.py "
                    "(its docstring has the commands, about 3 h on 2 CPU cores) and pass checkpoint=",
         input_voxel=0.025,
-        # chosen on 48 validation pairs of the rendered rooms (experiments/results/scans_two_stage.md): the
-        # first model's estimate as the prior, and the fittest of the prior and the passes
-        inference=("prior.select=fitness",)),
+        # chosen on the real-scan validation split and the rendered rooms' validation pairs, whole fragments
+        # (experiments/results/scans_protocol.md): FPFH + spectral consistency as the prior, its voxel from
+        # the clouds (5 cm, coarser until a cloud has at most 2000 points), and the fittest of the prior
+        # and the passes, a pass only when it fits better than the prior by 0.02
+        inference=("prior.eval_source=fpfh_sc2", "eval.fpfh_voxel=0.05", "eval.fpfh_normal_factor=2.0",
+                   "eval.fpfh_feature_factor=5.0", "eval.fpfh_orient=centroid", "eval.fpfh_max_points=2000",
+                   "prior.select=fitness", "prior.select_gain=0.02")),
     "scans_geotransformer": ShippedModel(
         "scans_geotransformer", "scans_geotransformer.psreg",
         "GeoTransformer (no prior) on the rendered rooms: the first model, whose estimate is the 'scans' model's "

@@ -41,7 +41,8 @@ def build_parser():
     p.add_argument("--checkpoint", help="a training workdir or an export file instead of a shipped model")
     p.add_argument("--prior", default=None,
                    help="prior transform for prior-guided models: 'model' (the config's prior model; the "
-                        "'objects' model's default), 'fpfh' (FPFH + RANSAC), 'identity', or a file holding a "
+                        "'objects' model's default), 'fpfh' (FPFH + RANSAC), 'fpfh_sc2' (FPFH + spectral consistency), "
+                        "'identity', or a file holding a "
                         "4x4 matrix (.npy or text); default: the model config's prior")
     p.add_argument("--pose", choices=["any", "near"], default=None,
                    help="any: search the pose when the first estimate is not confident (the object model's default: clouds in "
@@ -72,12 +73,12 @@ def build_parser():
 
 
 def _prior(arg):
-    if arg is None or arg in ("model", "fpfh", "identity", "none"):
+    if arg is None or arg in ("model", "fpfh", "fpfh_sc2", "identity", "none"):
         return arg
 
     path = pathlib.Path(arg)
     if not path.is_file():
-        raise ValueError(f"--prior: {arg!r} is neither model / fpfh / identity nor an existing file")
+        raise ValueError(f"--prior: {arg!r} is neither model / fpfh / fpfh_sc2 / identity nor an existing file")
     t = np.load(path) if path.suffix == ".npy" else np.loadtxt(path)
     t = np.asarray(t, np.float64)
     if t.shape != (4, 4):

@@ -12,7 +12,7 @@ import pathlib
 import ml_collections
 
 from psreg_jax.checks import ConfigError
-from psreg_jax.config.surface import Config, _unknown, base_config, translate
+from psreg_jax.config.surface import RETIRED_KEYS, Config, _unknown, base_config, translate
 
 
 def psreg_config() -> ml_collections.ConfigDict:
@@ -179,6 +179,8 @@ def config_from_json(text: str, base: ml_collections.ConfigDict | None = None) -
 
 def _update(c: ml_collections.ConfigDict, d: dict, prefix: str) -> None:
     for k, v in d.items():
+        if f"{prefix}{k}" in RETIRED_KEYS:  # stored by an earlier version; its reason is in RETIRED_KEYS
+            continue
         if k not in c:
             raise ConfigError(f"unknown config key {prefix}{k} (written by another psreg-jax version?)")
         if isinstance(v, dict) and isinstance(c[k], ml_collections.ConfigDict):

@@ -51,11 +51,9 @@ class DataConfig:
     pose: str = "modelnet45"
     point_limit: int = 30000
     # 3DMatch-format training pairs: both clouds cut to a ball of this radius around a random point
-    # of their overlap (threedmatch.crop_to_overlap_ball); None = whole fragments
+    # of its own (threedmatch.crop_to_own_balls); None = whole fragments. Validation and evaluation
+    # pairs are always whole fragments
     crop_radius: float | None = None
-    # also crop (and point-limit) validation / evaluation pairs (one deterministic draw per pair) for a model whose
-    # domain is such crops; gt.info recall stays valid (it scores the transform over the whole overlap)
-    crop_eval: bool = False
     # training split only: extra 3DMatch-format datasets at a share of every epoch, each "dataset:share"
     # (their training splits, cut and limited as this dataset is; data.mixed.MixedPairs), e.g. ("packaged_scans:0.3",)
     train_mix: tuple[str, ...] = ()
@@ -203,13 +201,15 @@ class MeshConfig:
         checks.integer_at_least("mesh.expert_parallel", self.expert_parallel, 1)
 
 
-METHODS = ("model", "fpfh_ransac", "icp")
+# evaluation rows: model = this config's network; fpfh_ransac / fpfh_sc2: FPFH correspondences solved by
+# RANSAC / by spectral consistency (SC2-PCR's estimator); icp from the identity. The default leaves fpfh_sc2 out
+METHODS = ("model", "fpfh_ransac", "fpfh_sc2", "icp")
 
 
 @dataclasses.dataclass(frozen=True)
 class EvalConfig:
     max_pairs: int | None = None  # per split; None = all
-    methods: tuple[str, ...] = METHODS  # model = this config's network
+    methods: tuple[str, ...] = ("model", "fpfh_ransac", "icp")  # any of METHODS
     ransac_samples: tuple[int, ...] = (5000, 2500, 1000, 500, 250)  # 3DMatch-like: RANSAC on the top-N matches
     ransac_distance: float = 0.05
     ransac_iterations: int = 50000  # Open3D RANSAC (the papers' "RANSAC-50k")
@@ -218,6 +218,9 @@ class EvalConfig:
     fpfh_normal_factor: float = 2.0  # normals within this many voxels
     fpfh_feature_factor: float = 5.0  # FPFH within this many voxels
     fpfh_orient: str = "none"  # normal signs: none (Open3D's, pose-dependent) | centroid (towards the centroid)
+    # the FPFH voxel from the clouds: fpfh_voxel grown x1.5 (at most 3 times) until the larger cloud has at
+    # most this many points on it (baselines.adaptive_voxel); 0 = fpfh_voxel as set
+    fpfh_max_points: int = 0
     icp_distance: float = 0.1  # point-to-plane ICP from identity: max correspondence distance
     # 3DMatch: folder of <split>/<scene>/gt.log + gt.info (the official benchmark files; "" = use
     # <data.root>/metadata/benchmarks when it exists); every row then gets the official recall
@@ -259,6 +262,7 @@ class EvalConfig:
             checks.fail(w + "confidence_weights", self.confidence_weights,
                         "() or 4 numbers (a bias, then the weights of fitness, margin and inlier ratio)")
         checks.choice(w + "fpfh_orient", self.fpfh_orient, ("none", "centroid"))
+        checks.integer_at_least(w + "fpfh_max_points", self.fpfh_max_points, 0)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -152,8 +152,19 @@ def _convert(cls, name: str, value, where: str):
     return value
 
 
+# keys of earlier versions: a config file that sets one is refused with the reason; a config stored
+# with weights (exports, workdirs) drops it on reading (config_from_json)
+RETIRED_KEYS = {
+    "data.crop_eval": "evaluation and validation pairs are always whole fragments: no evaluation input may "
+                      "depend on the ground truth (data.crop_radius crops training pairs only)",
+}
+
+
 def _unknown(section: str, keys, known) -> None:
     extra = sorted(set(keys) - set(known))
+    for key in extra:
+        if f"{section}.{key}" in RETIRED_KEYS:
+            raise ConfigError(f"{section}.{key} was removed: {RETIRED_KEYS[f'{section}.{key}']}")
     if extra:
         close = difflib.get_close_matches(extra[0], list(known), n=1)
         hint = f" (did you mean {section}.{close[0]}?)" if close else ""

@@ -27,8 +27,9 @@ one voxelised cloud, so the overlap of a pair held identical points):
      fragment i (reference) under the ground truth; pairs i < j with overlap > 0.3 form the
      3DMatch-like split, 0.1-0.3 the 3DLoMatch-like split; train scenes give train.pkl (> 0.1).
 Train scenes: bun0 (room lidar), table_scene_lms400; test scenes: the Kinect and stereo tabletop
-views (real sensors, kept as the real-sensor test). Metadata is GeoTransformer's .pkl layout, so
-`ThreeDMatchPairs` reads it.
+views (real sensors, kept as the real-sensor test). The validation split (val.pkl) cuts the train
+scenes again, in four other ways (`scan_validation`); it never reads a test scene. Metadata is
+GeoTransformer's .pkl layout, so `ThreeDMatchPairs` reads it.
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from psreg_jax.data import scan_validation
 from psreg_jax.data.modelnet import ModelNetProtocol, ShapePairs, read_modelnet_h5
 from psreg_jax.data.pcd import read_pcd
 from psreg_jax.geometry.grid import grid_subsample
@@ -89,7 +91,7 @@ SCAN_SCENES = {
     "stereo_mug": ("pcldata/tutorials/table_scene_mug_stereo_textured.pcd", "test", "centroid"),
 }
 SCAN_VOXEL = 0.025
-SCANS_VERSION = 3  # the cut of step 3 (each fragment sampled, noised and voxelised on its own)
+SCANS_VERSION = 4  # 3: the cut of step 3 (each fragment sampled, noised and voxelised on its own); 4: val.pkl
 SCAN_KEEP, SCAN_NOISE = 0.7, 0.003
 SECTOR_WIDTH_DEG, SECTOR_STEP_DEG = 150.0, 30.0
 OVERLAP_RADIUS = 1.5 * SCAN_VOXEL
@@ -317,10 +319,13 @@ def cut_fragment(raw: np.ndarray, pose: np.ndarray, rng: np.random.Generator) ->
 def build_scans(pcl_root: pathlib.Path, out: pathlib.Path, progress=None) -> dict[str, int]:
     """Cut the PCL scans into fragments and write data/<scene>/cloud_bin_k.npy + metadata/*.pkl."""
     shutil.rmtree(out / "data", ignore_errors=True)  # an earlier version's fragments
-    meta: dict[str, list] = {"train": [], "3DMatch": [], "3DLoMatch": []}
+    meta: dict[str, list] = {"train": [], "val": [], "3DMatch": [], "3DLoMatch": []}
+    train_scenes = {}
     for si, (scene, (rel, split, centre_mode)) in enumerate(SCAN_SCENES.items()):
         xyz = read_pcd(pcl_root / rel).xyz
         xyz = np.asarray(xyz[np.isfinite(xyz).all(1)], np.float64)
+        if split == "train":
+            train_scenes[scene] = xyz
         cloud = np.asarray(grid_subsample(xyz.astype(np.float32), SCAN_VOXEL), np.float64)
         centre = np.zeros(3) if centre_mode == "origin" else cloud.mean(0)
         folder = out / "data" / scene
@@ -349,6 +354,7 @@ def build_scans(pcl_root: pathlib.Path, out: pathlib.Path, progress=None) -> dic
                     meta["3DMatch" if ov > 0.3 else "3DLoMatch"].append(entry)
         if progress is not None:
             progress.update(1)
+    meta["val"] = scan_validation.build_validation(train_scenes, out, cut_fragment, _random_pose, OVERLAP_RADIUS)
     (out / "metadata").mkdir(parents=True, exist_ok=True)
     for name, entries in meta.items():
         with open(out / "metadata" / f"{name}.pkl", "wb") as f:

@@ -59,7 +59,7 @@ def make_source(c: Config, split: str | None = None, train: bool = True):
     if d.dataset in ("3dmatch", "packaged_scans", "rooms"):
         root = scan_root(c)
         ds = ThreeDMatchPairs(root, split, point_limit=d.point_limit, train=train, skip_corrupt=d.skip_corrupt,
-                              crop_radius=d.crop_radius, overlap_radius=d.matching_radius, crop_eval=d.crop_eval)
+                              crop_radius=d.crop_radius, overlap_radius=d.matching_radius)
         missing = ds.missing_fragments()
         if missing:
             raise FileNotFoundError(f"{len(missing)} fragment(s) referenced by {root}/metadata/{split}.pkl are "

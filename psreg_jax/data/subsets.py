@@ -24,6 +24,14 @@ def pair_scenes(source) -> list[str]:
     return [""] * len(source)
 
 
+def pair_frames(source) -> tuple[list[int], list[int]]:
+    """The (reference, source) fragment numbers of every pair of `source` (-1 where unknown)."""
+    pairs = getattr(source, "pairs", None)
+    if pairs is not None and len(pairs) == len(source) and all(hasattr(p, "ref_frame") for p in pairs):
+        return [int(p.ref_frame) for p in pairs], [int(p.src_frame) for p in pairs]
+    return [-1] * len(source), [-1] * len(source)
+
+
 def pair_subset(source, n: int | None, seed: int = 0) -> np.ndarray:
     """Sorted indices of `n` pairs of `source` drawn per scene (all of them when n is None or >= len).
 

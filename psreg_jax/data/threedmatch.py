@@ -108,16 +108,15 @@ class ThreeDMatchPairs:
     warning instead of raising.
     point_limit: in training (`train=True`) a cloud with more points is randomly subsampled to it
     (GeoTransformer: 30000); at test all points are kept.
-    crop_radius: in training, both clouds are first cut to a ball of this radius (metres) around a
-    random point of their overlap (`crop_to_overlap_ball`); None = whole fragments.
-    crop_eval: crop (and limit the points) outside training too, around a point drawn from the
-    pair's paths (the same crop every time).
+    crop_radius: in training, each cloud is first cut to a ball of this radius (metres) around a
+    point of its own (`crop_to_own_balls`); None = whole fragments. Outside training a pair is
+    always the two whole fragments: nothing an evaluation reads depends on the ground truth.
     """
 
     def __init__(self, root: str | pathlib.Path, split: str, point_limit: int | None = 30000,
                  train: bool | None = None, metadata: str | pathlib.Path | None = None,
                  skip_corrupt: bool = False, crop_radius: float | None = None,
-                 overlap_radius: float = 0.05, crop_eval: bool = False):
+                 overlap_radius: float = 0.05):
         self.root = pathlib.Path(root)
         if not self.root.is_dir():
             raise FileNotFoundError(f"3DMatch root not found: {self.root} (expected data/ and metadata/ inside)")
@@ -126,7 +125,7 @@ class ThreeDMatchPairs:
         self.split = split
         self.train = (split == "train") if train is None else train
         self.point_limit = point_limit
-        self.crop_radius, self.overlap_radius, self.crop_eval = crop_radius, overlap_radius, crop_eval
+        self.crop_radius, self.overlap_radius = crop_radius, overlap_radius
         self.skip_corrupt, self.skipped = skip_corrupt, 0
         self.pairs = load_metadata(metadata or self.root / "metadata" / f"{split}.pkl")
 
@@ -157,8 +156,7 @@ class ThreeDMatchPairs:
         return self.limit_points(points, rel, rng) if limit else points
 
     def limit_points(self, points: np.ndarray, rel: str, rng: np.random.Generator | None) -> np.ndarray:
-        cropped_eval = self.crop_eval and self.crop_radius is not None
-        if (self.train or cropped_eval) and self.point_limit is not None and points.shape[0] > self.point_limit:
+        if self.train and self.point_limit is not None and points.shape[0] > self.point_limit:
             rng = rng or np.random.default_rng(zlib.crc32(rel.encode()))  # deterministic without a generator
             points = points[rng.permutation(points.shape[0])[: self.point_limit]]
         return points
@@ -182,11 +180,11 @@ class ThreeDMatchPairs:
 
     def _load(self, index: int, rng: np.random.Generator | None) -> dict[str, Any]:
         p = self.pairs[index]
-        if (self.train or self.crop_eval) and self.crop_radius is not None:
+        if self.train and self.crop_radius is not None:
             ref, src = self.load_points(p.ref_path, rng, limit=False), self.load_points(p.src_path, rng, limit=False)
             crop_rng = rng or np.random.default_rng(zlib.crc32(f"{p.ref_path} {p.src_path}".encode()))
             try:
-                ref, src = crop_to_overlap_ball(ref, src, p.transform, self.crop_radius, crop_rng, self.overlap_radius)
+                ref, src = crop_to_own_balls(ref, src, p.transform, self.crop_radius, crop_rng, self.overlap_radius)
             except ValueError as e:
                 raise ValueError(f"pair {index} ({p.ref_path}, {p.src_path}): {e}") from None
             ref, src = self.limit_points(ref, p.ref_path, rng), self.limit_points(src, p.src_path, rng)
@@ -199,18 +197,25 @@ class ThreeDMatchPairs:
         }
 
 
-def crop_to_overlap_ball(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, radius: float,
-                         rng: np.random.Generator, overlap_radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """ref [N, 3], src [M, 3] (transform [4, 4]: src -> ref) cut to the points within `radius` of
-    one centre, in the common frame: a reference point, drawn uniformly among those with a source
-    point within `overlap_radius`, so the crops overlap. Points stay in their own frames."""
+def crop_to_own_balls(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, radius: float,
+                      rng: np.random.Generator, overlap_radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Training crops: ref [N, 3], src [M, 3] (transform [4, 4]: src -> ref) each cut to a ball of
+    `radius` around a centre of its own. The reference centre is a reference point drawn among those
+    with a source point within `overlap_radius`; the source centre is a source point of the overlap
+    drawn within `radius` of it (in the common frame), so the crops overlap but their centres and
+    borders do not coincide (co-centred crops teach the model that the two centres match). Points
+    stay in their own frames."""
     src_in_ref = src @ transform[:3, :3].T + transform[:3, 3]
     dist, _ = cKDTree(src_in_ref).query(ref, distance_upper_bound=overlap_radius)
     overlapping = np.flatnonzero(np.isfinite(dist))
     if overlapping.size == 0:
         raise ValueError(f"no overlap to crop around: no reference point has a source point within "
                          f"{overlap_radius:g} under the ground-truth transform")
-    centre = ref[rng.choice(overlapping)]
-    keep_ref = np.linalg.norm(ref - centre, axis=1) <= radius
-    keep_src = np.linalg.norm(src_in_ref - centre, axis=1) <= radius
+    ref_centre = ref[rng.choice(overlapping)]
+    d_src, _ = cKDTree(ref).query(src_in_ref, distance_upper_bound=overlap_radius)
+    near = np.isfinite(d_src) & (np.linalg.norm(src_in_ref - ref_centre, axis=1) <= radius)
+    candidates = np.flatnonzero(near)
+    src_centre = src_in_ref[rng.choice(candidates)] if candidates.size else ref_centre
+    keep_ref = np.linalg.norm(ref - ref_centre, axis=1) <= radius
+    keep_src = np.linalg.norm(src_in_ref - src_centre, axis=1) <= radius
     return ref[keep_ref], src[keep_src]

@@ -27,7 +27,7 @@ from psreg_jax.data.registry import make_source, scan_root
 from psreg_jax.data.subsets import pair_subset
 from psreg_jax.eval.threedmatch_recall import score_logs
 from psreg_jax.metrics import (chamfer_predator, inlier_ratio, per_scene_mean, rmse_under, rotation_error_deg,
-                               translation_error)
+                               threedmatch_recall, translation_error)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,6 +53,7 @@ def model_methods(cfg: Config) -> list[EvalMethod]:
 
 
 BASELINES = {"fpfh_ransac": EvalMethod("fpfh_ransac", "FPFH + RANSAC"),
+             "fpfh_sc2": EvalMethod("fpfh_sc2", "FPFH + SC2 (spectral consistency)"),
              "icp": EvalMethod("icp", "ICP (point-to-plane, from I)")}
 
 
@@ -90,13 +91,14 @@ def summarize(rows: list[dict], kind: str, fmr_inlier_ratio: float = 0.05) -> di
     g = lambda k: np.array([r[k] for r in rows], np.float64)  # noqa: E731
     out = {"pairs": len(rows), "rre_mean": float(g("rre").mean()), "rre_median": float(np.median(g("rre"))),
            "rte_mean": float(g("rte").mean()), "rte_median": float(np.median(g("rte"))),
-           "success_rate" if kind == "objects" else "rr": float(g("success").mean()),
            "time_s_mean": float(g("time_s").mean())}
     if kind == "objects":
+        out["success_rate"] = float(g("success").mean())
         out["cd_mean"] = float(g("cd").mean())
     else:
         scenes = [r["scene"] for r in rows]
-        out["rr_per_scene_mean"] = per_scene_mean(g("success"), scenes)
+        frames = ([r.get("ref_frame", -1) for r in rows], [r.get("src_frame", -1) for r in rows])
+        out.update(threedmatch_recall(g("success"), scenes, *frames))
         if "ir" in rows[0]:  # as the papers report them: per scene, then averaged over scenes
             ir, matched = g("ir"), (g("ir") >= fmr_inlier_ratio).astype(np.float64)
             out["ir"], out["fmr"] = per_scene_mean(ir, scenes), per_scene_mean(matched, scenes)
@@ -110,14 +112,19 @@ def _timed(fn, *args):
     return out, time.perf_counter() - t0
 
 
-def baseline_rows(cfg: Config, sample, methods) -> tuple[list[dict], tuple | None]:
-    """FPFH + RANSAC and ICP rows of one pair; also (fpfh estimate, seconds) for reuse as a prior."""
+def baseline_rows(cfg: Config, sample, methods) -> tuple[list[dict], dict]:
+    """FPFH + RANSAC, FPFH + SC2 and ICP rows of one pair; also {prior name: (estimate, seconds)}
+    of the FPFH rows, for reuse as the model's prior ('fpfh', 'fpfh_sc2')."""
     e, ref, src = cfg.eval, sample["ref_points"], sample["src_points"]
-    rows, fpfh = [], None
+    rows, fpfh = [], {}
     if "fpfh_ransac" in methods:
-        fpfh = _timed(baselines.fpfh_ransac, ref, src, e.fpfh_voxel, e.ransac_iterations, e.ransac_confidence, 0,
-                      e.fpfh_normal_factor, e.fpfh_feature_factor, e.fpfh_orient)
-        rows.append(pair_row(cfg, BASELINES["fpfh_ransac"], fpfh[0], sample, fpfh[1]))
+        fpfh["fpfh"] = _timed(baselines.fpfh_ransac, ref, src, e.fpfh_voxel, e.ransac_iterations, e.ransac_confidence,
+                              0, e.fpfh_normal_factor, e.fpfh_feature_factor, e.fpfh_orient, e.fpfh_max_points)
+        rows.append(pair_row(cfg, BASELINES["fpfh_ransac"], fpfh["fpfh"][0], sample, fpfh["fpfh"][1]))
+    if "fpfh_sc2" in methods:
+        fpfh["fpfh_sc2"] = _timed(baselines.fpfh_sc2, ref, src, e.fpfh_voxel, e.fpfh_normal_factor,
+                                  e.fpfh_feature_factor, e.fpfh_orient, 3000, e.fpfh_max_points)
+        rows.append(pair_row(cfg, BASELINES["fpfh_sc2"], fpfh["fpfh_sc2"][0], sample, fpfh["fpfh_sc2"][1]))
     if "icp" in methods:
         t, dt = _timed(baselines.icp_point_to_plane, ref, src, e.icp_distance, e.fpfh_voxel)
         rows.append(pair_row(cfg, BASELINES["icp"], t, sample, dt))
@@ -136,10 +143,10 @@ def candidate_rows(cfg: Config, res, sample) -> list[dict]:
 
 def model_rows(cfg: Config, registrar, sample, fpfh=None) -> list[dict]:
     """The model's LGR row and its RANSAC rows for one pair. An FPFH prior reuses the baseline's
-    estimate (same seed, same result) and its time is counted."""
+    estimate (same seed, same result; `baseline_rows`) and its time is counted."""
     prior, extra_s = cfg.prior.eval_source, 0.0
-    if prior == "fpfh" and fpfh is not None:
-        prior, extra_s = fpfh
+    if isinstance(prior, str) and prior in (fpfh or {}):
+        prior, extra_s = fpfh[prior]
     res, dt = _timed(lambda: registrar.register_arrays(
         sample["ref_points"], sample["src_points"], prior=prior, transform=sample["transform"],
         scene=sample.get("scene"), ref_frame=sample.get("ref_frame"), src_frame=sample.get("src_frame")))
@@ -241,6 +248,7 @@ def baseline_settings(e) -> str:
     return (f"FPFH + RANSAC: voxel {e.fpfh_voxel:g}, normals within {e.fpfh_normal_factor:g} voxels, features within "
             f"{e.fpfh_feature_factor:g} voxels" + ("" if e.fpfh_orient == "none" else
                                                     f", normals turned towards the {e.fpfh_orient}")
+            + ("" if not e.fpfh_max_points else f", voxel grown x1.5 until a cloud has <= {e.fpfh_max_points} points")
             + f"; RANSAC on correspondences: distance {e.ransac_distance:g} "
             f"({e.ransac_iterations} iterations; lengths in the data's units)")
 
@@ -260,17 +268,23 @@ def markdown_table(results: dict[str, Any]) -> str:
                              f"{s['rte_median']:.4f} | {s['cd_mean']:.5f} | {100 * s['success_rate']:.1f} % | {s['time_s_mean']:.3f} |")
         else:
             official = any("rr_official" in s for s in res["summary"].values())
-            lines.append("| method | FMR | IR |" + (" RR (gt.info) |" if official else "")
-                         + " RR by RMSE (scene mean) | RR by RMSE (pairs) | RRE median (deg) | RTE median | s/pair |")
-            lines.append("|---" * (8 + official) + "|")
+            scored = next(iter(res["summary"].values()), {}).get("rr_scored", 0)
+            lines.append("| method | FMR | IR | RR (scene mean) | RR (pairs) |" + (" RR (gt.info) |" if official else "")
+                         + " RR with consecutive pairs | RRE median (deg) | RTE median | s/pair |")
+            lines.append("|---" * (9 + official) + "|")
             for m, s in res["summary"].items():
                 fmr = f"{100 * s['fmr']:.1f} %" if "fmr" in s else "-"
                 ir = f"{100 * s['ir']:.1f} %" if "ir" in s else "-"
                 off = (f" {100 * s['rr_official']:.1f} % |" if "rr_official" in s else " - |") if official else ""
-                lines.append(f"| {m} | {fmr} | {ir} |{off} {100 * s['rr_per_scene_mean']:.1f} % | {100 * s['rr']:.1f} % | "
-                             f"{s['rre_median']:.3f} | {s['rte_median']:.4f} | {s['time_s_mean']:.3f} |")
-            lines.append("\nFMR and IR: per scene, then averaged over scenes (as GeoTransformer / PEAL report them);"
-                         " RR (gt.info): the official recall, non-consecutive pairs, scene mean.")
+                lines.append(f"| {m} | {fmr} | {ir} | {100 * s['rr']:.1f} % | {100 * s['rr_pairs']:.1f} % |{off} "
+                             f"{100 * s['rr_with_consecutive']:.1f} % | {s['rre_median']:.3f} | {s['rte_median']:.4f} | "
+                             f"{s['time_s_mean']:.3f} |")
+            pairs = next(iter(res["summary"].values()), {}).get("pairs", 0)
+            lines.append(f"\n{pairs} pairs evaluated, {scored} of them non-consecutive. RR: RMSE of the source under "
+                         "T_gt^-1 T_est below eval.rr_rmse, over the non-consecutive pairs (fragments i, j with "
+                         "|i - j| > 1), per scene, then averaged over scenes, as 3DMatch scores it; RR (gt.info): "
+                         "the official recall over the same pairs. FMR and IR: per scene, then averaged over scenes"
+                         " (as GeoTransformer / PEAL report them).")
         lines.append("")
     return "\n".join(lines)
 
@@ -389,10 +403,16 @@ def run_evaluation(c: Config, registrar, out_dir: str | pathlib.Path, splits=Non
         if res["kind"] == "scans":
             logs = write_est_logs(res, out_dir / "est_logs" / split)
             bench = benchmark_split_dir(c, split)
-            if bench is not None:  # the official gt.info recall of every row (the papers' RR)
-
+            if bench is not None:  # the official gt.info recall of every row (the papers' RR), over the pairs run
+                only: dict[str, set] = {}
+                for r in res["pairs"]:
+                    only.setdefault(r["scene"], set()).add((r["ref_frame"], r["src_frame"]))
                 for m, summ in res["summary"].items():
-                    summ["rr_official"] = score_logs(logs / _slug(m), bench)["mean_recall"]
+                    try:
+                        scored = score_logs(logs / _slug(m), bench, only=only)
+                    except ValueError:  # no evaluated pair is a non-consecutive one of gt.log
+                        continue
+                    summ["rr_official"], summ["rr_official_pairs"] = scored["mean_recall"], scored["pairs"]
     (out_dir / "results.json").write_text(json.dumps(results, indent=1, default=str))
     (out_dir / "results.md").write_text(markdown_table(results))
     results["plots"] = [str(p) for p in plot_results(results, out_dir)]

@@ -29,7 +29,7 @@ from psreg_jax.geometry.correspondences import (
 
 
 TRAIN_SOURCES = ("none", "gt", "noisy_gt", "file", "model")
-EVAL_SOURCES = ("none", "identity", "gt", "file", "model", "fpfh")
+EVAL_SOURCES = ("none", "identity", "gt", "file", "model", "fpfh", "fpfh_sc2")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -52,7 +52,7 @@ class PriorConfig:
     noise_deg: float = 15.0
     noise_trans: float = 0.1
     noise_outlier: float = 0.3
-    eval_source: str = "none"  # none | identity | gt | file | model | fpfh
+    eval_source: str = "none"  # none | identity | gt | file | model | fpfh (FPFH + RANSAC) | fpfh_sc2 (+ SC2)
     file_root: str = ""  # folder of <scene>/<i>_<j>.npz with estimated_transform (source = file)
     model_checkpoint: str = ""  # the prior model (source = model): an export, a workdir or a shipped model's name
     iterations: int = 1  # passes at evaluation; PEAL/PSReg: 7 (the prior + 6 updates)
@@ -64,6 +64,9 @@ class PriorConfig:
     # evaluation: which estimate a registration returns: the last pass's (last), or the one of the
     # prior and the passes that puts the most source points on the target surface (fitness)
     select: str = "last"
+    # select = fitness: a pass replaces the prior only when its fitness beats the prior's by at least
+    # this much (a good prior is not traded for a pass that fits about as well)
+    select_gain: float = 0.0
     # evaluation: when the chosen estimate's fitness is below fallback_below, search the pose
     # (Registrar.pose_search: FPFH with pose-independent normals and the prior model over the
     # rotations of search_group, scipy's T 12 | O 24 | I 60), run the passes from the best in the
@@ -104,6 +107,7 @@ class PriorConfig:
         checks.integer_at_least(w + "safeguard_min_points", self.safeguard_min_points, 0)
         checks.positive(w + "safeguard_radius", self.safeguard_radius)
         checks.choice(w + "select", self.select, ("last", "fitness"))
+        checks.fraction(w + "select_gain", self.select_gain)
         checks.choice(w + "fallback", self.fallback, ("none", "search"))
         checks.fraction(w + "fallback_below", self.fallback_below)
         checks.choice(w + "search_group", self.search_group, ("T", "O", "I"))

@@ -4,6 +4,7 @@
 * NpzPriorFile(root)    GeoTransformer/PEAL dumps: <root>/<scene>/<i>_<j>.npz, key estimated_transform.
 * ModelPrior(registrar) a psreg-jax model without prior (GeoTransformer / baseline config).
 * FPFHRansacPrior(...)  the classical pipeline: Open3D FPFH features + RANSAC.
+* FPFHSpectralPrior(...) FPFH correspondences + spectral consistency (SC2-PCR's estimator).
 * IdentityPrior         T_p = I (clouds assumed roughly aligned).
 `make_prior_source(name, config)` builds any of them from a typed config; `iterative_registration`
 runs N passes of a prior-guided model, each taking the previous estimate.
@@ -17,7 +18,7 @@ from typing import Any, Callable
 import jax
 import numpy as np
 
-from psreg_jax.baselines import fpfh_ransac
+from psreg_jax.baselines import fpfh_ransac, fpfh_sc2
 from psreg_jax.geometry import collate_pairs
 from psreg_jax.geometry.correspondences import check_rigid_transform
 from psreg_jax.geometry.pyramid import pad_prior, stack_trees
@@ -75,13 +76,28 @@ class FPFHRansacPrior:
     """Open3D FPFH + RANSAC feature matching (the classical baseline)."""
 
     def __init__(self, voxel_size: float = 0.05, max_iterations: int = 50000, confidence: float = 0.999,
-                 seed: int = 0, normal_factor: float = 2.0, feature_factor: float = 5.0, orient: str = "none"):
+                 seed: int = 0, normal_factor: float = 2.0, feature_factor: float = 5.0, orient: str = "none",
+                 max_points: int = 0):
         self.voxel_size, self.max_iterations, self.confidence, self.seed = voxel_size, max_iterations, confidence, seed
         self.normal_factor, self.feature_factor, self.orient = normal_factor, feature_factor, orient
+        self.max_points = max_points
 
     def __call__(self, ref, src, **_):
         return fpfh_ransac(ref, src, self.voxel_size, self.max_iterations, self.confidence, self.seed,
-                           self.normal_factor, self.feature_factor, self.orient)
+                           self.normal_factor, self.feature_factor, self.orient, self.max_points)
+
+
+class FPFHSpectralPrior:
+    """FPFH correspondences solved by spectral consistency (`baselines.fpfh_sc2`, SC2-PCR's estimator)."""
+
+    def __init__(self, voxel_size: float = 0.05, normal_factor: float = 2.0, feature_factor: float = 5.0,
+                 orient: str = "none", max_points: int = 0):
+        self.voxel_size, self.normal_factor, self.feature_factor, self.orient = voxel_size, normal_factor, feature_factor, orient
+        self.max_points = max_points
+
+    def __call__(self, ref, src, **_):
+        return fpfh_sc2(ref, src, self.voxel_size, self.normal_factor, self.feature_factor, self.orient,
+                        max_points=self.max_points)
 
 
 class ModelPrior:
@@ -99,7 +115,7 @@ class ModelPrior:
 
 
 def make_prior_source(name, config=None, load_prior_model: Callable | None = None) -> Callable:
-    """A prior source by name ('none'/'identity', 'gt', 'file', 'fpfh', 'model'), a [4, 4] array or a
+    """A prior source by name ('none'/'identity', 'gt', 'file', 'fpfh', 'fpfh_sc2', 'model'), a [4, 4] array or a
     callable; `config` (a typed `Config`) supplies prior.file_root, prior.model_checkpoint and the
     FPFH settings; `load_prior_model` (checkpoint or shipped name -> ModelPrior, e.g.
     `psreg_jax.api.load_prior_model`) loads the prior model of 'model'."""
@@ -115,7 +131,11 @@ def make_prior_source(name, config=None, load_prior_model: Callable | None = Non
         e = getattr(config, "eval", None)
         return FPFHRansacPrior(0.05) if e is None else FPFHRansacPrior(
             e.fpfh_voxel, e.ransac_iterations, e.ransac_confidence, 0, e.fpfh_normal_factor, e.fpfh_feature_factor,
-            e.fpfh_orient)
+            e.fpfh_orient, e.fpfh_max_points)
+    if name == "fpfh_sc2":
+        e = getattr(config, "eval", None)
+        return FPFHSpectralPrior(0.05) if e is None else FPFHSpectralPrior(
+            e.fpfh_voxel, e.fpfh_normal_factor, e.fpfh_feature_factor, e.fpfh_orient, e.fpfh_max_points)
     if name == "file":
         if config is None or not config.prior.file_root:
             raise ValueError("prior 'file' needs prior.file_root (a folder of <scene>/<i>_<j>.npz)")
@@ -129,7 +149,7 @@ def make_prior_source(name, config=None, load_prior_model: Callable | None = Non
             raise ValueError("prior 'model' needs load_prior_model (psreg_jax.api.load_prior_model) to load "
                              f"{config.prior.model_checkpoint!r}")
         return load_prior_model(config.prior.model_checkpoint)
-    raise ValueError(f"prior must be 'fpfh', 'identity', 'none', 'gt', 'file', 'model', a [4, 4] array or a "
+    raise ValueError(f"prior must be 'fpfh', 'fpfh_sc2', 'identity', 'none', 'gt', 'file', 'model', a [4, 4] array or a "
                      f"callable, got {name!r}")
 
 

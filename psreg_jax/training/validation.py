@@ -13,8 +13,8 @@ from psreg_jax.api import load_prior_model
 from psreg_jax.config import Config
 from psreg_jax.data.pipeline import make_dataset
 from psreg_jax.data.registry import make_source
-from psreg_jax.data.subsets import pair_subset
-from psreg_jax.metrics import rmse_under, rotation_error_deg, translation_error
+from psreg_jax.data.subsets import pair_frames, pair_scenes, pair_subset
+from psreg_jax.metrics import rmse_under, rotation_error_deg, threedmatch_recall, translation_error
 from psreg_jax.training.state import put_state
 from psreg_jax.training.step import TrainState, make_eval_step
 
@@ -26,6 +26,9 @@ class SubsetPairs:
     def __init__(self, source, n: int):
         self.source = source
         self.indices = pair_subset(source, n)
+        scenes, (ref_frames, src_frames) = pair_scenes(source), pair_frames(source)
+        self.scenes = [scenes[i] for i in self.indices]
+        self.frames = ([ref_frames[i] for i in self.indices], [src_frames[i] for i in self.indices])
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -37,10 +40,12 @@ class SubsetPairs:
 class Validator:
     """Periodic validation on train.eval_pairs pairs of data.val_split drawn per scene
     (preprocessed once); RR counts the pairs whose source RMSE under T_gt^-1 T_est is below
-    eval.rr_rmse."""
+    eval.rr_rmse: on 3DMatch-format data as 3DMatch scores it (non-consecutive pairs, per scene,
+    then the mean of scenes), elsewhere over every pair."""
 
     def __init__(self, cfg: Config, mesh: Mesh | None = None):
         source = SubsetPairs(make_source(cfg, cfg.data.val_split, train=False), cfg.train.eval_pairs)
+        self.scenes, self.frames, self.scans = source.scenes, source.frames, cfg.data.kind == "scans"
         n = len(source)
         if n == 0:
             raise ValueError(f"data.val_split {cfg.data.val_split!r} has no pairs to validate on")
@@ -67,6 +72,9 @@ class Validator:
             registered.append(rmse_under(t, gt, src) < self.rr_rmse)
         row = {k: float(np.mean([m[k] for m in losses])) for k in losses[0]}
         rr = float(np.mean(registered))
+        if self.scans and len(registered) == len(self.scenes):
+            rr = threedmatch_recall(registered, self.scenes, *self.frames)["rr"]
+            rr = float(np.mean(registered)) if np.isnan(rr) else rr  # no non-consecutive pair among them
         return {"step": step, **row, "rre_median": float(np.median(rre)), "rte_median": float(np.median(rte)),
                 "rr": rr, "rr_error": 1.0 - rr, "pairs": len(losses)}
 

@@ -232,3 +232,5 @@ def test_how_the_package_runs_its_models_and_the_pose_switch():
     if shipped.SHIPPED_MODELS["scans"].path.is_file():
         scans = Registrar.load(model="scans")
         assert scans.config.prior.select == "fitness" and scans.config.eval.fpfh_orient == "centroid"
+        assert scans.config.prior.eval_source == "fpfh_sc2" and scans.config.prior.select_gain == 0.02
+        assert scans.config.eval.fpfh_max_points == 2000

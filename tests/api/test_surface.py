@@ -245,6 +245,24 @@ def test_fitness_selection_returns_the_candidate_that_fits_best(tiny):
     assert json.loads(json.dumps(best.to_json()))["chosen"] == best.chosen
 
 
+def test_a_pass_replaces_the_prior_only_when_it_fits_better_by_the_select_gain(tiny):
+    from psreg_jax.confidence import AlignmentFitness
+
+    _, variables, c = tiny
+    ref, src, t = fragment_pair(1500, seed=5)
+    fit = AlignmentFitness(ref, src)
+    prior = t.copy()
+    prior[:3, 3] += [0.03, -0.02, 0.0]  # a slightly wrong prior the passes may improve on
+    for gain in (0.0, 0.02, 1.0):
+        r = psreg_jax.register(src, ref, params=variables, config=_with_prior(c, select="fitness", select_gain=gain),
+                               prior=prior, iterations=2)
+        if r.chosen != "prior":
+            assert r.fitness >= fit(prior) + gain - 1e-9
+        else:
+            np.testing.assert_array_equal(r.transform, prior)
+    assert r.chosen == "prior"  # gain 1: no pass can beat the prior by a whole fitness
+
+
 def test_canonical_frame_makes_the_input_pose_irrelevant(tiny):
     """prior.canonical: the model sees the source moved by the prior, so the same pair in another
     pose with the prior moved along gives the same relative estimate."""

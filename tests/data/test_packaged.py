@@ -69,6 +69,41 @@ def test_scan_fragments_and_overlaps(cache):
     assert scenes == {"kinect_tabletop", "stereo_mug"}
 
 
+def test_the_validation_split_cuts_the_training_scenes_otherwise(cache):
+    from scipy.spatial import cKDTree
+
+    from psreg_jax.data.packaged import SCAN_SCENES
+    from psreg_jax.data.scan_validation import FAMILIES
+
+    val = ThreeDMatchPairs(cache / "scans", "val")
+    assert len(val) >= 100 and not val.missing_fragments()
+    train_scenes = sorted(n for n, (_, split, _) in SCAN_SCENES.items() if split == "train")
+    expected = {f"val_{n}_{f}" for n in train_scenes for f in FAMILIES}
+    assert {p.scene for p in val.pairs} == expected  # every family of every training scene, no test scene
+    test_scenes = {p.scene for split in ("3DMatch", "3DLoMatch") for p in ThreeDMatchPairs(cache / "scans", split).pairs}
+    assert not any(t in p.scene for p in val.pairs for t in test_scenes)
+    ovs = np.array([p.overlap for p in val.pairs])
+    assert (ovs > 0.1).all() and (ovs < 0.3).sum() >= 10  # low-overlap pairs too (22 in the packaged build)
+    for k in (0, len(val) // 3, len(val) - 1):
+        s = val[k]
+        moved = s["src_points"] @ s["transform"][:3, :3].T + s["transform"][:3, 3]
+        d, _ = cKDTree(s["ref_points"]).query(moved, distance_upper_bound=OVERLAP_RADIUS)
+        assert np.mean(np.isfinite(d)) == pytest.approx(val.pairs[k].overlap, abs=1e-3)
+        d = d[np.isfinite(d)]
+        assert np.mean(d < 1e-4) < 0.01  # each fragment its own pass: no shared points
+    extents = [np.ptp(val[k]["ref_points"], axis=0).max() for k in range(0, len(val), 10)]
+    assert 0.8 < np.median(extents) < 4.0  # windows of the size the scan model registers, not whole scenes
+
+
+def test_the_validation_cut_refuses_a_scene_it_has_no_windows_for(tmp_path):
+    from psreg_jax.data import packaged, scan_validation
+
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="no validation windows for scene 'kinect_tabletop'"):
+        scan_validation.build_validation({"kinect_tabletop": rng.random((2000, 3))}, tmp_path,
+                                         packaged.cut_fragment, packaged._random_pose, OVERLAP_RADIUS)
+
+
 def test_offline_message(tmp_path, monkeypatch):
     def refuse(*a, **k):
         raise OSError("network unreachable")

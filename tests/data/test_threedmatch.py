@@ -10,6 +10,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from psreg_jax.data.benchmark_files import read_info, read_log, read_overlap, write_log
+from psreg_jax.data.pth import read_pth_points
 from psreg_jax.data.threedmatch import ThreeDMatchPairs, load_metadata
 
 MINI = pathlib.Path(__file__).resolve().parents[1] / "fixtures" / "threedmatch_mini"
@@ -120,25 +121,32 @@ def test_point_limit_is_deterministic_per_generator(root):
     np.testing.assert_array_equal(ds[0]["ref_points"], ds[0]["ref_points"])
 
 
-def test_crop_keeps_a_common_ball_around_an_overlap_point(root):
-    from psreg_jax.data.threedmatch import crop_to_overlap_ball
+def test_training_crops_are_balls_around_centres_of_their_own(root):
+    from psreg_jax.data.threedmatch import crop_to_own_balls
 
     full = ThreeDMatchPairs(root, "3DMatch")[0]
     ref, src, t = full["ref_points"], full["src_points"], full["transform"]
-    ref_c, src_c = crop_to_overlap_ball(ref, src, t, 0.3, np.random.default_rng(3), 0.05)
-    assert 0 < len(ref_c) < len(ref) and 0 < len(src_c) < len(src)
-    src_c_in_ref = src_c @ t[:3, :3].T + t[:3, 3]
     src_in_ref = src @ t[:3, :3].T + t[:3, 3]
-    # one centre explains both crops: a reference point with a source point within 5 cm ...
-    centres = ref[np.isfinite(cKDTree(src_in_ref).query(ref, distance_upper_bound=0.05)[0])]
-    fits = [c for c in centres
-            if np.all(np.linalg.norm(ref_c - c, axis=1) <= 0.3) and np.all(np.linalg.norm(src_c_in_ref - c, axis=1) <= 0.3)
-            and np.sum(np.linalg.norm(ref - c, axis=1) <= 0.3) == len(ref_c)
-            and np.sum(np.linalg.norm(src_in_ref - c, axis=1) <= 0.3) == len(src_c)]
-    assert fits  # ... and every point of either cloud inside its ball is kept
-    assert np.isfinite(cKDTree(src_c_in_ref).query(ref_c, distance_upper_bound=0.05)[0]).any()  # the crops overlap
+    offsets = []
+    for seed in range(12):
+        ref_c, src_c = crop_to_own_balls(ref, src, t, 0.3, np.random.default_rng(seed), 0.05)
+        assert 0 < len(ref_c) < len(ref) and 0 < len(src_c) < len(src)
+        src_c_in_ref = src_c @ t[:3, :3].T + t[:3, 3]
+        # each crop is every point of its cloud within 0.3 of one of its own points ...
+        def centre_of(crop, cloud):
+            for c in crop:
+                inside = np.linalg.norm(cloud - c, axis=1) <= 0.3
+                if inside.sum() == len(crop) and np.all(np.linalg.norm(crop - c, axis=1) <= 0.3):
+                    return c
+            return None
+        c_ref, c_src = centre_of(ref_c, ref), centre_of(src_c_in_ref, src_in_ref)
+        assert c_ref is not None and c_src is not None
+        assert np.linalg.norm(c_ref - c_src) <= 0.3 + 1e-9  # ... near enough that the crops overlap
+        assert np.isfinite(cKDTree(src_c_in_ref).query(ref_c, distance_upper_bound=0.05)[0]).any()
+        offsets.append(np.linalg.norm(c_ref - c_src))
+    assert np.median(offsets) > 0.05  # the two centres are not one shared point
     with pytest.raises(ValueError, match="no overlap"):
-        crop_to_overlap_ball(ref, src + 100.0, t, 0.3, np.random.default_rng(0), 0.05)
+        crop_to_own_balls(ref, src + 100.0, t, 0.3, np.random.default_rng(0), 0.05)
 
 
 def test_crop_radius_crops_training_draws_only_and_before_the_point_limit(root):
@@ -173,12 +181,21 @@ def test_the_bucket_ladder_can_measure_training_crops(root):
     assert len({tuple(r) for r in crops[:3]}) > 1  # three different crops of pair 0
 
 
-def test_crop_eval_cuts_evaluation_pairs_the_same_way_every_time(root):
-    whole = ThreeDMatchPairs(root, "3DMatch")[0]
-    ev = ThreeDMatchPairs(root, "3DMatch", crop_radius=0.3, point_limit=50, crop_eval=True)
-    a, b = ev[0], ThreeDMatchPairs(root, "3DMatch", crop_radius=0.3, point_limit=50, crop_eval=True)[0]
-    np.testing.assert_array_equal(a["ref_points"], b["ref_points"])  # one deterministic crop per pair
-    np.testing.assert_array_equal(a["src_points"], b["src_points"])
-    assert 0 < len(a["ref_points"]) <= 50 < len(whole["ref_points"])
-    assert np.ptp(a["ref_points"], axis=0).max() <= 0.6 + 1e-9
-    np.testing.assert_array_equal(a["transform"], whole["transform"])  # frames unchanged
+def test_evaluation_pairs_are_whole_fragments_whatever_the_ground_truth(root):
+    """No evaluation input depends on the ground truth: a crop radius and a point limit leave
+    evaluation pairs whole, and another ground truth gives the same inputs."""
+    plain = ThreeDMatchPairs(root, "3DMatch")
+    for split in ("3DMatch", "3DLoMatch"):
+        ev = ThreeDMatchPairs(root, split, crop_radius=0.3, point_limit=50)
+        moved = ThreeDMatchPairs(root, split, crop_radius=0.3, point_limit=50)
+        for k, p in enumerate(moved.pairs):
+            moved.pairs[k] = p._replace(transform=p.transform @ np.diag([1.0, -1.0, -1.0, 1.0]))
+        for i in range(len(ev)):
+            a, b = ev[i], moved[i]
+            np.testing.assert_array_equal(a["ref_points"], b["ref_points"])
+            np.testing.assert_array_equal(a["src_points"], b["src_points"])
+            p = ev.pairs[i]
+            np.testing.assert_array_equal(a["ref_points"], read_pth_points(ev.resolve(p.ref_path)))
+            np.testing.assert_array_equal(a["src_points"], read_pth_points(ev.resolve(p.src_path)))
+    assert len(plain[0]["ref_points"]) > 50
+

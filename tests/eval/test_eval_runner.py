@@ -48,7 +48,8 @@ def test_summaries():
             {"rre": 9.0, "rte": 0.2, "success": False, "time_s": 3.0, "scene": "b", "ir": 0.01},
             {"rre": 9.0, "rte": 0.2, "success": True, "time_s": 3.0, "scene": "b", "ir": 0.2}]
     s = summarize(rows, "scans")
-    assert s["rr"] == pytest.approx(2 / 3) and s["rr_per_scene_mean"] == pytest.approx(0.75)
+    # no fragment numbers: every pair counts; RR per scene, then over scenes (a: 1, b: 0.5)
+    assert s["rr"] == pytest.approx(0.75) and s["rr_pairs"] == pytest.approx(2 / 3) and s["rr_scored"] == 3
     # FMR / IR per scene, then over scenes: scene a {0.5}, scene b {0.01, 0.2}
     assert s["ir"] == pytest.approx((0.5 + (0.01 + 0.2) / 2) / 2) and s["ir_pairs"] == pytest.approx(0.71 / 3)
     assert s["fmr"] == pytest.approx((1 + 0.5) / 2) and s["fmr_pairs"] == pytest.approx(2 / 3)

@@ -102,6 +102,25 @@ def test_ablation_configs_build(name, pair_and_gt):
 
 
 # psreg_oc is the test config run by every test here, peal_3dmatch runs in the one-way test
+def test_fpfh_spectral_prior_recovers_a_partial_overlap_deterministically():
+    from psreg_jax.baselines import adaptive_voxel
+    from psreg_jax.priors.sources import FPFHSpectralPrior, make_prior_source
+
+    ref, src, t = fragment_pair(3000, seed=7)
+    prior = FPFHSpectralPrior(voxel_size=0.05, orient="centroid")
+    est = prior(ref, src)
+    rel = np.linalg.inv(t) @ est
+    assert np.degrees(np.arccos(np.clip((np.trace(rel[:3, :3]) - 1) / 2, -1, 1))) < 5.0
+    assert np.linalg.norm(rel[:3, 3]) < 0.1
+    np.testing.assert_array_equal(prior(ref, src), est)  # no random draws: the same answer every time
+    assert isinstance(make_prior_source("fpfh_sc2"), FPFHSpectralPrior)
+    # the adaptive voxel grows (x1.5, at most 3 times) until the larger cloud fits the cap
+    dense = np.random.default_rng(0).uniform(0, 2, (20000, 3))
+    assert adaptive_voxel((dense, src), 0.05) == 0.05
+    assert adaptive_voxel((dense, src), 0.05, 10**9) == 0.05
+    assert adaptive_voxel((dense, src), 0.05, 2000) == pytest.approx(0.05 * 1.5**3)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["psreg_vanilla_smoe", "psreg_bc"])
 def test_ablation_configs_run(name, pair_and_gt):
