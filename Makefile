@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m psreg_jax.demo --workdir runs/demo
+	$(BIN)/psreg-demo --workdir runs/demo
 
 # two xdist workers: a test mostly waits on one XLA compile thread; files stay on one worker
 # (module fixtures are built once), the slow tests are spread one by one

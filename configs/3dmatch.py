@@ -8,23 +8,23 @@ configs/peal_3dmatch.py still load them).
     oc            (d) PSMoE with ordered coding (the full model, without this file's bucket ladder)
     tau01, tau03  the prior overlap threshold tau_o = 0.1 / 0.3 (0 is the default)
 
-Bucket ladder (the full model): six padded shapes fitted (python -m psreg_jax.geometry.buckets) to a
+Bucket ladder (the full model): six padded shapes fitted (psreg-fit-buckets) to a
 3DMatch-like spread of fragment sizes, 15k-30k points at 2.5 cm (experiments/bench_train.py
 --epoch-shapes: 6 shapes, 8 % padding); fragments beyond it fall back to a x1.25 ladder per stage.
-On your copy of 3DMatch, refit it: python -m psreg_jax.geometry.buckets --config configs/3dmatch.py
+On your copy of 3DMatch, refit it: psreg-fit-buckets --config configs/3dmatch.py
 --config.data.root=/data/3DMatch, and paste the printed line here.
 
 Priors as in the paper: training pairs carry the first model's estimate (PEAL's safeguard replaces
 one with fewer than 50 point matches by the ground truth). Dump them once, then train:
   python -m psreg_jax.train --config configs/geotransformer_3dmatch.py --workdir runs/geotr  (or
-    python -m psreg_jax.export --geotransformer geotransformer-3dmatch.pth.tar --out geotr.psreg)
-  python -m psreg_jax.priors.dump --config configs/3dmatch.py --config.data.root=/data/3DMatch
+    psreg-export --geotransformer geotransformer-3dmatch.pth.tar --out geotr.psreg)
+  psreg-dump-priors --config configs/3dmatch.py --config.data.root=/data/3DMatch
     --checkpoint runs/geotr --split train,val,3DMatch,3DLoMatch --out /data/3DMatch/priors_geotr
   python -m psreg_jax.train --config configs/3dmatch.py --config.data.root=/data/3DMatch
     --config.prior.file_root=/data/3DMatch/priors_geotr --workdir runs/psreg
 """
 
-from psreg_jax.config import psreg_config
+from .common import psreg_config
 
 # variant -> (config name, changes to the PSReg config)
 VARIANTS = {

@@ -5,7 +5,7 @@ random motion, so the model learns to use a prior and to ignore a wrong one; at 
 prior is FPFH + RANSAC followed by the model's own estimate (prior.iterations passes).
 """
 
-from psreg_jax.config import object_config
+from .common import object_config
 
 
 def get_config():

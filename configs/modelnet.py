@@ -5,7 +5,7 @@
 protocol: --config.data.protocol=geotransformer.
 """
 
-from psreg_jax.config import modelnet_config
+from .common import modelnet_config
 
 
 def get_config():

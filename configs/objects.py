@@ -3,7 +3,7 @@
 Its step 9000 shipped as `objects` until the two-stage model (`configs/objects_psreg.py`, which
 fine-tunes it on a first model's priors) replaced it.
 
-Packaged Sweet Home 3D furniture + pybullet robot meshes (`python -m psreg_jax.data.fetch --only
+Packaged Sweet Home 3D furniture + pybullet robot meshes (`psreg-fetch --only
 furniture`), ModelNet protocol crops drawn per epoch at p_keep 0.5 or 0.7 (one per pair, at random;
 the shipped model's first 3050 steps were 0.7 only), whole models held out
 (`furniture_val`, `furniture_test`) and the CGAL meshes as the out-of-distribution test. Training
@@ -16,7 +16,7 @@ rerun the same command on the same workdir and it continues (`train.max_seconds`
     python -m psreg_jax.train --config=configs/objects.py --workdir=runs/objects
 """
 
-from psreg_jax.config import object_config
+from .common import object_config
 
 
 def get_config():
@@ -26,7 +26,7 @@ def get_config():
     c.data.val_split = "furniture_val"
     c.data.eval_splits = ("furniture_test", "test_cgal")
     c.data.train_p_keep_choices = (0.5, 0.7)  # ModelNet and ModelLoNet crops; validation/test at p_keep
-    # RANSAC on the model's correspondences, tuned on furniture_val: python -m psreg_jax.tune_baselines
+    # RANSAC on the model's correspondences, tuned on furniture_val: psreg-tune-baselines
     # --config=configs/objects.py --model objects --max-pairs 34 --voxels 0.035 --normal-factors 4
     # --feature-factors 12   (distance 0.025: 73.5 % success; 0.05: 58.8 %)
     c.eval.ransac_distance = 0.025

@@ -11,7 +11,7 @@ FFNs start fresh), so a short fine-tune gives a usable first model on this CPU; 
 the same command).
 
     python -m psreg_jax.train --config=configs/objects_geotransformer.py --workdir=runs/objects_geotransformer
-    python -m psreg_jax.export --workdir=runs/objects_geotransformer --best --out=runs/objects_geotransformer.psreg
+    psreg-export --workdir=runs/objects_geotransformer --best --out=runs/objects_geotransformer.psreg
 """
 
 import pathlib

@@ -16,7 +16,7 @@ trains on the shipped first model (`objects_geotransformer`, a copy of the expor
 your own first model:
 
     python -m psreg_jax.train --config=configs/objects_geotransformer.py --workdir=runs/objects_geotransformer
-    python -m psreg_jax.export --workdir=runs/objects_geotransformer --best --out=runs/objects_geotransformer.psreg
+    psreg-export --workdir=runs/objects_geotransformer --best --out=runs/objects_geotransformer.psreg
     python -m psreg_jax.train --config=configs/objects_psreg.py --workdir=runs/objects_psreg \
         --config.prior.model_checkpoint=runs/objects_geotransformer.psreg
 """

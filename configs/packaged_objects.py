@@ -1,8 +1,8 @@
 """PSReg on the packaged objects under the ModelNet protocol: pybullet blobs 000-799 train,
 800-899 val, 900-999 test, CGAL meshes a second test set.
-Fetch first: python -m psreg_jax.data.fetch --only objects (data.root "" = the fetch cache)."""
+Fetch first: psreg-fetch --only objects (data.root "" = the fetch cache)."""
 
-from psreg_jax.config import modelnet_config
+from .common import modelnet_config
 
 
 def get_config():

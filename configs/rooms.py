@@ -1,4 +1,4 @@
-"""The scan model in the paper's two stages on the rendered rooms (`python -m psreg_jax.data.fetch
+"""The scan model in the paper's two stages on the rendered rooms (`psreg-fetch
 --only rooms`), as variants: `--config=configs/rooms.py[:VARIANT]`.
 
     first   the first model: GeoTransformer (the object model's narrow architecture without priors:
@@ -24,12 +24,12 @@
             configs/rooms_scans.py)
 
     python -m psreg_jax.train --config=configs/rooms.py:first --workdir=runs/rooms_geotransformer
-    python -m psreg_jax.export --workdir=runs/rooms_geotransformer --best --out=runs/rooms_geotransformer.psreg
-    python -m psreg_jax.priors.dump --config=configs/rooms.py:mix --checkpoint=runs/rooms_geotransformer.psreg \\
+    psreg-export --workdir=runs/rooms_geotransformer --best --out=runs/rooms_geotransformer.psreg
+    psreg-dump-priors --config=configs/rooms.py:mix --checkpoint=runs/rooms_geotransformer.psreg \\
         --split train,val --out=runs/rooms_priors
     python -m psreg_jax.train --config=configs/rooms.py --workdir=runs/rooms \\
         --config.prior.file_root=runs/rooms_priors --config.prior.model_checkpoint=runs/rooms_geotransformer.psreg
-    python -m psreg_jax.export --workdir=runs/rooms --best --out=runs/rooms.psreg
+    psreg-export --workdir=runs/rooms --best --out=runs/rooms.psreg
     python -m psreg_jax.train --config=configs/rooms.py:mix --workdir=runs/rooms_scans \\
         --config.prior.file_root=runs/rooms_priors --config.prior.model_checkpoint=runs/rooms_geotransformer.psreg \\
         --config.train.init_from=runs/rooms.psreg
@@ -103,7 +103,7 @@ def _first():
     c.data.eval_splits = ("3DMatch", "3DLoMatch")
     c.data.crop_radius = 1.25
     c.data.point_limit = 5000
-    # python -m psreg_jax.geometry.buckets --config configs/rooms.py:first --train-draws 2 --sample 128
+    # psreg-fit-buckets --config configs/rooms.py:first --train-draws 2 --sample 128
     # --multiple 32: 256 training draws, 12 shapes -> 6, padding 5.6 % at stage 0
     c.pyramid.bucket_shapes = ((5280, 608, 160), (5280, 704, 192), (5280, 832, 224), (5280, 960, 256),
                                (5280, 1088, 288), (5280, 1248, 320))

@@ -10,7 +10,7 @@ run starts from the shipped object model (`train.init_from`). Stage 0 stays at t
 2.5 cm spacing; the pyramid's coarser stages are the object model's (0.1 and 0.2 m voxels).
 Priors: the ground truth perturbed in training (or a random motion 30 % of the time), FPFH +
 RANSAC at evaluation, then the model's own estimate. Fetch first:
-python -m psreg_jax.data.fetch --only scans --only furniture (the object model ships in the package).
+psreg-fetch --only scans --only furniture (the object model ships in the package).
 
     python -m psreg_jax.train --config=configs/scans.py --workdir=runs/scans
 
@@ -37,7 +37,7 @@ def get_config():
     c.data.train_p_keep_choices = ()
     c.prior.eval_source = "fpfh"  # the object model's first model is not a scan model
     # the FPFH + RANSAC baseline (and prior), tuned on the real-scan validation split (the training
-    # scenes cut in other ways; its test scenes choose nothing): python -m psreg_jax.tune_baselines
+    # scenes cut in other ways; its test scenes choose nothing): psreg-tune-baselines
     # --config=configs/scans.py --max-pairs 60 --voxels 0.025,0.05,0.075 --normal-factors 2
     # --feature-factors 5,8 --orients none,centroid   (RR 38.4 %; experiments/results/sweeps/fpfh_scans_val.json)
     c.eval.fpfh_voxel = 0.05
@@ -51,7 +51,7 @@ def get_config():
     c.pyramid.neighbor_limits = (64, 29, 33)  # calibrate_neighbor_limits on 2 crops of every training pair
     c.pyramid.bucket_multiple = (256, 128, 32)
     c.pyramid.bucket_growth = 1.25  # whole fragments beyond the ladder (evaluation, dumps): few shapes
-    # python -m psreg_jax.geometry.buckets --config configs/scans.py --sample 0 --train-draws 4 --multiple 32:
+    # psreg-fit-buckets --config configs/scans.py --sample 0 --train-draws 4 --multiple 32:
     # 84 shapes -> 6 over 384 training draws, padding 39.8 % at stage 0
     c.pyramid.bucket_shapes = ((192, 128, 96), (3168, 384, 160), (3712, 416, 192), (3776, 480, 192),
                                (3488, 608, 224), (3872, 704, 256))

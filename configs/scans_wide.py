@@ -6,7 +6,7 @@ narrow backbone (init_dim 16, 512 channels at the last stage) and 128-wide trans
 weights small. Neighbour limits calibrated on the 96 training pairs (calibrate_neighbor_limits,
 keep ratio 0.8). Priors: the ground truth perturbed in training (or a random motion 30 % of the
 time), FPFH + RANSAC at evaluation, then the model's own estimate.
-Fetch first: python -m psreg_jax.data.fetch --only scans.
+Fetch first: psreg-fetch --only scans.
 
 Measured here (`python experiments/bench_train.py --config configs/scans_wide.py --dataset-pair`,
 2 cores, nothing else running): 12.6 s per training step on pair 0 (16.7k points), 14.8 GB peak
@@ -21,7 +21,7 @@ tabletop scenes would keep only ~10-20 superpoints there), compile 53 s.
     python -m psreg_jax.train --config=configs/scans_wide.py --workdir=runs/scans_wide
 """
 
-from psreg_jax.config import psreg_config
+from .common import psreg_config
 
 
 def get_config():
@@ -31,7 +31,7 @@ def get_config():
     c.data.eval_splits = ("3DMatch", "3DLoMatch")
     c.pyramid.num_stages = 5
     c.pyramid.neighbor_limits = (14, 23, 28, 32, 35)
-    # python -m psreg_jax.geometry.buckets --config configs/scans_wide.py --sample 0: 17 shapes -> 6,
+    # psreg-fit-buckets --config configs/scans_wide.py --sample 0: 17 shapes -> 6,
     # padding 6.4 % at stage 0 (8.8 % over all stages)
     c.pyramid.bucket_shapes = ((3776, 1040, 336, 112, 48), (17216, 13168, 6384, 2208, 656),
                                (17536, 13408, 6928, 2608, 928), (17632, 13712, 7808, 3344, 1216),

@@ -1,6 +1,6 @@
 """Tiny PSReg used by the tests: narrow widths, small patches, CPU-fast."""
 
-from psreg_jax.config import psreg_config
+from .common import psreg_config
 
 
 def get_config():

@@ -16,7 +16,7 @@ model's training (--set train.init_from=... puts it back; with train.init_from_p
 train.init_upcycle=True every row starts from one dense model, its FFNs copied into the experts).
 
 Priors, the paper's two stages: datasets of fixed pairs (3DMatch format) get the geotransformer
-row's estimates dumped once (python -m psreg_jax.priors.dump) and train with prior.train_source =
+row's estimates dumped once (psreg-dump-priors) and train with prior.train_source =
 file; datasets that draw crops per epoch run the geotransformer row on every augmented crop
 (prior.train_source = model). PEAL's safeguard is live in both. --prior-model EXPORT --prior-root DIR instead gives every row
 and seed one trained prior model and its dumped training priors (dumped into DIR where missing;
@@ -129,7 +129,7 @@ def train_row(cfg, workdir: pathlib.Path, budget_s: float | None) -> dict:
     """Train (or continue) one row within its budget; returns steps and seconds spent."""
     import dataclasses
 
-    from psreg_jax.trainer import train_and_evaluate
+    from psreg_jax.training import train_and_evaluate
 
     workdir.mkdir(parents=True, exist_ok=True)
     budget = Budget(workdir)
@@ -150,9 +150,9 @@ def routing_report(cfg, registrar, split: str, pairs: int) -> dict:
     from psreg_jax.data.registry import make_source
     from psreg_jax.geometry import build_pair_pyramid, collate_pairs
     from psreg_jax.geometry.correspondences import node_correspondences, patch_points
-    from psreg_jax.inference import forward_pair
+    from psreg_jax.registration.inference import forward_pair
     from psreg_jax.priors import prior_arrays
-    from psreg_jax.routing import routing_agreement
+    from psreg_jax.registration.routing import routing_agreement
 
     source = make_source(cfg, split, train=False)
     fn = jax.jit(lambda v, b: forward_pair(v, b, cfg.model)["moe"])
@@ -184,7 +184,7 @@ def routing_report(cfg, registrar, split: str, pairs: int) -> dict:
 
 
 def run_row(base, row, seed, args, prior, out: pathlib.Path) -> dict:
-    from psreg_jax.api import Registrar
+    from psreg_jax.registration.api import Registrar
     from psreg_jax.eval.runner import run_evaluation
 
     workdir = out / f"{row}_s{seed}"
@@ -213,7 +213,7 @@ def run_row(base, row, seed, args, prior, out: pathlib.Path) -> dict:
 
 def prepare_prior(base, seed, args, out: pathlib.Path) -> dict:
     """Train the prior model row; export it; dump its priors where the dataset has fixed pairs."""
-    from psreg_jax.api import Registrar
+    from psreg_jax.registration.api import Registrar
     from psreg_jax.checkpoints import export_params
     from psreg_jax.cli.dump_priors import dump_priors
     from psreg_jax.priors.files import FORMAT_DATASETS
@@ -235,7 +235,7 @@ def prepare_prior(base, seed, args, out: pathlib.Path) -> dict:
 
 def given_prior(base, args) -> dict:
     """--prior-model / --prior-root: the training split's priors of that model, dumped where missing."""
-    from psreg_jax.api import Registrar
+    from psreg_jax.registration.api import Registrar
     from psreg_jax.cli.dump_priors import dump_priors
     from psreg_jax.priors.files import FORMAT_DATASETS
 

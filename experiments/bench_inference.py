@@ -36,7 +36,7 @@ def measure(points: int, repeats: int) -> dict:
 
     from psreg_jax.data.synthetic import fragment_pair
     from psreg_jax.geometry import BucketRule, PyramidConfig, build_pair_pyramid, collate_pairs
-    from psreg_jax.inference import init_variables, registration_fn
+    from psreg_jax.registration.inference import init_variables, registration_fn
     from psreg_jax.model.geotransformer import ModelConfig
 
     ref, src, _ = fragment_pair(points, seed=points)
@@ -67,7 +67,7 @@ def measure_batched(points: int, batches: list[int], repeats: int) -> list[dict]
     from psreg_jax.data.synthetic import fragment_pair
     from psreg_jax.geometry import BucketRule, PyramidConfig, build_pair_pyramid, collate_pairs
     from psreg_jax.geometry.pyramid import pair_bucket_sizes
-    from psreg_jax.inference import init_variables, registration_fn
+    from psreg_jax.registration.inference import init_variables, registration_fn
     from psreg_jax.model.geotransformer import ModelConfig
 
     pairs = [build_pair_pyramid(*fragment_pair(points, seed=points + i)[:2], PyramidConfig()) for i in range(max(batches))]

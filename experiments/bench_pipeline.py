@@ -7,7 +7,7 @@ Settings: "3dmatch" = ~20k-point synthetic fragment pairs with the 3DMatch pyram
 3DMatch training pairs are capped at 30k points); "modelnet" = 717-point pairs with the ModelNet
 pyramid (3 stages, 0.05 m, patches of 128); "objects" / "scans" = the packaged real data
 (ModelNet protocol over the pybullet meshes / the PCL scan fragments, ~16k points; run
-`python -m psreg_jax.data.fetch` first). Augmentation, pyramid, ground-truth node
+`psreg-fetch` first). Augmentation, pyramid, ground-truth node
 correspondences, fine targets and ground-truth priors included; batch size 1; "demo" = the
 packaged objects with configs/demo.py's pyramid. --prior-model adds rows with
 prior.train_source = model (the first model registers every augmented pair in the pipeline, then
@@ -66,7 +66,7 @@ def random_prior_model(cfg, source, out) -> str:
     from psreg_jax.checkpoints import export_params
     from psreg_jax.config import apply_overrides
     from psreg_jax.geometry import build_pair_pyramid, collate_pairs
-    from psreg_jax.inference import init_variables
+    from psreg_jax.registration.inference import init_variables
 
     surface = apply_overrides(cfg.surface(), ["model.moe='none'", "model.one_way_attention=False",
                                               "prior.train_source='none'", "prior.eval_source='none'"])

@@ -3,7 +3,7 @@ batched (`Registrar.estimate_many`), in one process.
 
     python experiments/bench_pose_search.py [--batch-sizes 1 8 24] [--rounds 3] [--json]
 
-One packaged-style object pair (the asymmetric desk of tests/api/test_pose.py, ModelNet protocol,
+One packaged-style object pair (the asymmetric desk of tests/registration/test_pose.py, ModelNet protocol,
 p_keep 0.7), the first model `objects_geotransformer` on the source turned by each of the cube
 group's 24 rotations. Every variant runs once first (compiles), then the variants are timed
 alternately for `--rounds` rounds, so a noisy machine slows all of them alike. "one at a time" is
@@ -20,7 +20,7 @@ from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests" / "api"))
 
-from psreg_jax.api import Registrar  # noqa: E402
+from psreg_jax.registration.api import Registrar  # noqa: E402
 from psreg_jax.data.modelnet import ModelNetProtocol, make_pair  # noqa: E402
 from test_pose import asymmetric_object  # noqa: E402
 

@@ -78,7 +78,7 @@ def measure(points: int, repeats: int) -> list[dict]:
 
     from psreg_jax.data.synthetic import fragment_pair
     from psreg_jax.geometry import BucketRule, PyramidConfig, build_pair_pyramid, collate_pairs
-    from psreg_jax.inference import init_variables, registration_fn
+    from psreg_jax.registration.inference import init_variables, registration_fn
     from psreg_jax.model.backbone import KPConvFPN
     from psreg_jax.model.config import ModelConfig
     from psreg_jax.model.geotransformer import patch_assignment, patch_registration

@@ -99,7 +99,8 @@ def measure(config_path: str, spec: dict, repeats: int, epoch_shapes: bool) -> d
     from psreg_jax.data.pipeline import collate, preprocess
     from psreg_jax.runtime import distributed
     from psreg_jax.runtime.allocator import active_allocator
-    from psreg_jax.trainer import data_mesh, initial_state, make_optimizer, make_train_step, put_state
+    from psreg_jax.runtime.distributed import training_mesh
+    from psreg_jax.training import initial_state, make_optimizer, make_train_step, put_state
 
     devices = spec.get("devices", 1)
     overrides = [f"data.batch_size={devices}", f"model.dtype={spec.get('dtype', 'float32')}",
@@ -125,7 +126,7 @@ def measure(config_path: str, spec: dict, repeats: int, epoch_shapes: bool) -> d
     state = initial_state(cfg, loaded, tx)
     if jax.device_count() != devices:
         raise SystemExit(f"bench_train: {jax.device_count()} devices here, the row asks for {devices}")
-    mesh = data_mesh(devices, cfg.mesh.expert_parallel, cfg.model.moe.num_experts)
+    mesh = training_mesh(devices, cfg.mesh.expert_parallel)
     state = put_state(state, distributed.state_shardings(state, mesh))
     step = make_train_step(cfg, tx, mesh, state)
     compiled, compile_s = timed(lambda: step.lower(state, loaded.batch).compile())

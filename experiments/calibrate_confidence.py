@@ -1,8 +1,8 @@
-"""Choose, on validation pairs, how far a registration is trusted (psreg_jax.confidence):
+"""Choose, on validation pairs, how far a registration is trusted (psreg_jax.registration.confidence):
 `eval.min_fitness` / `eval.min_margin`, the weights of the logistic `confidence` and its
 `eval.min_confidence`, and the pose search's `prior.search_gain`.
 
-    python -m psreg_jax.evaluate --config configs/objects.py --model objects --splits furniture_val \
+    psreg-evaluate --config configs/objects.py --model objects --splits furniture_val \
         --methods model --out runs/val_objects
     python experiments/calibrate_confidence.py runs/val_objects/partial/furniture_val.jsonl [more.jsonl ...] \
         [--method "objects (LGR)"] [--score fitness|margin|confidence] [--max-false-accept 0.1] [--json]
@@ -46,7 +46,7 @@ import sys
 
 import numpy as np
 
-from psreg_jax.confidence import (CONFIDENCE_FEATURES, confidence_score, fit_confidence, fitness_margin,
+from psreg_jax.registration.confidence import (CONFIDENCE_FEATURES, confidence_score, fit_confidence, fitness_margin,
                                   select_after_search_by_agreement, select_after_search_by_confidence)
 
 TEST_SPLIT = re.compile(r"(^|[_+])test|3DMatch|3DLoMatch", re.IGNORECASE)

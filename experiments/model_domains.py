@@ -1,4 +1,4 @@
-"""Measure the input domains of the shipped models (`psreg_jax.shipped.Domain`) on their training data.
+"""Measure the input domains of the shipped models (`psreg_jax.registration.shipped.Domain`) on their training data.
 
     python experiments/model_domains.py [--cache-dir DIR] [--json]
 
@@ -7,7 +7,7 @@ furniture_train + robots_train; scans: 768 training draws of the `scans` model's
 (configs/rooms.py:mix: 1.25 m crops of the rendered rooms and, 30 % of them, of the packaged real
 scans), beside every whole packaged test fragment. Prints, per model, the 1st /
 50th / 99th percentiles of the radius (farthest point from the centroid) and of the median
-nearest-neighbour spacing, beside the ranges `psreg_jax.shipped` uses.
+nearest-neighbour spacing, beside the ranges `psreg_jax.registration.shipped` uses.
 """
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ def test_fragments(root: pathlib.Path):
 
 def main(argv=None) -> int:
     from psreg_jax.data.fetch import fetch
-    from psreg_jax.shipped import SHIPPED_MODELS, cloud_statistics
+    from psreg_jax.registration.shipped import SHIPPED_MODELS, cloud_statistics
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cache-dir", default=None)

@@ -1,4 +1,4 @@
-"""Collate object evaluations (psreg_jax.evaluate's results.json) into one markdown table, with
+"""Collate object evaluations (psreg-evaluate's results.json) into one markdown table, with
 how many wrong estimates were still reported valid (of the wrong ones) and the share of right ones
 among the valid.
 

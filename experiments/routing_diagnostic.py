@@ -20,9 +20,9 @@ from psreg_jax.config import load_config_file, translate
 from psreg_jax.data.synthetic import fragment_pair
 from psreg_jax.geometry import build_pair_pyramid, collate_pairs
 from psreg_jax.geometry.correspondences import node_correspondences, patch_points
-from psreg_jax.inference import forward_pair, init_variables
+from psreg_jax.registration.inference import forward_pair, init_variables
 from psreg_jax.priors import prior_arrays
-from psreg_jax.routing import moe_layer_metrics, plot_expert_assignment, routing_agreement
+from psreg_jax.registration.routing import moe_layer_metrics, plot_expert_assignment, routing_agreement
 
 
 def main(argv=None):

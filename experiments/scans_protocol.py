@@ -13,7 +13,7 @@ the ground truth: whole fragments; the motion is drawn from the pair index.
 --register takes comma-separated keyword arguments of `psreg_jax.register` (none: the default
 call); --inference MODEL:KEY=VALUE runs a shipped model with one more config override;
 --fpfh-sc2 voxel,normal_factor,feature_factor,orient,max_points adds FPFH + spectral consistency; --fpfh voxel,normal_factor,feature_factor,orient (the baseline's settings, chosen on a
-validation split with `python -m psreg_jax.tune_baselines`). Rows go to --out as they finish
+validation split with `psreg-tune-baselines`). Rows go to --out as they finish
 (a rerun skips those already there).
 """
 
@@ -36,7 +36,7 @@ from psreg_jax.config import config_with
 from psreg_jax.data.registry import make_source
 from psreg_jax.data.subsets import pair_subset
 from psreg_jax.metrics import rmse_under, rotation_error_deg, threedmatch_recall, translation_error
-from psreg_jax.shipped import SHIPPED_MODELS
+from psreg_jax.registration.shipped import SHIPPED_MODELS
 
 
 def random_motion(seed: int) -> np.ndarray:

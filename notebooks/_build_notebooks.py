@@ -41,7 +41,7 @@ from IPython.display import Image
 plot_registration("quickstart.png", sample["ref_points"], sample["src_points"], result.transform,
                   (result.target_points, result.source_points), title=sample["scene"])
 Image("quickstart.png")""",
-    "md:The same from the command line: `python -m psreg_jax.register SRC.ply TGT.ply --plot result.png`.",
+    "md:The same from the command line: `psreg-register SRC.ply TGT.ply --plot result.png`.",
 ], "notebooks/quickstart.ipynb")
 
 nb([
@@ -50,7 +50,7 @@ nb([
     """import json, pathlib, tempfile
 import psreg_jax, importlib.resources
 from psreg_jax.config import load_config_file
-from psreg_jax.trainer import train_and_evaluate
+from psreg_jax.training import train_and_evaluate
 config_path = pathlib.Path(psreg_jax.__file__).resolve().parents[1] / "configs" / "test.py"
 c = load_config_file(config_path)
 c.train.num_steps = 2
@@ -58,8 +58,9 @@ workdir = pathlib.Path(tempfile.mkdtemp()) / "run"
 out = train_and_evaluate(c, workdir, progress=False)
 [(r["step"], round(r["loss"], 3)) for r in out["history"]]""",
     """sorted(p.name for p in workdir.iterdir())   # checkpoints/, metrics.jsonl, tensorboard/, config.json""",
-    """from psreg_jax.api import Registrar
-from psreg_jax.eval.runner import run_evaluation, markdown_table
+    """from psreg_jax.registration.api import Registrar
+from psreg_jax.eval.report import markdown_table
+from psreg_jax.eval.runner import run_evaluation
 from psreg_jax.config import config_with
 reg = Registrar.load(workdir)                   # the latest checkpoint; reg.config is the typed config
 cfg = config_with("prior.eval_source='identity'", "prior.iterations=1", base=reg.config.surface())
@@ -74,7 +75,7 @@ nb([
 from psreg_jax.data.synthetic import fragment_pair
 from psreg_jax.geometry import PyramidConfig, BucketRule, build_pair_pyramid, collate_pairs
 from psreg_jax.model.geotransformer import ModelConfig
-from psreg_jax.inference import registration_fn, init_variables
+from psreg_jax.registration.inference import registration_fn, init_variables
 
 pyramid = PyramidConfig(patch_size=32)                 # the geometry, shared by the pipeline and the model
 config = ModelConfig(geometry=pyramid, init_dim=16, group_norm=8, backbone_output_dim=32, transformer_hidden_dim=32,

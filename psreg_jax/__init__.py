@@ -15,19 +15,19 @@ __version__ = "0.1.0"
 
 
 def register(source, target, **kwargs):
-    """Register `source` onto `target`; see `psreg_jax.api.register` for the options."""
-    from psreg_jax.api import register as _register
+    """Register `source` onto `target`; see `psreg_jax.registration.api.register` for the options."""
+    from psreg_jax.registration.api import register as _register
 
     return _register(source, target, **kwargs)
 
 
 def __getattr__(name):  # lazy: importing the package stays cheap (no jax import)
     if name in ("Registrar", "Registration"):
-        from psreg_jax import api
+        from psreg_jax.registration import api
 
         return getattr(api, name)
     if name in ("load_model", "prepare_batch", "registration_fn"):
-        from psreg_jax import functional
+        from psreg_jax.registration import functional
 
         return getattr(functional, name)
     raise AttributeError(f"module 'psreg_jax' has no attribute {name!r}")

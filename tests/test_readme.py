@@ -18,17 +18,17 @@ LONG = {
     "make setup": "creates .venv (CI's first step)",
     "make demo": "fetches data and trains ~15 min",
     "make test": "this suite",
-    "psreg_jax.register": "needs the fetched CGAL scans or your own clouds; a registration is tested in test_api",
-    "psreg_jax.data.fetch": "downloads from the package registries",
+    "psreg-register": "needs the fetched CGAL scans or your own clouds; a registration is tested in tests/registration",
+    "psreg-fetch": "downloads from the package registries",
     "psreg_jax.train": "trains (3DMatch needs its data; configs/test.py is trained in test_train)",
-    "psreg_jax.priors.dump": "needs a trained first model and a 3DMatch-layout dataset (test_prior_protocol)",
-    "psreg_jax.evaluate --config": "needs a trained workdir (test_eval_runner)",
-    "psreg_jax.tune_baselines": "sweeps FPFH + RANSAC over a validation split (test_rooms)",
-    "psreg_jax.export": "needs a training workdir (test_train)",
+    "psreg-dump-priors": "needs a trained first model and a 3DMatch-layout dataset (test_prior_protocol)",
+    "psreg-evaluate --config": "needs a trained workdir (test_eval_runner)",
+    "psreg-tune-baselines": "sweeps FPFH + RANSAC over a validation split (test_rooms)",
+    "psreg-export": "needs a training workdir (test_train)",
     "experiments/ablation.py": "trains five rows (heavy tier)",
     "experiments/parity.py": "needs the reference fixture (test_model)",
 }
-SHORT = {"psreg_jax.evaluate --score-logs"}
+SHORT = {"psreg-evaluate --score-logs"}
 
 
 def readme_commands() -> list[str]:
@@ -43,16 +43,39 @@ def readme_commands() -> list[str]:
     return commands
 
 
+def script(command: str) -> str | None:
+    """The console script a command runs (`psreg-evaluate`, `.venv/bin/psreg-register`), if any."""
+    name = command.split()[0].rpartition("/")[2]
+    return name if name.startswith("psreg-") else None
+
+
 def key(command: str) -> str:
     words = command.split()
     if words[0] == "make":
         return " ".join(words[:2])
+    name = script(command)
+    if name == "psreg-evaluate":
+        return f"{name} {'--score-logs' if '--score-logs' in command else '--config'}"
+    if name:
+        return name
     if "-m" in words:
-        module = words[words.index("-m") + 1]
-        if module == "psreg_jax.evaluate":
-            return f"{module} {'--score-logs' if '--score-logs' in command else '--config'}"
-        return module
+        return words[words.index("-m") + 1]
     return next(w for w in words if w.endswith(".py"))
+
+
+def entry(command: str) -> list[str]:
+    """argv that runs a README command's entry point with this interpreter: a console script's module
+    (pyproject's [project.scripts] -> psreg_jax.cli.scripts.COMMANDS), a -m module or a script file."""
+    from psreg_jax.cli import scripts
+
+    words = command.split()
+    name = script(command)
+    if name:
+        assert name in scripts.COMMANDS, f"{command!r}: {name} is not one of the installed commands"
+        return ["-m", scripts.COMMANDS[name]]
+    if "-m" in words:
+        return ["-m", words[words.index("-m") + 1]]
+    return [next(w for w in words if w.endswith(".py"))]
 
 
 def test_every_readme_command_is_short_or_listed_as_long():
@@ -62,8 +85,7 @@ def test_every_readme_command_is_short_or_listed_as_long():
 
 
 def _help(command: str) -> str:
-    words = command.split()
-    target = ["-m", words[words.index("-m") + 1]] if "-m" in words else [next(w for w in words if w.endswith(".py"))]
+    target = entry(command)
     env = {**os.environ, "PSREG_ALLOCATOR": "system"}
     res = subprocess.run([sys.executable, *target, "--help"], cwd=REPO, capture_output=True, text=True, timeout=180,
                          env=env)
@@ -89,7 +111,7 @@ def test_the_long_commands_name_real_entry_points_and_flags():
 
 
 def test_the_short_commands_run(tmp_path):
-    """`python -m psreg_jax.evaluate --score-logs=EST_DIR --benchmark-dir=GT_DIR` on a two-pair benchmark."""
+    """`psreg-evaluate --score-logs=EST_DIR --benchmark-dir=GT_DIR` on a two-pair benchmark."""
     from psreg_jax.data.benchmark_files import write_log
 
     (command,) = [c for c in readme_commands() if key(c) in SHORT]
@@ -105,7 +127,7 @@ def test_the_short_commands_run(tmp_path):
     write_log(est / "est.log", [(0, 2, 5, np.eye(4)), (0, 3, 5, off)])
     words = shlex.split(command.replace("EST_DIR", str(est.parent)).replace("GT_DIR", str(gt.parent)))
     out = tmp_path / "report.json"
-    res = subprocess.run([sys.executable, *words[1:], f"--out={out}"], cwd=REPO, capture_output=True, text=True,
+    res = subprocess.run([sys.executable, *entry(command), *words[1:], f"--out={out}"], cwd=REPO, capture_output=True, text=True,
                          timeout=180, env={**os.environ, "PSREG_ALLOCATOR": "system"})
     assert res.returncode == 0, res.stderr[-1500:]
     report = json.loads(out.read_text())

@@ -2,7 +2,7 @@
 and ICP on the held-out objects, and the shipped `objects` model (trained for hours on real CAD
 shapes) on the same real CGAL pairs; print the tables, draw a few registrations.
 
-    python -m psreg_jax.demo [--workdir runs/demo] [--train-minutes 15] [--max-pairs N] [--no-shipped]
+    psreg-demo [--workdir runs/demo] [--train-minutes 15] [--max-pairs N] [--no-shipped]
 
 Interrupt it at any time; re-running resumes training from the last checkpoint.
 """
@@ -36,12 +36,13 @@ def demo(args, overrides) -> int:
     from absl import logging as absl_logging
 
     absl_logging.set_verbosity(absl_logging.WARNING)
-    from psreg_jax.api import Registrar
+    from psreg_jax.registration.api import Registrar
     from psreg_jax.checkpoints import export_params
     from psreg_jax.cli import load_config
     from psreg_jax.data.fetch import fetch
-    from psreg_jax.eval.runner import markdown_table, run_evaluation
-    from psreg_jax.trainer import train_and_evaluate
+    from psreg_jax.eval.report import markdown_table
+    from psreg_jax.eval.runner import run_evaluation
+    from psreg_jax.training import train_and_evaluate
 
     t_start = time.perf_counter()
 
@@ -96,7 +97,7 @@ def main(argv=None) -> int:
     default_xla_flags()  # before JAX starts its backend
     from psreg_jax.cli import ArgumentParser, add_config_flags, parse_args, run_main
 
-    ap = ArgumentParser(prog="python -m psreg_jax.demo", description=__doc__)
+    ap = ArgumentParser(prog="psreg-demo", description=__doc__)
     ap.add_argument("--workdir", default="runs/demo")
     add_config_flags(ap, default=str(REPO_CONFIG))
     ap.add_argument("--train-minutes", type=float, default=None, help="training wall-time budget "

@@ -1,8 +1,8 @@
-"""python -m psreg_jax.priors.dump --config CFG --checkpoint PRIOR_MODEL --split SPLIT --out DIR
+"""psreg-dump-priors --config CFG --checkpoint PRIOR_MODEL --split SPLIT --out DIR
 
 The first stage of the PEAL / PSReg protocol: a prior model (e.g. trained with
 configs/geotransformer_3dmatch.py, or official GeoTransformer weights converted with
-`python -m psreg_jax.export --geotransformer`) registers every pair of a split of CFG's dataset,
+`psreg-export --geotransformer`) registers every pair of a split of CFG's dataset,
 and its estimate goes to DIR/<scene>/<ref_frame>_<src_frame>.npz (key `estimated_transform`, the
 GeoTransformer / PEAL layout; also `transform`, the ground truth, and `valid`). Train the second
 model on them with --config.prior.train_source=file --config.prior.file_root=DIR, and evaluate with
@@ -18,14 +18,14 @@ import pathlib
 
 import numpy as np
 
-from psreg_jax.api import Registrar
 from psreg_jax.cli import ArgumentParser, add_config_flags, load_config, parse_args, run_main
-from psreg_jax.runtime.compile_cache import enable_compile_cache
 from psreg_jax.data.registry import make_source
 from psreg_jax.geometry import build_pair_pyramid
 from psreg_jax.metrics import rotation_error_deg, translation_error
 from psreg_jax.priors.encode import count_prior_point_correspondences
 from psreg_jax.priors.files import FORMAT_DATASETS, prior_path, write_prior
+from psreg_jax.registration.api import Registrar
+from psreg_jax.runtime.compile_cache import enable_compile_cache
 
 
 def dump_priors(cfg, registrar, split: str, out, max_pairs: int | None = None, overwrite: bool = False,
@@ -93,7 +93,7 @@ def dump_priors(cfg, registrar, split: str, out, max_pairs: int | None = None, o
 
 
 def main(argv=None) -> int:
-    parser = ArgumentParser(prog="python -m psreg_jax.priors.dump", description=__doc__)
+    parser = ArgumentParser(prog="psreg-dump-priors", description=__doc__)
     add_config_flags(parser)
     parser.add_argument("--checkpoint", required=True, help="the prior model: an export file or a training workdir")
     parser.add_argument("--split", required=True, action="append",

@@ -1,13 +1,13 @@
 """Evaluation.
 
-    python -m psreg_jax.evaluate --config=configs/demo.py --workdir=runs/demo [--checkpoint=FILE | --model NAME]
+    psreg-evaluate --config=configs/demo.py --workdir=runs/demo [--checkpoint=FILE | --model NAME]
         [--splits test,test_cgal] [--methods model,fpfh_ransac,icp] [--max-pairs N] [--out DIR]
 
 evaluates a trained model (latest checkpoint of --workdir, an export file, or a shipped model) and the classical
 baselines on the config's evaluation splits: results.json, results.md and PNG plots in --out
 (default WORKDIR/eval). Metrics: see psreg_jax/eval/runner.py.
 
-    python -m psreg_jax.evaluate --score-logs EST_DIR --benchmark-dir GT_DIR [--out result.json]
+    psreg-evaluate --score-logs EST_DIR --benchmark-dir GT_DIR [--out result.json]
 
 scores any method's 3DMatch/3DLoMatch results: GT_DIR/<scene>/gt.log + gt.info (the official
 benchmark layout) against EST_DIR/<scene>/est.log (the gt.log format). Registration recall counts
@@ -25,10 +25,11 @@ import numpy as np
 from psreg_jax.eval.threedmatch_recall import score_logs
 
 def evaluate_model(args, overrides) -> int:
-    from psreg_jax.api import Registrar
+    from psreg_jax.registration.api import Registrar
     from psreg_jax.checkpoints import CheckpointError
     from psreg_jax.cli import load_config
-    from psreg_jax.eval.runner import markdown_table, run_evaluation
+    from psreg_jax.eval.report import markdown_table
+    from psreg_jax.eval.runner import run_evaluation
 
     from psreg_jax.runtime.compile_cache import enable_compile_cache
 
@@ -75,12 +76,12 @@ def log_eval_scalars(workdir: pathlib.Path, results: dict, step: int) -> None:
 def main(argv=None) -> int:
     from psreg_jax.cli import ArgumentParser, parse_args, run_main
 
-    parser = ArgumentParser(prog="python -m psreg_jax.evaluate", description=__doc__)
+    parser = ArgumentParser(prog="psreg-evaluate", description=__doc__)
     parser.add_argument("--config", help="experiment config file (configs/*.py); override values with "
                                           "--config.SECTION.KEY=VALUE")
     parser.add_argument("--workdir", help="training run whose latest checkpoint is evaluated")
     parser.add_argument("--checkpoint", help="a checkpoint export file (or workdir) instead of --workdir")
-    from psreg_jax.shipped import SHIPPED_MODELS
+    from psreg_jax.registration.shipped import SHIPPED_MODELS
 
     parser.add_argument("--model", choices=list(SHIPPED_MODELS), help="a shipped model instead of --workdir")
     parser.add_argument("--splits", help="comma-separated evaluation splits (default: data.eval_splits)")

@@ -1,7 +1,7 @@
 """Single-file model exports, for sharing and for `register --checkpoint`.
 
-    python -m psreg_jax.export --workdir runs/demo --out demo.psreg [--set prior.model_checkpoint=NAME ...]
-    python -m psreg_jax.export --geotransformer geotransformer-3dmatch.pth.tar --out geotr.psreg
+    psreg-export --workdir runs/demo --out demo.psreg [--set prior.model_checkpoint=NAME ...]
+    psreg-export --geotransformer geotransformer-3dmatch.pth.tar --out geotr.psreg
 
 `--set KEY=VALUE` changes the config stored with the weights (checked as a config): e.g. the
 first model a two-stage model takes its prior from, named as it will be found where the export is
@@ -52,7 +52,7 @@ def export_geotransformer(pth, out, config=None) -> pathlib.Path:
     """Convert an official state_dict (.pth/.pth.tar, or .npz of name -> array) into an export."""
     import jax
 
-    from psreg_jax.api import expected_variables
+    from psreg_jax.registration.api import expected_variables
     from psreg_jax.checkpoints import export_params
     from psreg_jax.config import base_config, translate
     from psreg_jax.interop.convert import convert_state_dict, load_torch_checkpoint
@@ -69,7 +69,7 @@ def export_geotransformer(pth, out, config=None) -> pathlib.Path:
 def main(argv=None) -> int:
     from psreg_jax.cli import ArgumentParser, run_main
 
-    ap = ArgumentParser(prog="python -m psreg_jax.export", description=__doc__)
+    ap = ArgumentParser(prog="psreg-export", description=__doc__)
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--workdir", help="training run (its latest checkpoint)")
     src.add_argument("--geotransformer", help="official GeoTransformer 3DMatch .pth / .pth.tar")

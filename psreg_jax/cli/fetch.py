@@ -1,4 +1,4 @@
-"""python -m psreg_jax.data.fetch [--only PART] [--cache-dir DIR]: fetch the packaged real data
+"""psreg-fetch [--only PART] [--cache-dir DIR]: fetch the packaged real data
 and build its datasets (psreg_jax/data/fetch.py says what each part is)."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from psreg_jax.runtime.cache_dir import default_cache_dir
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m psreg_jax.data.fetch", description=FETCH_DOC,
+    ap = argparse.ArgumentParser(prog="psreg-fetch", description=FETCH_DOC,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cache-dir", default=None, help=f"where to keep everything (default {default_cache_dir()}, "
                                                       "or $PSREG_CACHE)")

@@ -1,6 +1,6 @@
 """Fit a bucket ladder to a dataset split's pyramid sizes (`geometry.buckets.bucket_ladder`).
 
-    python -m psreg_jax.geometry.buckets --config CFG [--config.x=y ...] [--split train]
+    psreg-fit-buckets --config CFG [--config.x=y ...] [--split train]
         [--max-shapes 6] [--sample 256] [--slack 0.05] [--train-draws K]
 
 --train-draws K measures K training draws of every pair (crops, point limits) instead of the
@@ -38,7 +38,7 @@ def dataset_counts(cfg, split: str, sample: int | None = None, seed: int = 0, tr
 
 
 def main(argv=None):
-    parser = ArgumentParser(prog="python -m psreg_jax.geometry.buckets", description=__doc__.splitlines()[0])
+    parser = ArgumentParser(prog="psreg-fit-buckets", description=__doc__.splitlines()[0])
     add_config_flags(parser)
     parser.add_argument("--split", default=None, help="dataset split (default: data.train_split)")
     parser.add_argument("--max-shapes", type=int, default=6)

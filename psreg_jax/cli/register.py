@@ -1,6 +1,6 @@
 """Register two point clouds from the command line.
 
-    python -m psreg_jax.register SOURCE TARGET [--model objects|scans | --checkpoint CKPT]
+    psreg-register SOURCE TARGET [--model objects|scans | --checkpoint CKPT]
         [--prior model|fpfh|identity|FILE] [--iterations N] [--out result.json] [--plot result.png]
         [--save-aligned aligned.ply]
 
@@ -30,10 +30,10 @@ import numpy as np
 def build_parser():
     from psreg_jax.cli import ArgumentParser
 
-    p = ArgumentParser(prog="python -m psreg_jax.register", description=__doc__)
+    p = ArgumentParser(prog="psreg-register", description=__doc__)
     p.add_argument("source", help="the cloud to move (.ply .pcd .xyz .txt .npy .pth)")
     p.add_argument("target", help="the cloud it is aligned to")
-    from psreg_jax.shipped import SHIPPED_MODELS
+    from psreg_jax.registration.shipped import SHIPPED_MODELS
 
     p.add_argument("--model", choices=list(SHIPPED_MODELS), default=None,
                    help="a shipped model: " + "; ".join(f"{m.name}: {m.summary}" for m in SHIPPED_MODELS.values())
@@ -157,7 +157,7 @@ def _write_outputs(args, reg, result, source, target, model_view) -> None:
 
 
 def run(args) -> int:
-    from psreg_jax.input_setup import choose_input_setup, choose_model
+    from psreg_jax.registration.input_setup import choose_input_setup, choose_model
     from psreg_jax.io import check_points, load_points
 
     _check_args(args)
@@ -168,7 +168,7 @@ def run(args) -> int:
     model = args.model
     if model is None and args.checkpoint is None:
         model = choose_model(source, target, unit=args.unit, normalize=args.normalize)
-    from psreg_jax.api import input_voxel, load_registrar  # imports jax: after the cheap checks
+    from psreg_jax.registration.api import input_voxel, load_registrar  # imports jax: after the cheap checks
     from psreg_jax.runtime.compile_cache import enable_compile_cache
 
     enable_compile_cache(args.compile_cache)
@@ -213,7 +213,7 @@ class _CallableModule(types.ModuleType):
     keep `psreg_jax.register(source, target)` working either way."""
 
     def __call__(self, source, target, **kwargs):
-        from psreg_jax.api import register
+        from psreg_jax.registration.api import register
 
         return register(source, target, **kwargs)
 

@@ -48,7 +48,7 @@ def main(argv=None) -> int:
 
         initialize(args.coordinator_address, args.num_processes, args.process_id, args.distributed_timeout,
                    args.distributed_heartbeat, on_timeout=gave_up)
-        from psreg_jax.trainer import train_and_evaluate
+        from psreg_jax.training import train_and_evaluate
 
         enable_compile_cache(cfg.compile_cache)
         train_and_evaluate(cfg, args.workdir)

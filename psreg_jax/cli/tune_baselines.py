@@ -1,6 +1,6 @@
 """Tune the classical baselines on a config's validation split, before they are compared.
 
-    python -m psreg_jax.tune_baselines --config=configs/X.py [--max-pairs 40] [--voxels 0.025,0.04,0.05]
+    psreg-tune-baselines --config=configs/X.py [--max-pairs 40] [--voxels 0.025,0.04,0.05]
         [--workdir RUN | --checkpoint FILE | --model NAME] [--out sweep.json]
 
 FPFH + RANSAC: every (voxel, normal radius, feature radius) of the grid on the pairs of
@@ -155,9 +155,9 @@ def run_sweep(cfg: Config, split: str | None = None, max_pairs: int | None = 40,
 
 def main(argv=None) -> int:
     from psreg_jax.cli import ArgumentParser, add_config_flags, load_config, parse_args, run_main
-    from psreg_jax.shipped import SHIPPED_MODELS
+    from psreg_jax.registration.shipped import SHIPPED_MODELS
 
-    parser = ArgumentParser(prog="python -m psreg_jax.tune_baselines", description=__doc__)
+    parser = ArgumentParser(prog="psreg-tune-baselines", description=__doc__)
     add_config_flags(parser)
     parser.add_argument("--split", help="the validation split to sweep on (default: data.val_split)")
     parser.add_argument("--max-pairs", type=int, default=40, help="pairs of the split, drawn per scene with a fixed seed (default 40)")
@@ -180,7 +180,7 @@ def main(argv=None) -> int:
         voxels = tuple(float(v) for v in args.voxels.split(",")) if args.voxels else None
         registrar = None
         if args.workdir or args.checkpoint or args.model:
-            from psreg_jax.api import Registrar
+            from psreg_jax.registration.api import Registrar
 
             registrar = Registrar.load(args.checkpoint or args.workdir, model=args.model).with_config(cfg)
         floats = lambda text: tuple(float(v) for v in text.split(","))  # noqa: E731

@@ -15,7 +15,7 @@ A bad value, an unknown key or a missing file raises `ConfigError` naming it.
 
 from psreg_jax.checks import ConfigError
 from psreg_jax.config.files import (CONFIG_ALIASES, apply_overrides, config_from_json, config_with, load_config_file,
-                                    modelnet_config, object_config, parse_value, psreg_config)
+                                    parse_value)
 from psreg_jax.config.sections import (DATASETS, METHODS, OBJECT_DATASETS, SCAN_DATASETS, DataConfig,
                                        EvalConfig, LossConfig, MeshConfig, OptimConfig, TrainConfig, train_mix_shares)
 from psreg_jax.config.surface import Config, base_config, to_surface, translate
@@ -26,5 +26,5 @@ from psreg_jax.priors.encode import PriorConfig
 __all__ = ["CONFIG_ALIASES", "DATASETS", "METHODS", "OBJECT_DATASETS", "SCAN_DATASETS", "BucketRule", "Config",
            "ConfigError", "DataConfig", "Dispatcher", "EvalConfig", "LossConfig", "MeshConfig", "ModelConfig",
            "MoEConfig", "OptimConfig", "PriorConfig", "PyramidConfig", "Router", "TrainConfig", "apply_overrides",
-           "base_config", "config_from_json", "config_with", "load_config_file", "modelnet_config", "object_config",
-           "parse_value", "psreg_config", "to_surface", "train_mix_shares", "translate"]
+           "base_config", "config_from_json", "config_with", "load_config_file", "parse_value", "to_surface",
+           "train_mix_shares", "translate"]

@@ -34,7 +34,7 @@ def train_mix_shares(entries) -> list[tuple[str, float]]:
 class DataConfig:
     dataset: str = "3dmatch"  # 3dmatch | modelnet | packaged_objects | packaged_scans | rooms | synthetic
     # dataset root: 3DMatch the folder holding data/ and metadata/; ModelNet the
-    # modelnet40_ply_hdf5_2048 folder; packaged_*: "" = the fetch cache (python -m psreg_jax.data.fetch)
+    # modelnet40_ply_hdf5_2048 folder; packaged_*: "" = the fetch cache (psreg-fetch)
     root: str = ""
     train_split: str = "train"
     val_split: str = "val"  # periodic validation (train.eval_every)
@@ -214,7 +214,7 @@ class EvalConfig:
     ransac_distance: float = 0.05
     ransac_iterations: int = 50000  # Open3D RANSAC (the papers' "RANSAC-50k")
     ransac_confidence: float = 0.999
-    fpfh_voxel: float = 0.05  # the FPFH + RANSAC baseline (and the fpfh prior); tune: psreg_jax.tune_baselines
+    fpfh_voxel: float = 0.05  # the FPFH + RANSAC baseline (and the fpfh prior); tune: psreg-tune-baselines
     fpfh_normal_factor: float = 2.0  # normals within this many voxels
     fpfh_feature_factor: float = 5.0  # FPFH within this many voxels
     fpfh_orient: str = "none"  # normal signs: none (Open3D's, pose-dependent) | centroid (towards the centroid)
@@ -231,12 +231,12 @@ class EvalConfig:
     rr_rmse: float = 0.2  # scans: registered when the RMSE under T_gt^-1 T_est is below this (m)
     inlier_radius: float = 0.1  # scans: IR counts correspondences within this under T_gt (m)
     fmr_inlier_ratio: float = 0.05  # scans: FMR counts pairs with IR above this
-    # a registration whose fitness (psreg_jax.confidence) is below this is reported valid=False;
+    # a registration whose fitness (psreg_jax.registration.confidence) is below this is reported valid=False;
     # calibrate on a validation split: experiments/calibrate_confidence.py
     min_fitness: float = 0.0
     # ... and one whose fitness margin over a different pose is below this
     min_margin: float = 0.0
-    # confidence = sigmoid(w0 + w1 fitness + w2 margin + w3 inlier ratio) (psreg_jax.confidence), the
+    # confidence = sigmoid(w0 + w1 fitness + w2 margin + w3 inlier ratio) (psreg_jax.registration.confidence), the
     # weights fitted on validation pairs (experiments/calibrate_confidence.py --fit); () = none (NaN)
     confidence_weights: tuple[float, ...] = ()
     # ... and one whose confidence is below this is reported valid=False

@@ -1,4 +1,4 @@
-"""Fetch the packaged real data and build its datasets: `python -m psreg_jax.data.fetch`.
+"""Fetch the packaged real data and build its datasets: `psreg-fetch`.
 
   objects: CGAL's libcgal-demo meshes (Debian .deb, unpacked, not installed) and pybullet's
            random_urdfs (PyPI wheel, only the data is used) -> <cache>/objects/<split>.h5
@@ -277,8 +277,3 @@ def fetch(cache_dir: str | pathlib.Path | None = None, only: str | None = None) 
         out["rooms"] = fetch_rooms(cache)
     return out
 
-
-if __name__ == "__main__":  # python -m psreg_jax.data.fetch: the command lives in psreg_jax.cli
-    import runpy
-
-    runpy.run_module("psreg_jax.cli.fetch", run_name="__main__", alter_sys=True)

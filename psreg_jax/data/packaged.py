@@ -153,7 +153,7 @@ def build_objects(raw: pathlib.Path, out: pathlib.Path, progress=None) -> dict[s
 
 def packaged_objects(root: str | pathlib.Path, split: str, protocol: ModelNetProtocol = ModelNetProtocol(),
                      deterministic: bool | None = None) -> ShapePairs:
-    """Registration pairs over the packaged objects (`python -m psreg_jax.data.fetch --only objects`;
+    """Registration pairs over the packaged objects (`psreg-fetch --only objects`;
     the furniture_* and robots_* splits: `--only furniture`); "a+b" joins splits."""
     parts = split.split("+")
     for part in parts:
@@ -165,7 +165,7 @@ def packaged_objects(root: str | pathlib.Path, split: str, protocol: ModelNetPro
         path = pathlib.Path(root) / f"{part}.h5"
         if not path.is_file():
             which = "furniture" if part.startswith(("furniture", "robots")) else "objects"
-            raise FileNotFoundError(f"{path} not found; run `python -m psreg_jax.data.fetch --only {which}` "
+            raise FileNotFoundError(f"{path} not found; run `psreg-fetch --only {which}` "
                                     f"(or point data.root at its objects/ folder)")
         data = read_modelnet_h5([path])
         with h5py.File(path, "r") as h:

@@ -29,7 +29,7 @@ def scan_root(c: Config) -> pathlib.Path:
     part, what = {"packaged_scans": ("scans", "packaged scans"), "rooms": ("rooms", "rendered rooms")}[d.dataset]
     root = _packaged_root(c, part)
     if not (root / "metadata").is_dir():
-        raise FileNotFoundError(f"{what} not found in {root}; run `python -m psreg_jax.data.fetch --only {part}` "
+        raise FileNotFoundError(f"{what} not found in {root}; run `psreg-fetch --only {part}` "
                                 f"(or set data.root)")
     return root
 

@@ -31,7 +31,7 @@ def furniture_pool(raw: pathlib.Path, split: str, extras: dict[str, dict] | None
     catalog_file = raw / "furniture" / "catalog.json"
     if not catalog_file.is_file():
         raise FileNotFoundError(f"{catalog_file} not found: the rooms are furnished with the Sweet Home 3D "
-                                f"models; run `python -m psreg_jax.data.fetch --only furniture` first")
+                                f"models; run `psreg-fetch --only furniture` first")
     allowed = ROOM_FURNITURE[split]
     pool = []
     for e in json.loads(catalog_file.read_text()):

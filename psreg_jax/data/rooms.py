@@ -1,5 +1,5 @@
 """A 3DMatch-format corpus of rendered indoor scans: furnished rooms, hand-held depth cameras, fused
-fragments (`python -m psreg_jax.data.fetch --only rooms`).
+fragments (`psreg-fetch --only rooms`).
 
 Per room (seeded by split and index, so every room rebuilds bit for bit on its own):
   1. a box room (3.5-7 x 3.5-6 x 2.4-3 m): floor, ceiling, walls with a door opening (a corridor

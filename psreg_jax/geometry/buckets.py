@@ -1,6 +1,6 @@
 """A bucket ladder from a dataset's pyramid sizes: at most K padded shapes for a whole epoch.
 
-    python -m psreg_jax.geometry.buckets --config CFG ...   (psreg_jax/cli/fit_buckets.py)
+    psreg-fit-buckets --config CFG ...   (psreg_jax/cli/fit_buckets.py)
 
 fits one to a dataset split.
 
@@ -77,8 +77,3 @@ def ladder_report(counts, rule: BucketRule) -> dict:
             "padding_stage0": float(sizes[:, 0].sum() / counts[:, 0].sum() - 1.0),
             "padding_all_stages": float(sizes.sum() / counts.sum() - 1.0)}
 
-
-if __name__ == "__main__":  # python -m psreg_jax.geometry.buckets: the command lives in psreg_jax.cli
-    import runpy
-
-    runpy.run_module("psreg_jax.cli.fit_buckets", run_name="__main__", alter_sys=True)

@@ -139,9 +139,7 @@ class SwitchMoE(nn.Module):
         dispatcher, metrics = switch_route(route_in @ router, mask, capacity, buffer_size, cfg.dispatcher)
 
         axis = cfg.expert_axis
-        k = 1 if axis is None else jax.lax.axis_size(axis)
-        if e % k:
-            raise ValueError(f"model.num_experts = {e} is not divisible by the {k} devices of mesh axis {axis!r}")
+        k = 1 if axis is None else jax.lax.axis_size(axis)  # = mesh.expert_parallel, a divisor of e (Config)
         local = e // k  # experts held here
         w1 = self.param("w1", torch_uniform(d), (local, d, f))
         b1 = self.param("b1", torch_uniform(d), (local, f))

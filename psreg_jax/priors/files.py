@@ -1,6 +1,6 @@
 """The first model's priors on disk: <root>/<scene>/<ref_frame>_<src_frame>.npz with
 `estimated_transform` (the GeoTransformer / PEAL layout), `transform` (the ground truth) and `valid`.
-Written by `python -m psreg_jax.priors.dump` (psreg_jax/cli/dump_priors.py), read by
+Written by `psreg-dump-priors` (psreg_jax/cli/dump_priors.py), read by
 `priors.sources.NpzPriorFile`."""
 
 from __future__ import annotations

@@ -6,24 +6,19 @@
 * FPFHRansacPrior(...)  the classical pipeline: Open3D FPFH features + RANSAC.
 * FPFHSpectralPrior(...) FPFH correspondences + spectral consistency (SC2-PCR's estimator).
 * IdentityPrior         T_p = I (clouds assumed roughly aligned).
-`make_prior_source(name, config)` builds any of them from a typed config; `iterative_registration`
-runs N passes of a prior-guided model, each taking the previous estimate.
+`make_prior_source(name, config)` builds any of them from a typed config. The passes of a
+prior-guided model, each taking the previous estimate, are `registration.inference.iterative_registration`.
 """
 
 from __future__ import annotations
 
 import pathlib
-from typing import Any, Callable
+from typing import Callable
 
-import jax
 import numpy as np
 
 from psreg_jax.baselines import fpfh_ransac, fpfh_sc2
-from psreg_jax.geometry import collate_pairs
 from psreg_jax.geometry.correspondences import check_rigid_transform
-from psreg_jax.geometry.pyramid import pad_prior, stack_trees
-from psreg_jax.inference import registration_fn
-from psreg_jax.priors.encode import prior_arrays
 
 
 class GroundTruthPrior:
@@ -103,7 +98,7 @@ class FPFHSpectralPrior:
 class ModelPrior:
     """A trained psreg-jax model without prior (e.g. the GeoTransformer config) as the prior.
 
-    registrar: a `psreg_jax.api.Registrar` (or anything with `.config` and `.register_arrays`)."""
+    registrar: a `psreg_jax.registration.api.Registrar` (or anything with `.config` and `.register_arrays`)."""
 
     def __init__(self, registrar):
         if registrar.config.model.needs_prior:
@@ -118,7 +113,7 @@ def make_prior_source(name, config=None, load_prior_model: Callable | None = Non
     """A prior source by name ('none'/'identity', 'gt', 'file', 'fpfh', 'fpfh_sc2', 'model'), a [4, 4] array or a
     callable; `config` (a typed `Config`) supplies prior.file_root, prior.model_checkpoint and the
     FPFH settings; `load_prior_model` (checkpoint or shipped name -> ModelPrior, e.g.
-    `psreg_jax.api.load_prior_model`) loads the prior model of 'model'."""
+    `psreg_jax.registration.api.load_prior_model`) loads the prior model of 'model'."""
     if callable(name):
         return name
     if isinstance(name, (np.ndarray, list, tuple)):
@@ -146,42 +141,8 @@ def make_prior_source(name, config=None, load_prior_model: Callable | None = Non
                              "set prior.model_checkpoint to an export of it, or pass prior='fpfh', "
                              "'identity' or a [4, 4] array")
         if load_prior_model is None:
-            raise ValueError("prior 'model' needs load_prior_model (psreg_jax.api.load_prior_model) to load "
+            raise ValueError("prior 'model' needs load_prior_model (psreg_jax.registration.api.load_prior_model) to load "
                              f"{config.prior.model_checkpoint!r}")
         return load_prior_model(config.prior.model_checkpoint)
     raise ValueError(f"prior must be 'fpfh', 'fpfh_sc2', 'identity', 'none', 'gt', 'file', 'model', a [4, 4] array or a "
                      f"callable, got {name!r}")
-
-
-def iterative_registration(variables, config, pair, prior_transform, prior_config, bucket_rule,
-                           iterations: int, sizes=None) -> list[dict[str, Any]]:
-    """`iterations` passes of a prior-guided model on one PairPyramid, each using the previous
-    estimate as the prior (PEAL/PSReg: the first prior, then 6 updates). A pass that returns an
-    invalid estimate keeps the previous prior.
-
-    The pyramid is padded, validated and put on the device once; each pass computes only the new
-    prior arrays (NumPy) and swaps them into the batch. Every pass reports its transform, valid,
-    prior_transform and prior_count; the last pass also carries all `RegistrationOutputs` fields.
-    """
-    if iterations < 1:
-        raise ValueError(f"iterations must be >= 1, got {iterations}")
-    prior = check_rigid_transform(prior_transform, "prior transform")
-    arrays = prior_arrays(pair, prior, prior_config)
-    batch = collate_pairs([pair], bucket_rule, sizes=sizes, priors=[arrays]).validate(config)
-    num_nodes = batch.pyramid.points[-1].shape[2]
-    pyramid = jax.device_put(batch.pyramid)
-    fn = registration_fn(config)
-    passes = []
-    for it in range(iterations):
-        if it:
-            arrays = prior_arrays(pair, prior, prior_config)
-        on_device = batch.replace(pyramid=pyramid, prior=jax.device_put(stack_trees([pad_prior(arrays, num_nodes)])))
-        out = fn(variables, on_device)
-        row = {"transform": np.asarray(out.transform[0]), "valid": bool(out.valid[0]), "prior_transform": prior,
-               "prior_count": arrays["prior_count"]}
-        if it == iterations - 1:
-            row = {**{k: np.asarray(v[0]) for k, v in vars(out).items()}, **row}
-        passes.append(row)
-        if row["valid"]:
-            prior = row["transform"].astype(np.float64)
-    return passes

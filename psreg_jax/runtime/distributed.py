@@ -123,14 +123,12 @@ def _has_accelerator() -> bool:
     return any(importlib.util.find_spec(m) is not None for m in ("jax_cuda12_plugin", "jax_cuda13_plugin", "libtpu"))
 
 
-def training_mesh(batch_size: int, expert_parallel: int = 1, num_experts: int | None = None) -> Mesh:
-    """The ("data", "expert") mesh over every process's devices; checks the divisibilities."""
+def training_mesh(batch_size: int, expert_parallel: int = 1) -> Mesh:
+    """The ("data", "expert") mesh over every process's devices; checks that it fits the devices
+    (that expert_parallel divides model.num_experts is the Config's check)."""
     n = jax.device_count()
     if expert_parallel < 1 or n % expert_parallel:
         raise DistributedError(f"mesh.expert_parallel = {expert_parallel} must divide the {n} devices")
-    if num_experts is not None and expert_parallel > 1 and num_experts % expert_parallel:
-        raise DistributedError(f"model.num_experts = {num_experts} is not divisible by mesh.expert_parallel = "
-                               f"{expert_parallel}")
     if batch_size % n:
         raise DistributedError(f"data.batch_size {batch_size} (the global batch) must be a multiple of the {n} "
                                f"devices ({jax.process_count()} process(es))")

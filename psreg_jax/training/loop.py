@@ -15,18 +15,18 @@ import numpy as np
 from jax.sharding import Mesh
 from tqdm.auto import tqdm
 
-from psreg_jax.api import load_prior_model
 from psreg_jax.batch import LoadedBatch, PairBatch
 from psreg_jax.config import Config, translate
 from psreg_jax.data.pipeline import make_dataset
 from psreg_jax.data.registry import make_source
 from psreg_jax.geometry.pyramid import repad_batch
+from psreg_jax.registration.api import load_prior_model
 from psreg_jax.runtime import distributed
 from psreg_jax.runtime.compile_cache import CacheStats, CompileTimer
 from psreg_jax.training.exported_step import ExportedStep, StepPrewarmer, resolved_computation, stale_reason
 from psreg_jax.training.metric_log import MetricLog
 from psreg_jax.training.state import Checkpoints, initial_state, put_state
-from psreg_jax.training.step import TrainState, data_mesh, lr_schedule, make_optimizer, make_train_step
+from psreg_jax.training.step import TrainState, lr_schedule, make_optimizer, make_train_step
 from psreg_jax.training.validation import Validator
 from psreg_jax.training.workdir import WorkdirLock, is_writer, prepare_workdir
 
@@ -110,7 +110,7 @@ def train_and_evaluate(config, workdir: str | pathlib.Path, progress: bool = Tru
     jax.distributed every process calls it with the same config and (shared) workdir."""
     cfg = translate(config)
     t_start = time.perf_counter()
-    mesh = data_mesh(cfg.data.batch_size, cfg.mesh.expert_parallel, cfg.model.moe.num_experts)
+    mesh = distributed.training_mesh(cfg.data.batch_size, cfg.mesh.expert_parallel)
     workdir = pathlib.Path(workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
     lock = WorkdirLock(workdir).acquire() if is_writer() else None

@@ -18,9 +18,9 @@ from jax.sharding import NamedSharding
 from psreg_jax.batch import LoadedBatch
 from psreg_jax.checkpoints import CheckpointError, check_compatible, load_model
 from psreg_jax.config import Config
-from psreg_jax.inference import init_variables
+from psreg_jax.registration.inference import init_variables
+from psreg_jax.registration.shipped import SHIPPED_MODELS, shipped_model_path
 from psreg_jax.runtime import distributed
-from psreg_jax.shipped import SHIPPED_MODELS, shipped_model_path
 from psreg_jax.training.step import TrainState
 from psreg_jax.training.workdir import IncompatibleCheckpointError, is_writer
 

@@ -14,9 +14,9 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from psreg_jax.batch import PairBatch
 from psreg_jax.config import Config, translate
-from psreg_jax.inference import forward_pair
 from psreg_jax.losses import registration_losses
 from psreg_jax.model.geotransformer import GeoTransformer
+from psreg_jax.registration.inference import forward_pair
 from psreg_jax.runtime import distributed
 from psreg_jax.runtime.distributed import BATCH_AXES
 
@@ -133,8 +133,3 @@ def make_eval_step(cfg: Config, mesh: Mesh | None = None):
 
     out = None if mesh is None else NamedSharding(mesh, PartitionSpec())
     return jax.jit(lambda s, b: jax.vmap(lambda p: one(s.params, s.constants, p))(b), out_shardings=out)
-
-
-def data_mesh(batch_size: int, expert_parallel: int = 1, num_experts: int | None = None) -> Mesh:
-    """The training mesh (axes data, expert) over every device of every process."""
-    return distributed.training_mesh(batch_size, expert_parallel, num_experts)

@@ -9,12 +9,12 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from psreg_jax.api import load_prior_model
 from psreg_jax.config import Config
 from psreg_jax.data.pipeline import make_dataset
 from psreg_jax.data.registry import make_source
 from psreg_jax.data.subsets import pair_frames, pair_scenes, pair_subset
 from psreg_jax.metrics import rmse_under, rotation_error_deg, threedmatch_recall, translation_error
+from psreg_jax.registration.api import load_prior_model
 from psreg_jax.training.state import put_state
 from psreg_jax.training.step import TrainState, make_eval_step
 

@@ -13,9 +13,11 @@ from conftest import REPO
 TEST_CONFIG = str(REPO / "configs" / "test.py")
 
 
-def _run(module, *args):
-    return subprocess.run([sys.executable, "-m", f"psreg_jax.{module}", *map(str, args)], capture_output=True,
-                          text=True, timeout=300)
+def _run(command, *args):
+    """A command as the psreg-* script runs it (psreg_jax.cli.COMMAND; train: python -m psreg_jax.train)."""
+    module = "psreg_jax.train" if command == "train" else f"psreg_jax.cli.{command}"
+    return subprocess.run([sys.executable, "-m", module, *map(str, args)], capture_output=True, text=True,
+                          timeout=300)
 
 
 CASES = {
@@ -58,7 +60,9 @@ def test_debug_shows_the_traceback(tmp_path):
 
 
 def test_every_config_file_translates_and_round_trips():
-    for path in sorted((REPO / "configs").glob("*.py")):
+    paths = [p for p in sorted((REPO / "configs").glob("*.py")) if "def get_config" in p.read_text()]
+    assert len(paths) > 10 and not any(p.name == "common.py" for p in paths)
+    for path in paths:
         cfg = translate(load_config_file(path))
         again = translate(config_from_json(cfg.surface().to_json()))
         assert again == cfg, path.name

@@ -149,11 +149,11 @@ def drawn_cloud(kind: str, n: int, seed: int) -> np.ndarray:
 
 @pytest.fixture(scope="module")
 def tiny_registrar():
-    from psreg_jax.api import Registrar
+    from psreg_jax.registration.api import Registrar
     from psreg_jax.config import apply_overrides, load_config_file, translate
     from psreg_jax.data.pipeline import make_dataset
     from psreg_jax.data.registry import make_source
-    from psreg_jax.inference import init_variables
+    from psreg_jax.registration.inference import init_variables
 
     from conftest import REPO
 
@@ -164,7 +164,7 @@ def tiny_registrar():
 
 @pytest.mark.slow  # the model compiles once per bucket shape (~1-2 min here)
 def test_register_on_drawn_clouds_gives_a_rigid_transform_or_one_line(tiny_registrar):
-    from psreg_jax.api import MAX_INPUT_POINTS
+    from psreg_jax.registration.api import MAX_INPUT_POINTS
 
     @settings(max_examples=max(EXAMPLES // 4, 12), deadline=None)
     @given(kind=st.sampled_from(KINDS), n=st.integers(16, 700), seed=st.integers(0, 2**16))

@@ -6,7 +6,7 @@ import pickle
 import numpy as np
 import pytest
 
-from psreg_jax.api import load_prior_model
+from psreg_jax.registration.api import load_prior_model
 from psreg_jax.cli.dump_priors import dump_priors
 from psreg_jax.config import ConfigError, apply_overrides, load_config_file, train_mix_shares, translate
 from psreg_jax.data.mixed import MixedPairs
@@ -118,8 +118,8 @@ def test_the_training_split_mixes_and_the_others_do_not(roots):
 def test_a_dump_registers_each_pair_of_each_dataset_once_and_training_reads_them(roots, tmp_path):
     import jax
 
-    from psreg_jax.api import Registrar
-    from tests.api.test_surface import _real_init
+    from psreg_jax.registration.api import Registrar
+    from tests.registration.test_surface import _real_init
 
     c = apply_overrides(load_config_file(REPO / "configs" / "test.py"),
                         ["model.moe='none'", "model.one_way_attention=False", "prior.eval_source='none'",

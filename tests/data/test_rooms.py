@@ -161,7 +161,7 @@ def test_fragments_of_a_pair_share_no_point(corpus):
 
 
 def test_missing_furniture_names_the_fetch_command(tmp_path):
-    with pytest.raises(FileNotFoundError, match=r"python -m psreg_jax.data.fetch --only furniture"):
+    with pytest.raises(FileNotFoundError, match=r"psreg-fetch --only furniture"):
         rooms.build_rooms(tmp_path / "raw", tmp_path / "out", TINY)
 
 
@@ -303,7 +303,7 @@ def first_model(corpus, tmp_path_factory):
          f"--workdir={work}", "--config.train.num_steps=2", "--config.train.ckpt_every=2", "--config.train.log_every=1")
     assert (work / "checkpoints" / "2").is_dir()
     export = work.parent / "geotr.psreg"
-    _run("psreg_jax.export", f"--workdir={work}", f"--out={export}")
+    _run("psreg_jax.cli.export", f"--workdir={work}", f"--out={export}")
     return work, export
 
 
@@ -313,7 +313,7 @@ def test_the_3dmatch_config_trains_and_the_gt_info_evaluator_scores_on_the_corpu
     base, _ = corpus
     work, _ = first_model
     out = tmp_path / "eval"
-    _run("psreg_jax.evaluate", "--config=configs/geotransformer_3dmatch.py", f"--config.data.root={base / 'out'}",
+    _run("psreg_jax.cli.evaluate", "--config=configs/geotransformer_3dmatch.py", f"--config.data.root={base / 'out'}",
          f"--workdir={work}", f"--out={out}", "--splits=3DMatch", "--max-pairs=2", "--methods=model,fpfh_ransac")
     res = json.loads((out / "results.json").read_text())
     summary = res["splits"]["3DMatch"]["summary"]
@@ -330,7 +330,7 @@ def test_psreg_trains_on_the_dumped_priors_of_its_first_model(corpus, first_mode
     _, export = first_model
     root = f"--config.data.root={base / 'out'}"
     priors = tmp_path / "priors"
-    _run("psreg_jax.priors.dump", "--config=configs/3dmatch.py", root, f"--checkpoint={export}",
+    _run("psreg_jax.cli.dump_priors", "--config=configs/3dmatch.py", root, f"--checkpoint={export}",
          "--split=train,val,3DMatch", f"--out={priors}")
     dumped = json.loads((priors / "train.json").read_text())
     assert dumped and len(list(priors.rglob("*.npz"))) > 0
@@ -340,7 +340,7 @@ def test_psreg_trains_on_the_dumped_priors_of_its_first_model(corpus, first_mode
          "--config.train.num_steps=2", "--config.train.ckpt_every=2", "--config.train.log_every=1")
     assert (work / "checkpoints" / "2").is_dir()
     out = tmp_path / "eval"
-    _run("psreg_jax.evaluate", "--config=configs/3dmatch.py", root, *prior_flags, f"--workdir={work}",
+    _run("psreg_jax.cli.evaluate", "--config=configs/3dmatch.py", root, *prior_flags, f"--workdir={work}",
          f"--out={out}", "--splits=3DMatch", "--max-pairs=2", "--methods=model")
     summary = json.loads((out / "results.json").read_text())["splits"]["3DMatch"]["summary"]
     (label,) = [k for k in summary if k.endswith("(LGR)")]

@@ -168,10 +168,13 @@ def test_crop_radius_crops_training_draws_only_and_before_the_point_limit(root):
 
 
 def test_the_bucket_ladder_can_measure_training_crops(root):
-    from psreg_jax.config import psreg_config, translate
-    from psreg_jax.cli.fit_buckets import dataset_counts
+    import importlib
 
-    c = psreg_config()
+    from psreg_jax.cli.fit_buckets import dataset_counts
+    from psreg_jax.config import translate
+    from psreg_jax.config.files import config_package
+
+    c = importlib.import_module(config_package(pathlib.Path(__file__).resolve().parents[2] / "configs") + ".common").psreg_config()
     c.data.root, c.data.crop_radius = str(root), 0.5
     cfg = translate(c)
     stored = dataset_counts(cfg, "3DMatch")

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from psreg_jax.config import load_config_file
-from psreg_jax.eval.runner import markdown_table, run_evaluation, summarize
+from psreg_jax.eval.report import markdown_table
+from psreg_jax.eval.runner import run_evaluation, summarize
 from psreg_jax.metrics import chamfer_predator, inlier_ratio, per_scene_mean, rmse_under
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
@@ -99,8 +100,8 @@ def test_object_evaluation_of_the_baselines(modelnet_root, tmp_path):
 def test_scan_evaluation_with_a_model_and_ransac_rows(tmp_path):
     import jax
 
-    from tests.api.test_surface import _real_init
-    from psreg_jax.api import Registrar
+    from tests.registration.test_surface import _real_init
+    from psreg_jax.registration.api import Registrar
 
     c = load_config_file(REPO / "configs" / "test.py")
     c.prior.eval_source = "identity"
@@ -123,8 +124,8 @@ def test_the_model_runs_under_the_evaluation_config_not_the_one_stored_with_it(t
 
     import jax
 
-    from tests.api.test_surface import _real_init
-    from psreg_jax.api import Registrar
+    from tests.registration.test_surface import _real_init
+    from psreg_jax.registration.api import Registrar
     from psreg_jax.checkpoints import CheckpointError, export_params
     from psreg_jax.config import translate
 
@@ -153,12 +154,12 @@ def test_the_model_runs_under_the_evaluation_config_not_the_one_stored_with_it(t
 
 
 def test_evaluate_cli_baselines_only(modelnet_root, tmp_path):
-    res = subprocess.run([sys.executable, "-m", "psreg_jax.evaluate", "--config", str(REPO / "configs" / "modelnet.py"),
+    res = subprocess.run([sys.executable, "-m", "psreg_jax.cli.evaluate", "--config", str(REPO / "configs" / "modelnet.py"),
                           "--set", f"data.root={modelnet_root}", "--methods", "fpfh_ransac", "--max-pairs", "2",
                           "--out", str(tmp_path)], capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr
     assert "FPFH + RANSAC" in res.stdout and (tmp_path / "results.json").is_file()
-    bad = subprocess.run([sys.executable, "-m", "psreg_jax.evaluate", "--config", str(REPO / "configs" / "modelnet.py"),
+    bad = subprocess.run([sys.executable, "-m", "psreg_jax.cli.evaluate", "--config", str(REPO / "configs" / "modelnet.py"),
                           "--set", "data.root=/nonexistent", "--methods", "icp", "--out", str(tmp_path / "bad")],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "ModelNet root not found" in bad.stderr and "Traceback" not in bad.stderr
@@ -375,7 +376,7 @@ def test_the_search_policy_is_replayed_from_rows_that_searched_every_pair(tmp_pa
     that a flip out-fits, and still take the search's answer when the first one is wrong."""
     sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2] / "experiments"))
     import calibrate_confidence
-    from psreg_jax.confidence import confidence_score
+    from psreg_jax.registration.confidence import confidence_score
 
     w = (-2.1498, 0.1558, 2.0188, 2.4667)
     flip = np.diag([-1.0, -1.0, 1.0, 1.0]).tolist()
@@ -424,7 +425,7 @@ def test_more_seeds_and_the_agreement_choice_are_replayed_from_the_rows(tmp_path
     agreement) takes the second seed's estimate, which its correspondences agree with."""
     sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[2] / "experiments"))
     import calibrate_confidence
-    from psreg_jax.confidence import confidence_score
+    from psreg_jax.registration.confidence import confidence_score
 
     w = (-2.1498, 0.1558, 2.0188, 2.4667)
     flip, eye = np.diag([-1.0, -1.0, 1.0, 1.0]).tolist(), np.eye(4).tolist()

@@ -71,10 +71,10 @@ def test_recall_on_a_miniature_benchmark(benchmark):
 
 def test_command_line(benchmark, tmp_path):
     est, gt = benchmark
-    proc = subprocess.run([sys.executable, "-m", "psreg_jax.evaluate", "--score-logs", str(est),
+    proc = subprocess.run([sys.executable, "-m", "psreg_jax.cli.evaluate", "--score-logs", str(est),
                            "--benchmark-dir", str(gt)], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout)["mean_recall"] == pytest.approx(7 / 12)
-    proc = subprocess.run([sys.executable, "-m", "psreg_jax.evaluate", "--score-logs", str(est),
+    proc = subprocess.run([sys.executable, "-m", "psreg_jax.cli.evaluate", "--score-logs", str(est),
                            "--benchmark-dir", str(tmp_path / "nope")], capture_output=True, text=True)
     assert proc.returncode == 2 and "benchmark folder not found" in proc.stderr and "Traceback" not in proc.stderr

@@ -1,6 +1,7 @@
 """The scan evaluation protocol: no evaluation input depends on the ground truth, RR counts the
 non-consecutive pairs per scene, gt.info recall scores the pairs that were run."""
 
+import ast
 import json
 import pathlib
 import pickle
@@ -28,11 +29,12 @@ def _config_files():
     out = []
     for path in sorted((REPO / "configs").glob("*.py")):
         text = path.read_text()
+        if "def get_config" not in text:  # configs/common.py: the presets the files build on
+            continue
         variants = [None]
-        if "VARIANTS" in text:
-            ns: dict = {}
-            exec(compile(text.split("def get_config")[0], str(path), "exec"), ns)  # noqa: S102 - our own file
-            variants += list(ns.get("VARIANTS", ()))
+        for node in ast.parse(text).body:
+            if isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "VARIANTS" for t in node.targets):
+                variants += list(ast.literal_eval(node.value))
         out += [(path, v) for v in variants]
     return out
 

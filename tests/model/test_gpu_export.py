@@ -12,8 +12,9 @@ from psreg_jax import kernels
 from psreg_jax.config import apply_overrides, load_config_file, translate
 from psreg_jax.data.pipeline import make_dataset
 from psreg_jax.data.registry import make_source
-from psreg_jax.inference import init_variables, registration_fn
-from psreg_jax.trainer import data_mesh, initial_state, make_optimizer, make_train_step
+from psreg_jax.registration.inference import init_variables, registration_fn
+from psreg_jax.runtime.distributed import training_mesh
+from psreg_jax.training import initial_state, make_optimizer, make_train_step
 
 from conftest import REPO
 
@@ -56,7 +57,7 @@ def test_the_train_step_exports_for_gpu_and_tpu_without_cpu_kernels(setup, dtype
     cfg, loaded = setup
     cfg = dataclasses.replace(cfg, model=cfg.model.replace(dtype=dtype))
     tx = make_optimizer(cfg, 10)
-    mesh = data_mesh(cfg.data.batch_size)
+    mesh = training_mesh(cfg.data.batch_size)
     state = initial_state(cfg, loaded, tx)
     for platform in ("cuda", "tpu"):
         with kernels.target_platforms((platform,)):

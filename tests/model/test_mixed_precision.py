@@ -11,7 +11,7 @@ import pytest
 from psreg_jax.config import apply_overrides, load_config_file, translate
 from psreg_jax.data.pipeline import make_dataset
 from psreg_jax.data.registry import make_source
-from psreg_jax.inference import init_variables
+from psreg_jax.registration.inference import init_variables
 from psreg_jax.losses import registration_losses
 from psreg_jax.model.geotransformer import GeoTransformer
 

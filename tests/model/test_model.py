@@ -11,7 +11,7 @@ import pytest
 from psreg_jax.interop.convert import CheckpointMismatchError, convert_state_dict
 from psreg_jax.data.synthetic import fragment_pair
 from psreg_jax.geometry import BucketRule, PyramidConfig, build_pair_pyramid, collate_pairs
-from psreg_jax.inference import init_variables, register_batch, registration_fn, validate_batch
+from psreg_jax.registration.inference import init_variables, register_batch, registration_fn, validate_batch
 from psreg_jax.model.geotransformer import GeoTransformer, ModelConfig
 
 from conftest import PARITY_DIR, REPO

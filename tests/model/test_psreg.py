@@ -9,13 +9,13 @@ import pytest
 from psreg_jax.config import load_config_file, translate
 from psreg_jax.data.synthetic import fragment_pair
 from psreg_jax.geometry import build_pair_pyramid, collate_pairs
-from psreg_jax.inference import forward_pair, init_variables, register_batch
+from psreg_jax.registration.inference import forward_pair, init_variables, iterative_registration, register_batch
 from psreg_jax.model.geotransformer import GeoTransformer
 from psreg_jax.model.pce import PriorCorrespondenceEncoding
 from psreg_jax.model.transformer import GeometricTransformer
 from psreg_jax.priors import prior_arrays
-from psreg_jax.priors.sources import GroundTruthPrior, NpzPriorFile, iterative_registration
-from psreg_jax.routing import moe_layer_metrics, plot_expert_assignment, routing_agreement
+from psreg_jax.priors.sources import GroundTruthPrior, NpzPriorFile
+from psreg_jax.registration.routing import moe_layer_metrics, plot_expert_assignment, routing_agreement
 
 from conftest import REPO
 
@@ -302,7 +302,7 @@ def test_model_prior_feeds_the_prior_guided_model(setup, pair_and_gt, tmp_path):
     pass runs under exactly the transform that model estimates on its own."""
     import dataclasses
 
-    from psreg_jax.api import Registrar, load_prior_model
+    from psreg_jax.registration.api import Registrar, load_prior_model
     from psreg_jax.checkpoints import export_params
     from psreg_jax.model.config import MoEConfig
     from psreg_jax.priors.sources import ModelPrior

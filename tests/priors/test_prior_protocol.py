@@ -7,9 +7,10 @@ import pickle
 import numpy as np
 import pytest
 
-from psreg_jax.api import load_prior_model
+from psreg_jax.registration.api import load_prior_model
 from psreg_jax.config import apply_overrides, load_config_file, translate
-from psreg_jax.data.pipeline import ModelPriors, augment, make_dataset
+from psreg_jax.data.pipeline import augment, make_dataset
+from psreg_jax.priors.first_model import ModelPriors
 from psreg_jax.data.registry import make_source
 from psreg_jax.data.synthetic import SyntheticPairs
 from psreg_jax.geometry import build_pair_pyramid
@@ -54,8 +55,8 @@ def prior_model(tmp_path_factory):
     """A GeoTransformer-type model (no prior input) of the test widths, exported to a file."""
     import jax
 
-    from tests.api.test_surface import _real_init
-    from psreg_jax.api import Registrar
+    from tests.registration.test_surface import _real_init
+    from psreg_jax.registration.api import Registrar
     from psreg_jax.checkpoints import export_params
 
     c = apply_overrides(load_config_file(REPO / "configs" / "test.py"),

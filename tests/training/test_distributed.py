@@ -17,7 +17,8 @@ from psreg_jax.config import apply_overrides, load_config_file, translate
 from psreg_jax.data.pipeline import make_dataset, preprocess
 from psreg_jax.data.registry import make_source
 from psreg_jax.geometry.pyramid import collate_pairs, pair_bucket_sizes, repad_batch
-from psreg_jax.trainer import _own_iterator_state, IncompatibleCheckpointError
+from psreg_jax.training import IncompatibleCheckpointError
+from psreg_jax.training.state import _own_iterator_state
 
 from conftest import REPO
 
@@ -136,7 +137,7 @@ from psreg_jax.runtime import distributed
 from psreg_jax.config import apply_overrides, load_config_file, translate
 from psreg_jax.data.pipeline import make_dataset
 from psreg_jax.data.registry import make_source
-from psreg_jax.trainer import initial_state, make_grad_fn, make_optimizer, put_state
+from psreg_jax.training import initial_state, make_grad_fn, make_optimizer, put_state
 cfg = translate(apply_overrides(load_config_file(sys.argv[1]), ["data.batch_size=4", "mesh.expert_parallel=2",
                                                                   "model.blocks=('self','cross')"]))
 loaded = next(iter(make_dataset(make_source(cfg), cfg)))

@@ -20,7 +20,7 @@ from psreg_jax.config import apply_overrides, load_config_file, translate
 from psreg_jax.data.pipeline import collate, preprocess
 from psreg_jax.data.synthetic import fragment_pair
 from psreg_jax.model.sinkhorn import log_optimal_transport
-from psreg_jax.trainer import initial_state, make_optimizer, pair_losses
+from psreg_jax.training import initial_state, make_optimizer, pair_losses
 
 from conftest import REPO
 

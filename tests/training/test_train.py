@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from psreg_jax.config import load_config_file
-from psreg_jax.trainer import IncompatibleCheckpointError, train_and_evaluate
+from psreg_jax.training import IncompatibleCheckpointError, train_and_evaluate
 
 from conftest import REPO
 
@@ -144,7 +144,7 @@ def test_compile_timer_counts_compiles_while_open():
 def test_the_best_checkpoint_follows_train_best_metric(tmp_path):
     """best_metric = rre_median keeps the lowest median RRE whatever the loss did; a best.json
     chosen by another figure (or written before best_metric) does not block the new one."""
-    from psreg_jax.trainer import Checkpoints
+    from psreg_jax.training import Checkpoints
 
     (tmp_path / "best.json").write_text(json.dumps({"step": 5, "val_loss": 0.1}))  # an old run's file
     state = {"w": np.zeros(3, np.float32)}
@@ -166,7 +166,7 @@ def test_the_best_checkpoint_follows_train_best_metric(tmp_path):
 
 
 def test_learning_rate_schedules():
-    from psreg_jax.trainer import lr_schedule
+    from psreg_jax.training import lr_schedule
 
     c = load_config_file(REPO / "configs" / "test.py")
     c.optim.learning_rate, c.optim.decay_rate = 1e-4, 0.95
@@ -186,7 +186,7 @@ def test_a_workdir_written_before_the_typed_configs_still_resumes(tmp_path):
     """model_signature.json of a demo run written by the earlier version (duplicate geometry names,
     explicit radius/sigma): the same network, so the workdir is accepted; another model's is not."""
     from psreg_jax.config import translate
-    from psreg_jax.trainer import prepare_workdir
+    from psreg_jax.training import prepare_workdir
 
     old = (REPO / "tests" / "fixtures" / "model_signature_before_typed_configs_demo.json").read_text()
     (tmp_path / "model_signature.json").write_text(old)
@@ -207,7 +207,7 @@ def test_a_resumed_run_loads_its_exported_step_trains_as_the_first_run_did_and_s
 
     import psreg_jax.training.loop as loop
     import psreg_jax.training.step as step_module
-    from psreg_jax.trainer import Checkpoints, MetricLog
+    from psreg_jax.training import Checkpoints, MetricLog
 
     c = load_config_file(REPO / "configs" / "test.py")
     c.model.blocks = ("self", "cross")  # one shape for every pair (configs/test.py), short compiles
@@ -375,7 +375,7 @@ def test_a_resume_with_the_kernels_switched_off_or_on_recompiles_and_says_why(tm
 def test_a_second_training_on_a_locked_workdir_exits_2_naming_the_holder_and_a_stale_lock_is_taken_over(tmp_path):
     import os
 
-    from psreg_jax.trainer import WorkdirLock
+    from psreg_jax.training import WorkdirLock
 
     work = tmp_path / "run"
     work.mkdir()

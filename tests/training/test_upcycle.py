@@ -41,7 +41,7 @@ def test_an_upcycled_switch_layer_with_a_fresh_router_computes_the_dense_ffn():
 def test_the_shipped_psreg_architecture_upcycles_from_the_shipped_geotransformer():
     """Every expert of the object PSReg model from objects_geotransformer's FFN of its layer; the
     router and the prior embedding fresh; without init_from_partial the flag is refused."""
-    from psreg_jax.api import expected_variables
+    from psreg_jax.registration.api import expected_variables
     from psreg_jax.config import apply_overrides, load_config_file, translate
 
     cfg = translate(load_config_file("configs/objects.py"))

@@ -10,13 +10,13 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from psreg_jax.confidence import DISTINCT_DEG, AlignmentFitness, select_by_fitness
 from psreg_jax.geometry import PairPyramid, collate_pairs
 from psreg_jax.geometry.pyramid import build_cloud_pyramid, pair_bucket_sizes
-from psreg_jax.inference import register_batch
 from psreg_jax.io import check_points
 from psreg_jax.metrics import rotation_error_deg
 from psreg_jax.priors.sources import FPFHRansacPrior, ModelPrior
+from psreg_jax.registration.confidence import DISTINCT_DEG, AlignmentFitness, select_by_fitness
+from psreg_jax.registration.inference import register_batch
 
 
 def pose_search(registrar, target: np.ndarray, source: np.ndarray, fitness=None) -> np.ndarray:

@@ -11,7 +11,7 @@ import pytest
 import psreg_jax
 from psreg_jax.config import Config, load_config_file, translate
 from psreg_jax.data.synthetic import fragment_pair
-from psreg_jax.inference import init_variables
+from psreg_jax.registration.inference import init_variables
 
 from conftest import REPO
 

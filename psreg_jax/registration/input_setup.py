@@ -27,7 +27,7 @@ import numpy as np
 
 from psreg_jax.geometry.grid import grid_subsample
 from psreg_jax.io import PointCloudError
-from psreg_jax.shipped import cloud_statistics
+from psreg_jax.registration.shipped import cloud_statistics
 from psreg_jax.transforms import normalized_frame_transform, to_normalized_frame
 
 OBJECT_MODEL = "objects"

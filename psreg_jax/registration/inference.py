@@ -5,7 +5,8 @@
     out.transform                               # [B, 4, 4]
 
 `fn` can be called inside the user's own `jit`/`vmap` (it is a plain function of pytrees).
-`register_batch` validates a batch first and raises a clear ValueError on bad input.
+`register_batch` validates a batch first and raises a clear ValueError on bad input;
+`iterative_registration` runs the prior-guided passes of one pair (each pass's estimate the next prior).
 """
 
 from __future__ import annotations
@@ -20,8 +21,12 @@ import numpy as np
 
 from psreg_jax import kernels
 from psreg_jax.batch import PairBatch
+from psreg_jax.geometry import collate_pairs
+from psreg_jax.geometry.correspondences import check_rigid_transform
+from psreg_jax.geometry.pyramid import pad_prior, stack_trees
 from psreg_jax.model.config import ModelConfig
 from psreg_jax.model.geotransformer import GeoTransformer
+from psreg_jax.priors.encode import prior_arrays
 
 
 @flax.struct.dataclass
@@ -95,3 +100,37 @@ def register_batch(variables, batch: PairBatch, config: ModelConfig) -> Registra
     """Validate, then run the jitted registration on a [B, 2, ...] batch; NumPy outputs."""
     validate_batch(batch, config)
     return jax.tree.map(np.asarray, registration_fn(config)(variables, batch))
+
+
+def iterative_registration(variables, config, pair, prior_transform, prior_config, bucket_rule,
+                           iterations: int, sizes=None) -> list[dict[str, Any]]:
+    """`iterations` passes of a prior-guided model on one PairPyramid, each using the previous
+    estimate as the prior (PEAL/PSReg: the first prior, then 6 updates). A pass that returns an
+    invalid estimate keeps the previous prior.
+
+    The pyramid is padded, validated and put on the device once; each pass computes only the new
+    prior arrays (NumPy) and swaps them into the batch. Every pass reports its transform, valid,
+    prior_transform and prior_count; the last pass also carries all `RegistrationOutputs` fields.
+    """
+    if iterations < 1:
+        raise ValueError(f"iterations must be >= 1, got {iterations}")
+    prior = check_rigid_transform(prior_transform, "prior transform")
+    arrays = prior_arrays(pair, prior, prior_config)
+    batch = collate_pairs([pair], bucket_rule, sizes=sizes, priors=[arrays]).validate(config)
+    num_nodes = batch.pyramid.points[-1].shape[2]
+    pyramid = jax.device_put(batch.pyramid)
+    fn = registration_fn(config)
+    passes = []
+    for it in range(iterations):
+        if it:
+            arrays = prior_arrays(pair, prior, prior_config)
+        on_device = batch.replace(pyramid=pyramid, prior=jax.device_put(stack_trees([pad_prior(arrays, num_nodes)])))
+        out = fn(variables, on_device)
+        row = {"transform": np.asarray(out.transform[0]), "valid": bool(out.valid[0]), "prior_transform": prior,
+               "prior_count": arrays["prior_count"]}
+        if it == iterations - 1:
+            row = {**{k: np.asarray(v[0]) for k, v in vars(out).items()}, **row}
+        passes.append(row)
+        if row["valid"]:
+            prior = row["transform"].astype(np.float64)
+    return passes

@@ -13,8 +13,8 @@ import jax
 import numpy as np
 
 from psreg_jax.geometry import build_pair_pyramid, collate_pairs
-from psreg_jax.inference import forward_pair
 from psreg_jax.priors.encode import prior_arrays
+from psreg_jax.registration.inference import forward_pair
 from psreg_jax.transforms import apply_transform_np
 
 

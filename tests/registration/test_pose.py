@@ -97,7 +97,7 @@ def test_the_scan_model_registers_a_real_pair_in_any_pose(tmp_path_factory):
 def test_estimate_many_gives_what_one_pair_at_a_time_gives():
     """The pose search's batched first model: the target's pyramid built once, the rotated
     sources in batches of one compiled shape (the last one filled up), same estimates."""
-    from psreg_jax.api import Registrar
+    from psreg_jax.registration.api import Registrar
 
     first = Registrar.load(model="objects_geotransformer")
     pair = make_pair(asymmetric_object(1500, seed=1), ModelNetProtocol(rotation_deg=30.0), np.random.default_rng(2))

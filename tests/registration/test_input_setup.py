@@ -7,11 +7,11 @@ import warnings
 import numpy as np
 import pytest
 
-from psreg_jax import input_setup
+from psreg_jax.registration import input_setup
 from psreg_jax.data.synthetic import fragment_pair, room_scene
-from psreg_jax.input_setup import choose_input_setup, choose_model, guess_unit
+from psreg_jax.registration.input_setup import choose_input_setup, choose_model, guess_unit
 from psreg_jax.io import PointCloudError
-from psreg_jax.shipped import SHIPPED_MODELS
+from psreg_jax.registration.shipped import SHIPPED_MODELS
 
 SCANS_VOXEL = 0.025
 HAS_SCANS = SHIPPED_MODELS["scans"].path.is_file()
@@ -135,7 +135,7 @@ def test_cli_says_what_it_chose(tmp_path):
     ref, src, _ = _fragment(0.025, seed=4, n=12000)
     np.save(tmp_path / "src.npy", src * 1000)
     np.save(tmp_path / "ref.npy", ref * 1000)
-    res = subprocess.run([sys.executable, "-m", "psreg_jax.register", str(tmp_path / "src.npy"),
+    res = subprocess.run([sys.executable, "-m", "psreg_jax.cli.register", str(tmp_path / "src.npy"),
                           str(tmp_path / "ref.npy"), "--iterations", "1", "--out", str(tmp_path / "r.json")],
                          capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr

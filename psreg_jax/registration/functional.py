@@ -16,14 +16,14 @@ from typing import Sequence
 
 import numpy as np
 
-from psreg_jax import inference
-from psreg_jax.api import Registrar
 from psreg_jax.config import Config, translate
 from psreg_jax.geometry import build_pair_pyramid, collate_pairs
 from psreg_jax.io import check_points
 from psreg_jax.model.config import ModelConfig
 from psreg_jax.priors.encode import prior_arrays
-from psreg_jax.shipped import SHIPPED_MODELS
+from psreg_jax.registration import inference
+from psreg_jax.registration.api import Registrar
+from psreg_jax.registration.shipped import SHIPPED_MODELS
 
 
 def load_model(name_or_checkpoint: str | pathlib.Path = "objects") -> tuple[Config, dict]:

@@ -22,20 +22,20 @@ import jax
 import numpy as np
 
 from psreg_jax.checkpoints import CheckpointError, check_compatible, load_model
-from psreg_jax.confidence import (AlignmentFitness, confidence_score, fitness_margin, select_after_search,
-                                  select_after_search_by_agreement, select_after_search_by_confidence)
 from psreg_jax.config import Config, apply_overrides, translate
 from psreg_jax.data.synthetic import fragment_pair
 from psreg_jax.geometry import build_pair_pyramid, collate_pairs
-from psreg_jax.inference import init_variables, register_batch
-from psreg_jax.input_setup import choose_input_setup, choose_model
 from psreg_jax.io import PointCloudError, check_points, load_points, scale_warning
 from psreg_jax.metrics import inlier_ratio
-from psreg_jax.pose_search import estimate_many, pose_search, pose_search_seeds
 from psreg_jax.priors.encode import prior_arrays
-from psreg_jax.priors.sources import ModelPrior, iterative_registration, make_prior_source
-from psreg_jax.routing import plot_experts
-from psreg_jax.shipped import DEFAULT_MODEL, SHIPPED_MODELS, domain_warning, shipped_model, shipped_model_path
+from psreg_jax.priors.sources import ModelPrior, make_prior_source
+from psreg_jax.registration.confidence import AlignmentFitness, confidence_score, fitness_margin
+from psreg_jax.registration.inference import init_variables, iterative_registration, register_batch
+from psreg_jax.registration.input_setup import choose_input_setup, choose_model
+from psreg_jax.registration.pose_search import estimate_many, pose_search, pose_search_seeds
+from psreg_jax.registration.routing import plot_experts
+from psreg_jax.registration.selection import Answer, answer_after_search, first_path_answer, needs_search
+from psreg_jax.registration.shipped import DEFAULT_MODEL, SHIPPED_MODELS, domain_warning, shipped_model, shipped_model_path
 from psreg_jax.transforms import apply_transform_np
 
 # the most points per cloud a registration runs on: the padded pyramid and the model's memory grow
@@ -61,7 +61,7 @@ class Registration:
     # the first path's and (a search estimate) its seed path's; near 0 when another pose fits as well (a
     # symmetric shape); the fitness itself when none is
     margin: float = float("nan")
-    setup: Any = None  # psreg_jax.input_setup.InputSetup: the model, unit and voxel chosen (register())
+    setup: Any = None  # psreg_jax.registration.input_setup.InputSetup: the model, unit and voxel chosen (register())
     # the probability that the estimate is right, from fitness, margin and inlier ratio (weights
     # calibrated on validation pairs: eval.confidence_weights); NaN for a model without them
     confidence: float = float("nan")
@@ -104,7 +104,7 @@ class Registrar:
 
     @classmethod
     def load(cls, checkpoint: str | pathlib.Path | None = None, model: str | None = None) -> "Registrar":
-        """From a workdir or an export file, or a shipped model by name (`psreg_jax.shipped`);
+        """From a workdir or an export file, or a shipped model by name (`psreg_jax.registration.shipped`);
         neither = the default shipped model ('objects')."""
         if checkpoint is not None and model is not None:
             raise ValueError(f"give a checkpoint or a shipped model name, not both (model={model!r}, "
@@ -182,9 +182,7 @@ class Registrar:
                                       f"runs on; thin it first (the CLI's --voxel-size / --max-points, or "
                                       f"psreg_jax.geometry.grid.grid_subsample)")
         timings["preprocess"] = 0.0
-        prior_transform, n, chosen = None, 1, "model"
-        candidates, scores, irs, first = [], [], [], None
-        paths, own = [], 0  # each candidate's path (0: the first one, j: the search's j-th seed's); the answer's
+        prior_transform, n, answer = None, 1, None
         fitness = AlignmentFitness(target, source)
         if cfg.model.needs_prior:
             t1 = time.perf_counter()
@@ -192,58 +190,15 @@ class Registrar:
             timings["prior"] = time.perf_counter() - t1
             n = iterations or cfg.prior.iterations
             t1 = time.perf_counter()
-            out, candidates = self._prior_guided(target, source, prior_transform, n, cfg.prior.canonical, timings)
-            paths = [0] * len(candidates)
-            p = cfg.prior
-            scores = [fitness(t) for _, t in candidates]
-            # the first path's answer: the last pass's, or (select = fitness) the fittest estimate's
-            if p.select == "fitness":
-                best = max(range(len(scores)), key=lambda i: (scores[i], i))
-                if best != 0 and scores[best] < scores[0] + p.select_gain:  # candidates[0] is the prior
-                    best = 0
-                chosen, out["transform"] = candidates[best]
-                out["valid"] = bool(out["valid"]) or chosen == "prior"
-            else:
-                chosen = f"pass {n}"
-            first_fit = fitness(out["transform"])
-            radius = cfg.model.acceptance_radius
-            irs = path_inlier_ratios(out, candidates, radius)
-            first = answer_summary(cfg.eval.confidence_weights, out, candidates, scores, first_fit, radius)
-            weights = cfg.eval.confidence_weights
-            weak = (first["confidence"] < p.search_below_confidence if p.search_below_confidence > 0
-                    else first_fit < p.fallback_below)
-            if p.fallback == "search" and weak:
+            answer = first_path_answer(*self._prior_guided(target, source, prior_transform, n, cfg.prior.canonical,
+                                                           timings), fitness, cfg, n)
+            if needs_search(answer, cfg.prior):
                 t2 = time.perf_counter()
-                seeds = pose_search_seeds(self, target, source, fitness, p.search_seeds)
+                seeds = pose_search_seeds(self, target, source, fitness, cfg.prior.search_seeds)
                 timings["search"] = time.perf_counter() - t2
-                search, path_outs = [], []
-                for j, seed in enumerate(seeds):
-                    found_out, found_candidates = self._prior_guided(target, source, seed, n, True, timings)
-                    tag = "search" if j == 0 else f"search seed {j + 1}"
-                    path = [(tag, seed)] + [(f"{tag} {name}", t) for name, t in found_candidates[1:]]
-                    irs += path_inlier_ratios(found_out, path, radius)
-                    search += path
-                    path_outs += [found_out] * len(path)
-                    paths += [j + 1] * len(path)
-                every = [(f"first {name}", t) for name, t in candidates] + search
-                if p.search_select in ("confidence", "agreement"):
-                    every_scores = scores + [fitness(t) for _, t in search]
-                    if p.search_select == "confidence":
-                        best, _ = select_after_search_by_confidence(every, every_scores, irs, len(candidates),
-                                                                    first["confidence"], weights)
-                    else:
-                        best, _ = select_after_search_by_agreement(every, every_scores, irs, paths,
-                                                                   first["confidence"], weights)
-                    chosen, t_best = (f"first {chosen}", out["transform"]) if best is None else every[best]
-                else:
-                    best, every_scores = select_after_search(every, fitness, len(candidates), first_fit,
-                                                             p.search_gain, p.search_tie)
-                    chosen, t_best = every[best]
-                if chosen.startswith("search"):
-                    out = path_outs[best - len(candidates)]
-                    own = paths[best]
-                out = {**out, "transform": t_best, "valid": bool(out["valid"]) or "pass" not in chosen}
-                candidates, scores = every, every_scores
+                paths = [self._prior_guided(target, source, seed, n, True, timings) for seed in seeds]
+                answer = answer_after_search(answer, paths, fitness, cfg)
+            out = answer.out
             timings["model"] = time.perf_counter() - t1 - timings.get("search", 0.0) - timings["preprocess"]
         else:
             t1 = time.perf_counter()
@@ -262,17 +217,18 @@ class Registrar:
         # the margin over a different pose: of the first path's estimates and those of the path the
         # answer came from (what the confidence was fitted on; other seeds' flips would make every
         # answer of a symmetric shape ambiguous)
-        near = [i for i, j in enumerate(paths) if j in (0, own)]
-        margin = fitness_margin([*(candidates[i] for i in near), ("returned", t)], [*(scores[i] for i in near), fit],
-                                len(near))
+        a = answer or Answer(out, "model", [], [], [], [], None)
+        near = [i for i, j in enumerate(a.paths) if j in (0, a.own)]
+        margin = fitness_margin([*(a.candidates[i] for i in near), ("returned", t)],
+                                [*(a.scores[i] for i in near), fit], len(near))
         conf = confidence_score(cfg.eval.confidence_weights, fit, margin, ir)
         valid = (bool(out["valid"]) and fit >= cfg.eval.min_fitness and not margin < cfg.eval.min_margin
                  and not conf < cfg.eval.min_confidence)
         return Registration(t, valid, ir, ref_c, src_c, np.asarray(out["corr_scores"])[m], prior_transform, n,
-                            timings, fitness=fit, chosen=chosen, margin=margin, confidence=conf,
+                            timings, fitness=fit, chosen=a.chosen, margin=margin, confidence=conf,
                             candidates=tuple((name, np.asarray(ct, np.float64), float(sc), float(ci))
-                                             for (name, ct), sc, ci in zip(candidates, scores, irs)),
-                            first_answer=first)
+                                             for (name, ct), sc, ci in zip(a.candidates, a.scores, a.irs)),
+                            first_answer=a.first)
 
     def _prior_guided(self, target, source, prior_transform, n, canonical, timings):
         """n prior-guided passes from prior_transform: (the last pass's outputs in the input frame,
@@ -333,22 +289,6 @@ class Registrar:
         return plot_experts(self.variables, self.config, path, target, source, prior_transform, transform, layer)
 
 
-def path_inlier_ratios(out: dict, candidates, radius: float) -> list[float]:
-    """The inlier ratio of one path's (last pass's) correspondences under each candidate's transform."""
-    m = np.asarray(out["corr_valid"], bool)
-    ref_c, src_c = np.asarray(out["ref_corr_points"])[m], np.asarray(out["src_corr_points"])[m]
-    return [inlier_ratio(ref_c, src_c, np.asarray(t, np.float64), radius) for _, t in candidates]
-
-
-def answer_summary(weights, out: dict, candidates, scores, fit: float, radius: float) -> dict:
-    """fitness, margin (over `candidates`), inlier_ratio and confidence of a path's answer out["transform"]."""
-    t = np.asarray(out["transform"], np.float64)
-    ir = path_inlier_ratios(out, [("answer", t)], radius)[0]
-    margin = fitness_margin([*candidates, ("answer", t)], [*scores, fit], len(candidates))
-    return {"fitness": float(fit), "margin": margin, "inlier_ratio": float(ir),
-            "confidence": confidence_score(weights, fit, margin, ir), "transform": t.tolist()}
-
-
 _CACHE: dict[str, Registrar] = {}
 
 
@@ -389,11 +329,11 @@ def register(source, target, *, model: str | None = None, checkpoint=None, param
     whose transform, correspondences and prior are in the input's units.
 
     Without a model, checkpoint or params the model is chosen from the clouds
-    (`psreg_jax.input_setup`): an object in the unit sphere goes to 'objects', anything larger is a
+    (`psreg_jax.registration.input_setup`): an object in the unit sphere goes to 'objects', anything larger is a
     scan for 'scans', its unit (m / cm / mm) inferred from the extent and the cloud voxelised at the
     model's voxel (coarser for a room-sized scan); `result.setup` says what was chosen.
     model: a shipped model by name, 'objects' (real CAD shapes in the unit sphere) or 'scans'
-    (fragments in metres, 2.5 cm voxels); see `psreg_jax.shipped`.
+    (fragments in metres, 2.5 cm voxels); see `psreg_jax.registration.shipped`.
     checkpoint: a training workdir or an export file instead (3DMatch: trained or converted weights).
     params/config: in-memory variables and their config (surface ConfigDict or typed Config)
     instead of a checkpoint.
@@ -406,7 +346,7 @@ def register(source, target, *, model: str | None = None, checkpoint=None, param
     iterations: prior-guided passes (default: the config's prior.iterations).
     pose: 'any' searches the pose when the first estimate is not confident (the shipped object model's
     default: clouds in any pose), 'near' does not (faster; the ModelNet protocol's pairs within 45 degrees).
-    The result's fitness / margin / valid say how far to trust it (`psreg_jax.confidence`).
+    The result's fitness / margin / valid say how far to trust it (`psreg_jax.registration.confidence`).
     """
 
 

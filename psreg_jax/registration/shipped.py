@@ -26,7 +26,7 @@ import numpy as np
 from psreg_jax.checkpoints import CheckpointError
 from psreg_jax.io import median_spacing
 
-DATA_DIR = pathlib.Path(__file__).parent / "model" / "data"
+DATA_DIR = pathlib.Path(__file__).parents[1] / "model" / "data"
 DEFAULT_MODEL = "objects"
 
 

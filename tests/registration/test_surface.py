@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 import psreg_jax
-from psreg_jax.api import Registrar
+from psreg_jax.registration.api import Registrar
 from psreg_jax.checkpoints import CheckpointError, export_params, import_params
 from psreg_jax.config import load_config_file, translate
 from psreg_jax.data.synthetic import fragment_pair
-from psreg_jax.inference import registration_fn
+from psreg_jax.registration.inference import registration_fn
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
 
@@ -34,7 +34,7 @@ def tiny(tmp_path_factory):
 
 def _real_init(c):
     from psreg_jax.geometry import build_pair_pyramid, collate_pairs
-    from psreg_jax.inference import init_variables
+    from psreg_jax.registration.inference import init_variables
     from psreg_jax.priors.encode import prior_arrays
 
     cfg = translate(c)
@@ -96,7 +96,7 @@ def test_checkpoint_of_another_architecture(tiny, tmp_path):
 
 
 def _cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "psreg_jax.register", *map(str, args)], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "psreg_jax.cli.register", *map(str, args)], capture_output=True,
                           text=True, cwd=cwd, timeout=600)
 
 
@@ -176,7 +176,7 @@ def test_converted_official_checkpoint_registers_like_the_official_model(parity_
     inputs = np.load(parity_fixture_dir / "inputs.npz")
     outputs = np.load(parity_fixture_dir / "outputs.npz")
     out = tmp_path / "geotr.psreg"
-    res = subprocess.run([sys.executable, "-m", "psreg_jax.export", "--geotransformer",
+    res = subprocess.run([sys.executable, "-m", "psreg_jax.cli.export", "--geotransformer",
                           str(parity_fixture_dir / "params.npz"), "--reference-config",
                           str(parity_fixture_dir / "config.json"), "--out", str(out)],
                          capture_output=True, text=True, timeout=600)
@@ -228,7 +228,7 @@ def _with_prior(c, **kw):
 
 
 def test_fitness_selection_returns_the_candidate_that_fits_best(tiny):
-    from psreg_jax.confidence import AlignmentFitness
+    from psreg_jax.registration.confidence import AlignmentFitness
 
     _, variables, c = tiny
     ref, src, t = fragment_pair(1500, seed=5)
@@ -246,7 +246,7 @@ def test_fitness_selection_returns_the_candidate_that_fits_best(tiny):
 
 
 def test_a_pass_replaces_the_prior_only_when_it_fits_better_by_the_select_gain(tiny):
-    from psreg_jax.confidence import AlignmentFitness
+    from psreg_jax.registration.confidence import AlignmentFitness
 
     _, variables, c = tiny
     ref, src, t = fragment_pair(1500, seed=5)
@@ -304,7 +304,7 @@ def test_a_wrong_pose_is_reported_invalid_below_the_calibrated_fitness(tiny):
 def test_search_tie_prefers_the_smallest_motion_among_equal_fits():
     from scipy.spatial.transform import Rotation
 
-    from psreg_jax.confidence import fitness_margin, select_by_fitness
+    from psreg_jax.registration.confidence import fitness_margin, select_by_fitness
 
     def turn(deg):
         t = np.eye(4)
@@ -324,7 +324,7 @@ def test_search_tie_prefers_the_smallest_motion_among_equal_fits():
 def test_a_search_estimate_replaces_the_first_answer_only_by_the_gain():
     """prior.search_gain: a flip that fits a little better than the first path's answer stays out;
     one that fits much better comes in; gain 0 is the plain fittest."""
-    from psreg_jax.confidence import select_after_search
+    from psreg_jax.registration.confidence import select_after_search
 
     cands = [("first prior", 0), ("first pass 1", 1), ("search", 2), ("search pass 1", 3)]
     fit = {0: 0.50, 1: 0.62, 2: 0.60, 3: 0.66}
@@ -344,7 +344,7 @@ def test_after_a_search_the_most_confident_estimate_comes_back():
     a low one); a config that asks for it without confidence weights is refused."""
     from scipy.spatial.transform import Rotation
 
-    from psreg_jax.confidence import confidence_score, select_after_search_by_confidence
+    from psreg_jax.registration.confidence import confidence_score, select_after_search_by_confidence
     from psreg_jax.config import ConfigError
 
     def turn(deg):
@@ -376,9 +376,9 @@ def test_the_search_seeds_are_distinct_poses_and_the_most_agreed_with_estimate_c
     margin over the first path's estimates and its own path's: another seed's flip does not count)."""
     from scipy.spatial.transform import Rotation
 
-    from psreg_jax.confidence import confidence_score, select_after_search_by_agreement
+    from psreg_jax.registration.confidence import confidence_score, select_after_search_by_agreement
     from psreg_jax.config import ConfigError
-    from psreg_jax.pose_search import distinct_fittest
+    from psreg_jax.registration.pose_search import distinct_fittest
 
     def turn(deg):
         t = np.eye(4)
@@ -412,7 +412,7 @@ def test_the_search_seeds_are_distinct_poses_and_the_most_agreed_with_estimate_c
 def test_the_confidence_is_a_fitted_probability():
     """fit_confidence recovers which estimates are right from (fitness, margin, inlier ratio);
     confidence_score is NaN without weights or with a missing feature; bad shapes are named."""
-    from psreg_jax.confidence import confidence_score, fit_confidence
+    from psreg_jax.registration.confidence import confidence_score, fit_confidence
 
     rng = np.random.default_rng(0)
     feats = rng.uniform(size=(400, 3))

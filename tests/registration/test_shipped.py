@@ -8,8 +8,8 @@ import warnings
 import numpy as np
 import pytest
 
-from psreg_jax import shipped
-from psreg_jax.api import Registrar
+from psreg_jax.registration import shipped
+from psreg_jax.registration.api import Registrar
 from psreg_jax.checkpoints import CheckpointError
 from psreg_jax.data.synthetic import fragment_pair
 
@@ -54,7 +54,7 @@ def test_every_shipped_model_is_described_and_the_default_loads():
 def test_the_object_model_takes_its_prior_from_the_shipped_first_model():
     """The paper's two stages at inference: 'objects' (PSReg) starts from the estimate of
     'objects_geotransformer' (no prior of its own), found by its shipped name."""
-    from psreg_jax.api import load_prior_model
+    from psreg_jax.registration.api import load_prior_model
     from psreg_jax.priors.sources import ModelPrior
 
     reg = Registrar.load(model="objects")
@@ -109,7 +109,7 @@ def test_protocol_crops_of_unit_sphere_shapes_are_inside_the_objects_domain():
 
 
 def test_api_and_cli_warn_outside_the_domain(tmp_path):
-    from psreg_jax.api import _domain_warnings
+    from psreg_jax.registration.api import _domain_warnings
     from psreg_jax.cli.register import build_parser, run
 
     reg = Registrar.load(model="objects")
@@ -136,7 +136,7 @@ def test_api_and_cli_warn_outside_the_domain(tmp_path):
 def test_cli_model_flag_errors(tmp_path):
     np.save(tmp_path / "a.npy", _object(1))
     np.save(tmp_path / "b.npy", _object(2))
-    run = lambda *a: subprocess.run([sys.executable, "-m", "psreg_jax.register", str(tmp_path / "a.npy"),
+    run = lambda *a: subprocess.run([sys.executable, "-m", "psreg_jax.cli.register", str(tmp_path / "a.npy"),
                                      str(tmp_path / "b.npy"), *a], capture_output=True, text=True, timeout=300)
     res = run("--model", "objects", "--checkpoint", str(tmp_path / "c.psreg"))
     assert res.returncode == 2 and "--model and --checkpoint" in res.stderr
@@ -153,10 +153,10 @@ def test_a_run_can_start_from_a_shipped_model_or_an_export(tmp_path):
     architecture or a missing file is a one-line CheckpointError."""
     import jax
 
-    from psreg_jax.api import expected_variables
+    from psreg_jax.registration.api import expected_variables
     from psreg_jax.checkpoints import export_params, import_params
     from psreg_jax.config import load_config_file, translate
-    from psreg_jax.trainer import pretrained_variables
+    from psreg_jax.training import pretrained_variables
 
     cfg = translate(load_config_file("configs/scans.py"))
     assert cfg.train.init_from == "objects"
@@ -184,10 +184,10 @@ def test_a_geotransformer_model_can_start_from_the_psreg_weights_it_shares():
     nothing shared is an error, and without the flag the mismatch is still refused."""
     import jax
 
-    from psreg_jax.api import expected_variables
+    from psreg_jax.registration.api import expected_variables
     from psreg_jax.checkpoints import import_params
     from psreg_jax.config import apply_overrides, load_config_file, translate
-    from psreg_jax.trainer import pretrained_variables
+    from psreg_jax.training import pretrained_variables
 
     surface = apply_overrides(load_config_file("configs/objects.py"),
                               ["model.moe='none'", "model.one_way_attention=False", "prior.train_source='none'",
@@ -213,7 +213,7 @@ def test_a_geotransformer_model_can_start_from_the_psreg_weights_it_shares():
 
 
 def test_how_the_package_runs_its_models_and_the_pose_switch():
-    from psreg_jax.api import with_pose
+    from psreg_jax.registration.api import with_pose
 
     objects = Registrar.load(model="objects")
     assert objects.config.prior.fallback == "search" and objects.info["inference"][0] == "prior.fallback=search"
