@@ -11,7 +11,8 @@ the ground truth: whole fragments; the motion is drawn from the pair index.
         [--poses natural,moved] [--max-pairs N] [--out rows.jsonl]
 
 --register takes comma-separated keyword arguments of `psreg_jax.register` (none: the default
-call); --inference MODEL:KEY=VALUE runs a shipped model with one more config override;
+call); --inference MODEL:KEY=VALUE runs a shipped model with one more config override; --weights
+MODEL=EXPORT runs it with other weights (a checkpoint being chosen);
 --fpfh-sc2 voxel,normal_factor,feature_factor,orient,max_points adds FPFH + spectral consistency; --fpfh voxel,normal_factor,feature_factor,orient (the baseline's settings, chosen on a
 validation split with `psreg-tune-baselines`). Rows go to --out as they finish
 (a rerun skips those already there).
@@ -90,6 +91,9 @@ def main(argv=None) -> int:
     ap.add_argument("--fpfh", action="append", default=None, help="voxel,normal_factor,feature_factor,orient")
     ap.add_argument("--fpfh-sc2", action="append", default=None,
                     help="FPFH + spectral consistency: voxel,normal_factor,feature_factor,orient,max_points")
+    ap.add_argument("--weights", action="append", default=[],
+                    help="NAME=PATH: run the shipped model NAME (its inference settings) with the weights of the "
+                         "export PATH, e.g. a fine-tuned checkpoint being chosen on validation")
     ap.add_argument("--inference", action="append", default=[],
                     help="MODEL:KEY=VALUE: run a shipped model with this config override too (a setting to choose "
                          "on validation, e.g. scans:eval.fpfh_voxel=0.05), after the ones the package applies")
@@ -97,6 +101,9 @@ def main(argv=None) -> int:
     ap.add_argument("--max-pairs", type=int, default=None)
     ap.add_argument("--out", help="JSON lines of every row (resumes)")
     args = ap.parse_args(argv)
+    for item in args.weights:
+        name, _, path = item.partition("=")
+        SHIPPED_MODELS[name] = dataclasses.replace(SHIPPED_MODELS[name], file=str(pathlib.Path(path).resolve()))
     for item in args.inference:
         name, _, override = item.partition(":")
         entry = SHIPPED_MODELS[name]
