@@ -18,7 +18,7 @@ import sys
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests" / "api"))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests" / "registration"))
 
 from psreg_jax.registration.api import Registrar  # noqa: E402
 from psreg_jax.data.modelnet import ModelNetProtocol, make_pair  # noqa: E402

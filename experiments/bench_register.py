@@ -7,8 +7,9 @@ cloud thinned at random to at most N points), with each set's success for both m
         [--pose any near] [--scans packaged_scans:val:5000 rooms:val:20000] [--scan-pairs 16] [--json]
 
 Per pair the two methods run one after the other on the same clouds (the order alternates), after
-one untimed warm-up registration per set (its compiles; the persistent compile cache keeps later
-runs warm). FPFH + RANSAC runs with the settings the config files were tuned to on their
+one untimed warm-up registration per set. The persistent compile cache is on, as the CLI has it
+(`--compile-cache`, default auto): each new padded shape compiles once, and a second run finds
+every shape the first one compiled (the figures users see once a shape has been seen). FPFH + RANSAC runs with the settings the config files were tuned to on their
 validation splits (configs/objects.py, configs/scans.py, configs/rooms.py: printed with the
 rows), 50k iterations.
 Success: objects RRE < 5 deg and RTE < 0.1 x the object's radius (the evaluator's); scans RR
@@ -35,6 +36,7 @@ from psreg_jax.data.registry import make_source  # noqa: E402
 from psreg_jax.data.subsets import pair_subset  # noqa: E402
 from psreg_jax.eval.runner import estimate_metrics  # noqa: E402
 from psreg_jax.metrics import threedmatch_recall  # noqa: E402
+from psreg_jax.runtime.compile_cache import enable_compile_cache  # noqa: E402
 
 
 def fpfh_settings(cfg) -> dict:
@@ -98,7 +100,9 @@ def main(argv=None) -> int:
     ap.add_argument("--scans", nargs="*", default=["packaged_scans:val:5000", "rooms:val:20000"],
                     help="DATASET:SPLIT:N scan sets (packaged_scans or rooms; N: at most N points a cloud, 0: whole)")
     ap.add_argument("--scan-pairs", type=int, default=16)
+    ap.add_argument("--compile-cache", default="auto", help="auto | off | a folder (as psreg-register's)")
     args = ap.parse_args(argv)
+    enable_compile_cache(args.compile_cache)
     o3d = baselines._open3d()  # its C++ warnings go to stdout, where --json prints
     o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
     rows = []

@@ -39,11 +39,14 @@ class GeoTransformer(nn.Module):
 
     @nn.compact
     def __call__(self, pyramid: PyramidArrays, prior: PriorArrays | None = None, node_corr: tuple | None = None,
-                 train: bool = False) -> dict[str, Any]:
+                 train: bool = False, rows=None, ref_rows=None) -> dict[str, Any]:
         """One padded pair (cloud axis [2]): its pyramid and, for prior-guided models, its prior.
 
         node_corr: optional (ref_idx [P], src_idx [P], valid [P]) to use instead of superpoint
         matching (training feeds ground-truth pairs, as the reference does).
+        rows: the superpoints' structure embedding [2, N, N, D], computed before
+        (`transformer.structure_rows`), reused by the passes on one pair; ref_rows [N, N, D]: the
+        reference's alone, reused by many sources against one reference.
         Returns a dict of outputs; outputs["moe"] holds the summed PSMoE losses and per-layer
         routing metrics (empty layers for a dense model).
         """
@@ -53,7 +56,8 @@ class GeoTransformer(nn.Module):
         feats_c, feats_f = KPConvFPN(cfg, name="backbone")(pyramid)
         points_c, mask_c = pyramid.points[-1], pyramid.masks[-1]
         points_f = pyramid.points[cfg.fine_stage]
-        out_c, moe_layers = GeometricTransformer(cfg, name="transformer")(points_c, feats_c, mask_c, prior, train)
+        out_c, moe_layers = GeometricTransformer(cfg, name="transformer")(points_c, feats_c, mask_c, prior, train,
+                                                                         rows, ref_rows)
         # matching, Sinkhorn, LGR and the losses run in float32 whatever the compute dtype
         out_c, feats_c, feats_f = (a.astype(jnp.float32) for a in (out_c, feats_c, feats_f))
         norm_c = out_c / jnp.maximum(jnp.linalg.norm(out_c, axis=-1, keepdims=True), 1e-12)

@@ -41,6 +41,14 @@ class GeometricStructureEmbedding(nn.Module):
         return RowEmbedding(rows_fn, None)
 
 
+def structure_rows(params, points, mask, config: ModelConfig):
+    """The whole structure embedding [C, N, N, D] of C clouds' superpoints points [C, N, 3] / mask
+    [C, N] (params: the model's "params"), or None when it does not fit model.embedding_memory_mb
+    (then each block computes its rows itself)."""
+    emb = GeometricStructureEmbedding(config).apply({"params": params["transformer"]["embedding"]}, points, mask)
+    return emb.full
+
+
 def _one_way(layer, ref, src, mask, anchors):
     """PEAL one-way attention: non-anchor superpoints of each cloud attend to that cloud's anchors
     (anchors unchanged). Skipped when a cloud has no non-anchor, per cloud when it has no anchor."""
@@ -88,12 +96,16 @@ class GeometricTransformer(nn.Module):
     config: ModelConfig
 
     @nn.compact
-    def __call__(self, points, feats, mask, prior: PriorArrays | None = None, train: bool = False):
+    def __call__(self, points, feats, mask, prior: PriorArrays | None = None, train: bool = False, rows=None,
+                 ref_rows=None):
         """points [2, N, 3], feats [2, N, coarse_dim], mask [2, N] -> ([2, N, output_dim]
         (unnormalised), PSMoE metrics per layer).
 
         prior: needed for moe = "prior" (router guidance from the prior correspondences) and for
         one_way_attention (its anchor_masks [2, N]).
+        rows: the whole structure embedding [2, N, N, D] of these points, computed before
+        (`structure_rows`: passes on one pair reuse it); ref_rows: the reference cloud's alone
+        [N, N, D] (many sources against one reference), the source's computed here.
         """
         cfg = self.config
         points, feats, mask = jnp.asarray(points), jnp.asarray(feats), jnp.asarray(mask)
@@ -104,7 +116,14 @@ class GeometricTransformer(nn.Module):
             prior_emb = PriorCorrespondenceEncoding(cfg.transformer_hidden_dim, cfg.moe.coding, name="pce")(
                 prior.ref_idx, prior.src_idx, prior.overlaps, prior.mask, points.shape[1],
             )
-        rows_embedding = GeometricStructureEmbedding(cfg, name="embedding")(points, mask)
+        if rows is not None:
+            rows_embedding = RowEmbedding(None, jnp.asarray(rows).astype(cfg.dtype))
+        elif ref_rows is not None:  # given only where both clouds' rows fit model.embedding_memory_mb
+            src_rows = GeometricStructureEmbedding(cfg, name="embedding")(points[1:], mask[1:]).full
+            rows_embedding = RowEmbedding(None, jnp.concatenate([jnp.asarray(ref_rows)[None].astype(cfg.dtype),
+                                                                 src_rows]))
+        else:
+            rows_embedding = GeometricStructureEmbedding(cfg, name="embedding")(points, mask)
         x = Linear(cfg.transformer_hidden_dim, name="in_proj")(feats)
         anchors = prior.anchor_masks if cfg.one_way_attention else None
         x, metrics = _BlockStack(cfg, name="transformer")(x, mask, rows_embedding, prior_emb, anchors, train)

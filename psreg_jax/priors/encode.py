@@ -73,7 +73,10 @@ class PriorConfig:
     # canonical frame, and return the fittest of every estimate (search: any input pose)
     fallback: str = "none"
     fallback_below: float = 0.6
-    search_group: str = "O"
+    search_group: str = "O"  # or none: no rotations, the classical candidates alone
+    # the search's classical candidates (pose-independent normals): FPFH + RANSAC (ransac), FPFH +
+    # spectral consistency (sc2), both, or none
+    search_fpfh: str = "ransac"
     # after a search: of the estimates within search_tie of the best fitness, the smallest rotation
     search_tie: float = 0.0
     # after a search: a search estimate replaces the first estimates only when its fitness beats the
@@ -110,7 +113,8 @@ class PriorConfig:
         checks.fraction(w + "select_gain", self.select_gain)
         checks.choice(w + "fallback", self.fallback, ("none", "search"))
         checks.fraction(w + "fallback_below", self.fallback_below)
-        checks.choice(w + "search_group", self.search_group, ("T", "O", "I"))
+        checks.choice(w + "search_group", self.search_group, ("T", "O", "I", "none"))
+        checks.choice(w + "search_fpfh", self.search_fpfh, ("ransac", "sc2", "both", "none"))
         checks.fraction(w + "search_tie", self.search_tie)
         checks.fraction(w + "search_gain", self.search_gain)
         checks.fraction(w + "search_below_confidence", self.search_below_confidence)

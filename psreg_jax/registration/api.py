@@ -30,7 +30,7 @@ from psreg_jax.metrics import inlier_ratio
 from psreg_jax.priors.encode import prior_arrays
 from psreg_jax.priors.sources import ModelPrior, make_prior_source
 from psreg_jax.registration.confidence import AlignmentFitness, confidence_score, fitness_margin
-from psreg_jax.registration.inference import init_variables, iterative_registration, register_batch
+from psreg_jax.registration.inference import init_variables, iterative_registration_batch, register_batch
 from psreg_jax.registration.input_setup import choose_input_setup, choose_model
 from psreg_jax.registration.pose_search import estimate_many, pose_search, pose_search_seeds
 from psreg_jax.registration.routing import plot_experts
@@ -190,13 +190,13 @@ class Registrar:
             timings["prior"] = time.perf_counter() - t1
             n = iterations or cfg.prior.iterations
             t1 = time.perf_counter()
-            answer = first_path_answer(*self._prior_guided(target, source, prior_transform, n, cfg.prior.canonical,
-                                                           timings), fitness, cfg, n)
+            answer = first_path_answer(*self._prior_guided(target, source, [prior_transform], n, cfg.prior.canonical,
+                                                           timings)[0], fitness, cfg, n)
             if needs_search(answer, cfg.prior):
                 t2 = time.perf_counter()
                 seeds = pose_search_seeds(self, target, source, fitness, cfg.prior.search_seeds)
                 timings["search"] = time.perf_counter() - t2
-                paths = [self._prior_guided(target, source, seed, n, True, timings) for seed in seeds]
+                paths = self._prior_guided(target, source, seeds, n, True, timings)
                 answer = answer_after_search(answer, paths, fitness, cfg)
             out = answer.out
             timings["model"] = time.perf_counter() - t1 - timings.get("search", 0.0) - timings["preprocess"]
@@ -230,28 +230,30 @@ class Registrar:
                                              for (name, ct), sc, ci in zip(a.candidates, a.scores, a.irs)),
                             first_answer=a.first)
 
-    def _prior_guided(self, target, source, prior_transform, n, canonical, timings):
-        """n prior-guided passes from prior_transform: (the last pass's outputs in the input frame,
-        candidates [(name, transform)]: the prior, then every valid pass). canonical: the model runs
-        on the source moved by the prior, under an identity prior, and the estimates are composed back."""
+    def _prior_guided(self, target, source, priors, n, canonical, timings):
+        """n prior-guided passes from each of priors [4, 4], in one batch: per prior, (the last pass's
+        outputs in the input frame, candidates [(name, transform)]: the prior, then every valid pass).
+        canonical: the model runs on the source moved by the prior, under an identity prior, and the
+        estimates are composed back."""
         cfg = self.config
-        frame = prior_transform if canonical else None
         t1 = time.perf_counter()
-        pair = build_pair_pyramid(target, source if frame is None else apply_transform_np(source, frame), cfg.pyramid)
+        frames = [t if canonical else np.eye(4) for t in priors]
+        pairs = [build_pair_pyramid(target, apply_transform_np(source, f) if canonical else source, cfg.pyramid)
+                 for f in frames]
         timings["preprocess"] = timings.get("preprocess", 0.0) + time.perf_counter() - t1
-        net_prior = prior_transform if frame is None else np.eye(4)
-        passes = iterative_registration(self.variables, cfg.model, pair, net_prior, cfg.prior, cfg.bucket, n)
-        out = dict(passes[-1])
-        if frame is None:
-            frame = np.eye(4)
-        else:
+        net_priors = [np.eye(4) if canonical else t for t in priors]
+        runs = iterative_registration_batch(self.variables, cfg.model, pairs, net_priors, cfg.prior, cfg.bucket, n,
+                                            batch_size=1 if len(priors) == 1 else cfg.prior.search_seeds)
+        paths = []
+        for prior, frame, passes in zip(priors, frames, runs):
+            out = dict(passes[-1])
             out["transform"] = np.asarray(out["transform"], np.float64) @ frame
             out["src_corr_points"] = apply_transform_np(np.asarray(out["src_corr_points"], np.float64),
                                                         np.linalg.inv(frame))
-        candidates = [("prior", prior_transform)]
-        candidates += [(f"pass {i + 1}", np.asarray(p["transform"], np.float64) @ frame)
-                       for i, p in enumerate(passes) if p["valid"]]
-        return out, candidates
+            candidates = [("prior", prior)] + [(f"pass {i + 1}", np.asarray(p["transform"], np.float64) @ frame)
+                                               for i, p in enumerate(passes) if p["valid"]]
+            paths.append((out, candidates))
+        return paths
 
     def pose_search(self, target: np.ndarray, source: np.ndarray, fitness=None) -> np.ndarray:
         """[4, 4]: the fittest of FPFH + RANSAC and the prior model over turned sources (`pose_search.pose_search`)."""

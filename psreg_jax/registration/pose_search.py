@@ -1,22 +1,27 @@
 """Clouds in any pose: the first model run on the source turned by every rotation of a group, and
-FPFH + RANSAC with pose-independent normals, the fittest of them kept (`prior.fallback = 'search'`),
+FPFH + RANSAC or + spectral consistency with pose-independent normals, the fittest of them kept (`prior.fallback = 'search'`),
 or the fittest few distinct poses as seeds for the passes (`prior.search_seeds`).
 
-`estimate_many` is the batched part: one target, many sources, one compiled shape.
+`estimate_many` is the batched part: one target, many sources, one compiled shape, the target's
+structure embedding computed once.
 """
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from psreg_jax.baselines import fpfh_sc2
 from psreg_jax.geometry import PairPyramid, collate_pairs
 from psreg_jax.geometry.pyramid import build_cloud_pyramid, pair_bucket_sizes
 from psreg_jax.io import check_points
 from psreg_jax.metrics import rotation_error_deg
 from psreg_jax.priors.sources import FPFHRansacPrior, ModelPrior
 from psreg_jax.registration.confidence import DISTINCT_DEG, AlignmentFitness, select_by_fitness
-from psreg_jax.registration.inference import register_batch
+from psreg_jax.registration.inference import (ref_rows_fn, registration_fn, registration_fn_given_ref_rows, rows_fit,
+                                              validate_batch)
 
 
 def pose_search(registrar, target: np.ndarray, source: np.ndarray, fitness=None) -> np.ndarray:
@@ -51,30 +56,40 @@ def distinct_fittest(transforms: list[np.ndarray], scores: list[float], k: int,
 
 
 def search_candidates(registrar, target: np.ndarray, source: np.ndarray, fitness=None):
-    """([(name, [4, 4])], their fitness): FPFH + RANSAC with pose-independent normals, then the
-    prior model on the source turned by each rotation of prior.search_group, composed back."""
+    """([(name, [4, 4])], their fitness): the classical candidates of prior.search_fpfh (FPFH +
+    RANSAC, FPFH + spectral consistency; pose-independent normals), then
+    the prior model on the source turned by each rotation of prior.search_group, composed back."""
     cfg = registrar.config
     fitness = fitness or AlignmentFitness(target, source)
-    e = cfg.eval
-    fpfh = FPFHRansacPrior(e.fpfh_voxel, e.ransac_iterations, e.ransac_confidence, 0, e.fpfh_normal_factor,
-                           e.fpfh_feature_factor, "centroid")
-    candidates = [("fpfh", np.asarray(fpfh(target, source), np.float64))]
-    first = registrar.prior_source("model") if cfg.prior.model_checkpoint else None
+    e, p = cfg.eval, cfg.prior
+    candidates = []
+    if p.search_fpfh in ("ransac", "both"):
+        fpfh = FPFHRansacPrior(e.fpfh_voxel, e.ransac_iterations, e.ransac_confidence, 0, e.fpfh_normal_factor,
+                               e.fpfh_feature_factor, "centroid")
+        candidates.append(("fpfh", np.asarray(fpfh(target, source), np.float64)))
+    if p.search_fpfh in ("sc2", "both"):
+        sc2 = fpfh_sc2(target, source, e.fpfh_voxel, e.fpfh_normal_factor, e.fpfh_feature_factor, "centroid")
+        candidates.append(("fpfh sc2", np.asarray(sc2, np.float64)))
+    first = registrar.prior_source("model") if cfg.prior.model_checkpoint and p.search_group != "none" else None
     if isinstance(first, ModelPrior):
-        rotations = Rotation.create_group(cfg.prior.search_group).as_matrix()
+        rotations = Rotation.create_group(p.search_group).as_matrix()
         estimates = first.registrar.estimate_many(target, [source @ r.T for r in rotations])
         for k, (r, t) in enumerate(zip(rotations, estimates)):
             turn = np.eye(4)
             turn[:3, :3] = r
             candidates.append((f"rotation {k}", t @ turn))
+    if not candidates:
+        raise ValueError("the pose search has no candidates: prior.search_fpfh = 'none' and no rotations "
+                         "(prior.search_group = 'none' or no prior.model_checkpoint)")
     _, scores = select_by_fitness(candidates, fitness)
     return candidates, scores
 
 
 def estimate_many(variables, cfg, target: np.ndarray, sources: list[np.ndarray], batch_size: int = 8) -> list[np.ndarray]:
     """[4, 4] estimates (float64) of a model without prior (`cfg`: its typed Config) for several
-    sources [M_i, 3] onto one target [N, 3]: the target's pyramid is built once, and the pairs run
-    `batch_size` at a time through one compiled shape (the last batch filled up with repeats)."""
+    sources [M_i, 3] onto one target [N, 3]: the target's pyramid and its structure embedding are
+    built once, and the pairs run `batch_size` at a time through one compiled shape (the last batch
+    filled up with repeats)."""
     if cfg.model.needs_prior:
         raise ValueError("estimate_many runs a model without prior (a first model); this one needs a prior")
     if not sources:
@@ -83,10 +98,17 @@ def estimate_many(variables, cfg, target: np.ndarray, sources: list[np.ndarray],
     pairs = [PairPyramid(ref=ref, src=build_cloud_pyramid(check_points(s, "source"), cfg.pyramid, name="src"),
                          config=cfg.pyramid) for s in sources]
     sizes = pair_bucket_sizes(pairs, cfg.bucket)
+    fn = ref_rows = None
     out: list[np.ndarray] = []
     for i in range(0, len(pairs), batch_size):
         chunk = pairs[i:i + batch_size]
         full = chunk + [chunk[-1]] * (min(batch_size, len(pairs)) - len(chunk))
-        res = register_batch(variables, collate_pairs(full, cfg.bucket, sizes=sizes), cfg.model)
-        out += [np.asarray(t, np.float64) for t in np.asarray(res.transform)[:len(chunk)]]
+        batch = collate_pairs(full, cfg.bucket, sizes=sizes)
+        validate_batch(batch, cfg.model)
+        if fn is None:
+            fn = registration_fn(cfg.model)
+            if len(pairs) > 1 and rows_fit(cfg.model, batch):
+                ref_rows = ref_rows_fn(cfg.model)(variables, batch)
+                fn = functools.partial(registration_fn_given_ref_rows(cfg.model), rows=ref_rows)
+        out += [np.asarray(t, np.float64) for t in np.asarray(fn(variables, batch).transform)[:len(chunk)]]
     return out

@@ -135,3 +135,33 @@ def test_a_wrong_pose_comes_back_invalid_with_a_low_confidence():
     assert 0.0 < wrong.confidence < 0.65 and not wrong.valid, (wrong.confidence, wrong.fitness, wrong.inlier_ratio)
     assert right.confidence > wrong.confidence
     assert right.to_json()["confidence"] == pytest.approx(right.confidence)
+
+
+@pytest.mark.slow
+def test_the_search_candidates_follow_search_fpfh_and_search_group():
+    """prior.search_fpfh picks the classical candidates (FPFH + RANSAC, FPFH + spectral consistency,
+    both, none) and prior.search_group the first model's rotations ('none': no rotations); a search
+    with no candidate at all is refused in one line."""
+    import dataclasses
+
+    from psreg_jax.registration.api import Registrar
+    from psreg_jax.registration.pose_search import search_candidates
+
+    reg = Registrar.load(model="objects")
+    pair = make_pair(asymmetric_object(1500, seed=1), ModelNetProtocol(), np.random.default_rng(2))
+    ref, src = pair["ref_points"], pair["src_points"]
+
+    def names(**prior):
+        r = Registrar(reg.variables, dataclasses.replace(reg.config, prior=dataclasses.replace(reg.config.prior, **prior)),
+                      reg.info)
+        candidates, scores = search_candidates(r, ref, src)
+        assert len(scores) == len(candidates) and all(0.0 <= s <= 1.0 for s in scores)
+        return [n for n, _ in candidates]
+
+    assert names(search_group="none", search_fpfh="ransac") == ["fpfh"]
+    assert names(search_group="none", search_fpfh="sc2") == ["fpfh sc2"]
+    assert names(search_group="none", search_fpfh="both") == ["fpfh", "fpfh sc2"]
+    turned = names(search_group="T", search_fpfh="none")
+    assert turned == [f"rotation {k}" for k in range(12)]
+    with pytest.raises(ValueError, match="no candidates"):
+        names(search_group="none", search_fpfh="none")
