@@ -82,10 +82,12 @@ def _registration_fn(config: ModelConfig, platforms):
     return jax.jit(fn)
 
 
-def rows_fit(config: ModelConfig, batch: PairBatch) -> bool:
-    """Whether both clouds' whole structure embedding fits model.embedding_memory_mb."""
-    n, d = batch.pyramid.points[-1].shape[2], config.transformer_hidden_dim
-    return 2 * n * n * d * jnp.dtype(config.dtype).itemsize <= config.embedding_memory_mb * 2**20
+def rows_fit(config: ModelConfig, batch: PairBatch, pairs: int | None = None) -> bool:
+    """Whether the whole structure embedding of `pairs` pairs of this batch's shape (default: all of
+    its pairs, both clouds each) fits model.embedding_memory_mb."""
+    b, _, n = batch.pyramid.points[-1].shape[:3]
+    size = (b if pairs is None else pairs) * 2 * n * n * config.transformer_hidden_dim
+    return size * jnp.dtype(config.dtype).itemsize <= config.embedding_memory_mb * 2**20
 
 
 def structure_rows_fn(config: ModelConfig):

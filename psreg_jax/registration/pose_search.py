@@ -107,7 +107,7 @@ def estimate_many(variables, cfg, target: np.ndarray, sources: list[np.ndarray],
         validate_batch(batch, cfg.model)
         if fn is None:
             fn = registration_fn(cfg.model)
-            if len(pairs) > 1 and rows_fit(cfg.model, batch):
+            if len(pairs) > 1 and rows_fit(cfg.model, batch, pairs=1):  # one reference's, kept
                 ref_rows = ref_rows_fn(cfg.model)(variables, batch)
                 fn = functools.partial(registration_fn_given_ref_rows(cfg.model), rows=ref_rows)
         out += [np.asarray(t, np.float64) for t in np.asarray(fn(variables, batch).transform)[:len(chunk)]]

@@ -50,9 +50,12 @@ def test_given_rows_and_given_reference_rows_change_nothing(setup):
     moves = [rigid(s) for s in (1, 2, 3)]
     batch = _batch(c, ref, [moved(src, m) for m in moves], [gt @ np.linalg.inv(m) for m in moves])
     assert rows_fit(c.model, batch)
+    n = batch.pyramid.points[-1].shape[2]
+    per_pair_mb = 2 * n * n * c.model.transformer_hidden_dim * 4 / 2**20
+    small = c.model.replace(embedding_memory_mb=2.5 * per_pair_mb)  # the budget counts every pair of the batch
+    assert rows_fit(small, batch, pairs=1) and not rows_fit(small, batch)
     plain = register_batch(variables, batch, c.model)
     rows = structure_rows_fn(c.model)(variables, batch)
-    n = batch.pyramid.points[-1].shape[2]
     assert rows.shape == (3, 2, n, n, c.model.transformer_hidden_dim)
     ref_rows = ref_rows_fn(c.model)(variables, batch)
     np.testing.assert_allclose(np.asarray(rows[1, 0]), np.asarray(ref_rows), atol=1e-6)  # one reference
