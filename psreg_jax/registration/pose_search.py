@@ -57,8 +57,8 @@ def distinct_fittest(transforms: list[np.ndarray], scores: list[float], k: int,
 
 def search_candidates(registrar, target: np.ndarray, source: np.ndarray, fitness=None):
     """([(name, [4, 4])], their fitness): the classical candidates of prior.search_fpfh (FPFH +
-    RANSAC, FPFH + spectral consistency; pose-independent normals), then
-    the prior model on the source turned by each rotation of prior.search_group, composed back."""
+    RANSAC, FPFH + spectral consistency; pose-independent normals), then the prior model on the
+    source turned by each rotation of prior.search_group, composed back."""
     cfg = registrar.config
     fitness = fitness or AlignmentFitness(target, source)
     e, p = cfg.eval, cfg.prior
@@ -70,7 +70,7 @@ def search_candidates(registrar, target: np.ndarray, source: np.ndarray, fitness
     if p.search_fpfh in ("sc2", "both"):
         sc2 = fpfh_sc2(target, source, e.fpfh_voxel, e.fpfh_normal_factor, e.fpfh_feature_factor, "centroid")
         candidates.append(("fpfh sc2", np.asarray(sc2, np.float64)))
-    first = registrar.prior_source("model") if cfg.prior.model_checkpoint and p.search_group != "none" else None
+    first = registrar.prior_source("model") if p.model_checkpoint and p.search_group != "none" else None
     if isinstance(first, ModelPrior):
         rotations = Rotation.create_group(p.search_group).as_matrix()
         estimates = first.registrar.estimate_many(target, [source @ r.T for r in rotations])
@@ -98,7 +98,7 @@ def estimate_many(variables, cfg, target: np.ndarray, sources: list[np.ndarray],
     pairs = [PairPyramid(ref=ref, src=build_cloud_pyramid(check_points(s, "source"), cfg.pyramid, name="src"),
                          config=cfg.pyramid) for s in sources]
     sizes = pair_bucket_sizes(pairs, cfg.bucket)
-    fn = ref_rows = None
+    fn = None
     out: list[np.ndarray] = []
     for i in range(0, len(pairs), batch_size):
         chunk = pairs[i:i + batch_size]
@@ -107,8 +107,8 @@ def estimate_many(variables, cfg, target: np.ndarray, sources: list[np.ndarray],
         validate_batch(batch, cfg.model)
         if fn is None:
             fn = registration_fn(cfg.model)
-            if len(pairs) > 1 and rows_fit(cfg.model, batch, pairs=1):  # one reference's, kept
-                ref_rows = ref_rows_fn(cfg.model)(variables, batch)
-                fn = functools.partial(registration_fn_given_ref_rows(cfg.model), rows=ref_rows)
+            if len(pairs) > 1 and rows_fit(cfg.model, batch, pairs=1):  # the one reference's rows, kept
+                fn = functools.partial(registration_fn_given_ref_rows(cfg.model),
+                                       rows=ref_rows_fn(cfg.model)(variables, batch))
         out += [np.asarray(t, np.float64) for t in np.asarray(fn(variables, batch).transform)[:len(chunk)]]
     return out
